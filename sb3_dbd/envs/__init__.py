@@ -1,0 +1,1 @@
+"""Pixel DeepMind Control tasks with natural-video distractors."""
