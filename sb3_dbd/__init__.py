@@ -5,8 +5,11 @@ import os
 # Headless rendering by default; must be set before mujoco / dm_control are imported.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import sb3_dbd.envs  # noqa: E402, F401  (registers the sb3_dbd/... gymnasium ids)
+import sb3_dbd.envs  # noqa: F401  (registers the sb3_dbd/... gymnasium ids)
+from sb3_dbd.buffers import SequenceReplayBuffer
+from sb3_dbd.dbd import DBD, Dreamer
+from sb3_dbd.policies import CnnPolicy, DBDPolicy, MlpPolicy
 
 __version__ = "0.1.0"
 
-__all__ = ["__version__"]
+__all__ = ["DBD", "CnnPolicy", "DBDPolicy", "Dreamer", "MlpPolicy", "SequenceReplayBuffer", "__version__"]

@@ -1,0 +1,212 @@
+"""Replay buffer of fixed-length sequences for recurrent world models."""
+
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.buffers import BaseBuffer, ReplayBuffer
+from stable_baselines3.common.vec_env import VecNormalize
+
+from sb3_dbd.type_aliases import SequenceReplayBufferSamples
+
+__all__ = ["SequenceReplayBuffer"]
+
+
+class SequenceReplayBuffer(ReplayBuffer):
+    """
+    Replay buffer that samples ``(batch_size, sequence_length)`` windows of consecutive steps.
+
+    It has the constructor and ``add()`` signature of SB3's :class:`~stable_baselines3.common.buffers.ReplayBuffer`
+    (so ``save_replay_buffer`` / ``load_replay_buffer`` and ``replay_buffer_class`` work), but stores data the
+    way Dreamer does: one entry per *observation*, holding ``(o_t, a_{t-1}, r_{t-1}, is_first, is_terminal)``.
+    The first observation of an episode gets an entry with a zero action and reward and ``is_first=1``; every
+    ``add()`` then appends the next observation (``infos[i]["terminal_observation"]`` at the end of an
+    episode, which SB3 passes as ``next_obs``), so the last reward and the termination are kept and no
+    observation is stored twice. Each env writes its own time-ordered stream of ``buffer_size // n_envs``
+    entries (a ring); windows are drawn inside one stream and never cross its write position. Windows may
+    span an episode boundary: ``is_first`` marks where the recurrent state must be reset.
+
+    Storage is allocated on the first ``add()`` (a buffer built only to load a model for evaluation costs
+    nothing). Images stay uint8.
+
+    :param buffer_size: Total number of entries (all env streams together).
+    :param observation_space: Observation space.
+    :param action_space: Action space (a ``Box``; actions are stored as given, scaled to ``[-1, 1]`` by SB3).
+    :param device: PyTorch device of the sampled tensors.
+    :param n_envs: Number of parallel environments (one stream each).
+    :param optimize_memory_usage: Unused (this buffer never stores ``next_obs``); kept for SB3 compatibility.
+    :param handle_timeout_termination: Read ``infos[i]["TimeLimit.truncated"]`` so that time-limit ends are
+        not learned as terminations.
+    :param sequence_length: Length ``T`` of the sampled windows.
+    """
+
+    observations: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    is_first: np.ndarray
+    is_terminal: np.ndarray
+
+    def __init__(
+        self,
+        buffer_size: int,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        device: th.device | str = "auto",
+        n_envs: int = 1,
+        optimize_memory_usage: bool = False,
+        handle_timeout_termination: bool = True,
+        sequence_length: int = 50,
+    ):
+        if isinstance(observation_space, spaces.Dict):
+            raise ValueError("SequenceReplayBuffer does not support Dict observation spaces; flatten them first")
+        if sequence_length < 2:
+            raise ValueError(f"`sequence_length` must be at least 2, got {sequence_length}")
+        BaseBuffer.__init__(self, buffer_size, observation_space, action_space, device, n_envs=n_envs)
+        self.buffer_size = max(buffer_size // n_envs, 1)
+        if self.buffer_size < sequence_length:
+            raise ValueError(
+                f"buffer_size={buffer_size} leaves {self.buffer_size} entries per env, fewer than "
+                f"sequence_length={sequence_length}; use buffer_size >= sequence_length * n_envs"
+            )
+        self.sequence_length = sequence_length
+        self.optimize_memory_usage = optimize_memory_usage
+        self.handle_timeout_termination = handle_timeout_termination
+        # Per-stream write position and fill flag (SB3's scalar `pos`/`full`, one per env).
+        self.pos = np.zeros(n_envs, dtype=np.int64)
+        self.full = np.zeros(n_envs, dtype=bool)
+        # Whether each env is inside an episode (its last stored entry is not the end of an episode).
+        self.episode_open = np.zeros(n_envs, dtype=bool)
+        self._allocated = False
+
+    # ------------------------------------------------------------------ storage
+    def _allocate(self, observation: np.ndarray) -> None:
+        shape = (self.buffer_size, self.n_envs)
+        self.observations = np.zeros((*shape, *self.obs_shape), dtype=observation.dtype)
+        self.actions = np.zeros((*shape, self.action_dim), dtype=np.float32)
+        self.rewards = np.zeros(shape, dtype=np.float32)
+        self.is_first = np.zeros(shape, dtype=bool)
+        self.is_terminal = np.zeros(shape, dtype=bool)
+        self._allocated = True
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of allocated storage (0 before the first ``add()``)."""
+        if not self._allocated:
+            return 0
+        arrays = (self.observations, self.actions, self.rewards, self.is_first, self.is_terminal)
+        return sum(array.nbytes for array in arrays)
+
+    def stream_sizes(self) -> np.ndarray:
+        """:return: Number of stored entries of each env stream, shape ``(n_envs,)``."""
+        return np.where(self.full, self.buffer_size, self.pos)
+
+    def size(self) -> int:
+        """:return: Total number of stored entries (observations), all streams together."""
+        return int(self.stream_sizes().sum())
+
+    def reset(self) -> None:
+        self.pos[:] = 0
+        self.full[:] = False
+        self.episode_open[:] = False
+
+    def start_new_episodes(self) -> None:
+        """Declare that every env was reset: the next ``add()`` opens a new episode in each stream."""
+        self.episode_open[:] = False
+
+    def _write(self, env_indices: np.ndarray, obs: np.ndarray, action: np.ndarray, reward: np.ndarray, first: bool, terminal):
+        slots = self.pos[env_indices]
+        self.observations[slots, env_indices] = obs
+        self.actions[slots, env_indices] = action
+        self.rewards[slots, env_indices] = reward
+        self.is_first[slots, env_indices] = first
+        self.is_terminal[slots, env_indices] = terminal
+        self.pos[env_indices] += 1
+        wrapped = self.pos[env_indices] == self.buffer_size
+        self.full[env_indices[wrapped]] = True
+        self.pos[env_indices[wrapped]] = 0
+
+    def add(
+        self,
+        obs: np.ndarray,
+        next_obs: np.ndarray,
+        action: np.ndarray,
+        reward: np.ndarray,
+        done: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        """
+        Store one vectorised transition ``(o_t, a_t, r_t, o_{t+1})``.
+
+        :param obs: ``o_t``, shape ``(n_envs, *obs_shape)``; written only where an episode starts.
+        :param next_obs: ``o_{t+1}`` (the terminal observation where ``done``), shape ``(n_envs, *obs_shape)``.
+        :param action: ``a_t`` scaled to ``[-1, 1]``, shape ``(n_envs, action_dim)``.
+        :param reward: ``r_t``, shape ``(n_envs,)``.
+        :param done: Episode ends (terminated or truncated), shape ``(n_envs,)``.
+        :param infos: One info dict per env (``TimeLimit.truncated`` marks time-limit ends).
+        """
+        obs = np.asarray(obs).reshape((self.n_envs, *self.obs_shape))
+        next_obs = np.asarray(next_obs).reshape((self.n_envs, *self.obs_shape))
+        action = np.asarray(action, dtype=np.float32).reshape((self.n_envs, self.action_dim))
+        reward = np.asarray(reward, dtype=np.float32).reshape(self.n_envs)
+        done = np.asarray(done, dtype=bool).reshape(self.n_envs)
+        if not self._allocated:
+            self._allocate(obs)
+        timeouts = np.array([info.get("TimeLimit.truncated", False) for info in infos], dtype=bool)
+        terminal = done & ~timeouts if self.handle_timeout_termination else done
+
+        starting = np.flatnonzero(~self.episode_open)
+        if starting.size:
+            zeros = np.zeros((starting.size, self.action_dim), dtype=np.float32)
+            self._write(starting, obs[starting], zeros, np.zeros(starting.size, np.float32), True, False)
+        everyone = np.arange(self.n_envs)
+        self._write(everyone, next_obs, action, reward, False, terminal)
+        self.episode_open = ~done
+
+    # ------------------------------------------------------------------ sampling
+    def window_indices(self, batch_size: int, sequence_length: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """
+        Draw windows uniformly among all windows that lie inside one stream, behind its write position.
+
+        :param batch_size: Number of windows ``B``.
+        :param sequence_length: Window length ``T`` (default: the buffer's ``sequence_length``).
+        :return: ``(time_indices, env_indices)``, shapes ``(B, T)`` and ``(B, 1)``, to index the storage.
+        """
+        length = self.sequence_length if sequence_length is None else sequence_length
+        sizes = self.stream_sizes()
+        n_windows = np.maximum(sizes - length + 1, 0)
+        if n_windows.sum() == 0:
+            raise ValueError(
+                f"Cannot sample sequences of length {length}: the longest env stream holds {sizes.max()} entries. "
+                "Collect more steps before training (learning_starts >= sequence_length * n_envs is enough)."
+            )
+        flat = np.random.randint(0, n_windows.sum(), size=batch_size)
+        cumulative = np.cumsum(n_windows)
+        env_indices = np.searchsorted(cumulative, flat, side="right")
+        offsets = flat - (cumulative[env_indices] - n_windows[env_indices])
+        oldest = np.where(self.full[env_indices], self.pos[env_indices], 0)
+        time_indices = (oldest[:, None] + offsets[:, None] + np.arange(length)[None, :]) % self.buffer_size
+        return time_indices, env_indices[:, None]
+
+    def sample(self, batch_size: int, env: VecNormalize | None = None) -> SequenceReplayBufferSamples:  # type: ignore[override]
+        """
+        :param batch_size: Number of windows.
+        :param env: Optional ``VecNormalize`` to normalise observations and rewards with.
+        :return: A :class:`SequenceReplayBufferSamples` of ``(batch_size, sequence_length)`` windows.
+        """
+        time_indices, env_indices = self.window_indices(batch_size)
+        return self._get_samples((time_indices, env_indices), env=env)
+
+    def _get_samples(  # type: ignore[override]
+        self, batch_inds: tuple[np.ndarray, np.ndarray], env: VecNormalize | None = None
+    ) -> SequenceReplayBufferSamples:
+        time_indices, env_indices = batch_inds
+        observations = self._normalize_obs(self.observations[time_indices, env_indices], env)  # [B, T, *obs_shape]
+        rewards = self._normalize_reward(self.rewards[time_indices, env_indices], env)  # [B, T]
+        return SequenceReplayBufferSamples(
+            observations=th.as_tensor(observations, device=self.device),
+            actions=th.as_tensor(self.actions[time_indices, env_indices], device=self.device),
+            rewards=th.as_tensor(np.asarray(rewards, dtype=np.float32), device=self.device),
+            is_first=th.as_tensor(self.is_first[time_indices, env_indices], device=self.device).float(),
+            is_terminal=th.as_tensor(self.is_terminal[time_indices, env_indices], device=self.device).float(),
+        )

@@ -1,0 +1,545 @@
+"""Deep Bisimulation Dreaming (DBD) and the Dreamer baseline as SB3 off-policy algorithms."""
+
+import io
+import os
+import pathlib
+import pickle
+import zipfile
+from collections import defaultdict
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.utils import update_learning_rate
+from torch import nn
+from torch.nn import functional as F
+
+from sb3_dbd.buffers import SequenceReplayBuffer
+from sb3_dbd.losses import bisimulation_loss, kl_loss, lambda_return
+from sb3_dbd.policies import Actor, CnnPolicy, DBDPolicy, MlpPolicy
+from sb3_dbd.type_aliases import LatentState, RSSMState, SequenceReplayBufferSamples
+from sb3_dbd.world_model import WorldModel
+
+__all__ = ["DBD", "Dreamer"]
+
+SelfDBD = TypeVar("SelfDBD", bound="DBD")
+
+BISIM_PAIRINGS = ("same_action", "own_action")
+
+
+@contextmanager
+def frozen(*modules: nn.Module) -> Iterator[None]:
+    """Disable parameter gradients of ``modules`` (gradients still flow *through* them to their inputs)."""
+    parameters = [p for module in modules for p in module.parameters() if p.requires_grad]
+    for parameter in parameters:
+        parameter.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for parameter in parameters:
+            parameter.requires_grad_(True)
+
+
+def _atomic_write(path: str | pathlib.Path, payload: bytes) -> None:
+    """Write ``payload`` next to ``path`` then rename it into place, so ``path`` is never half-written."""
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as file:
+        file.write(payload)
+        file.flush()
+        os.fsync(file.fileno())
+    os.replace(tmp, path)
+
+
+class DBD(OffPolicyAlgorithm):
+    """
+    Deep Bisimulation Dreaming: a Dreamer-v1 agent whose world model has no observation decoder; its stochastic
+    latents are instead regularised so that their L1 distances match a bisimulation metric (eq. 3 of the DBD
+    paper). The actor and the value network learn in imagination from λ-returns, with analytic gradients
+    through the learned dynamics (Hafner et al. 2020, "Dream to Control", https://arxiv.org/abs/1912.01603).
+    The bisimulation loss follows Zhang et al. 2021, "Learning Invariant Representations for Reinforcement
+    Learning without Reconstruction" (https://arxiv.org/abs/2006.10742).
+
+    Defaults are Dreamer v1's (``danijar/dreamer`` ``define_config``) translated from env frames to agent steps
+    at action repeat 2: prefill 5000 frames → ``learning_starts=2500``; 100 updates every 1000 frames →
+    ``train_freq=500, gradient_steps=100``.
+
+    :param policy: ``"CnnPolicy"`` (images), ``"MlpPolicy"`` (vectors) or a :class:`DBDPolicy` subclass.
+    :param env: The environment (gymnasium id, env or VecEnv), with a ``Box`` action space.
+    :param learning_rate: World-model learning rate, constant or schedule (6e-4).
+    :param actor_learning_rate: Actor learning rate (8e-5).
+    :param critic_learning_rate: Value-network learning rate (8e-5).
+    :param buffer_size: Replay capacity in entries (≈ agent steps), all envs together.
+    :param learning_starts: Agent steps of uniform random actions before training (2500 = 5000 frames).
+    :param batch_size: Number of sequences per gradient step (50).
+    :param sequence_length: Length of each sequence (50).
+    :param imagination_horizon: Length ``H`` of imagined rollouts (15).
+    :param gamma: Discount factor, also the γ of the bisimulation metric (0.99).
+    :param td_lambda: λ of the λ-returns (0.95).
+    :param train_freq: Update the model every ``train_freq`` steps (500), or a ``(n, "step"|"episode")`` tuple.
+    :param gradient_steps: Gradient steps per update (100); -1 means as many as steps collected.
+    :param kl_free_nats: Free nats: floor of the batch-mean KL(posterior ‖ prior) (3.0).
+    :param kl_coef: Weight of the KL term (1.0).
+    :param reward_coef: Weight of the reward negative log-likelihood (1.0).
+    :param bisim_coef: Weight of the bisimulation loss (0.5, the weight used by DBC).
+    :param reconstruction_coef: Weight of the observation reconstruction loss; 0 for DBD (no decoder is built),
+        1 for the Dreamer baseline; both non-zero gives the hybrid.
+    :param bisim_pairing: ``"same_action"`` (the paper: the partner's next state is predicted under the row's own
+        action) or ``"own_action"`` (DBC's released code: each state under its own stored action).
+    :param exploration_noise: Std of the Gaussian noise added to actions in ``[-1, 1]`` when collecting (0.3).
+    :param max_grad_norm: Global gradient-norm clip of each optimizer (100).
+    :param replay_buffer_class: Replay buffer class (default :class:`SequenceReplayBuffer`).
+    :param replay_buffer_kwargs: Extra replay buffer keyword arguments.
+    :param policy_kwargs: Architecture: ``deter_size`` (200), ``stoch_size`` (30), ``rssm_hidden_size`` (200),
+        ``hidden_size`` (400), ``cnn_depth`` (32), ``activation_fn`` (ELU), ``net_arch``, ``use_continuation``.
+    :param stats_window_size: Window size for the rollout logging averages.
+    :param tensorboard_log: TensorBoard log directory (None: no logging).
+    :param verbose: 0 none, 1 info, 2 debug.
+    :param seed: Seed of the pseudo-random generators.
+    :param device: Device (cpu, cuda, ...) of the networks; ``"auto"`` picks cuda when available.
+    :param _init_setup_model: Whether to build the networks at creation.
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": MlpPolicy, "CnnPolicy": CnnPolicy}
+    policy: DBDPolicy
+    replay_buffer: SequenceReplayBuffer
+    world_model: WorldModel
+    actor: Actor
+    critic: nn.Module
+    _tb_log_name: ClassVar[str] = "DBD"
+
+    def __init__(
+        self,
+        policy: str | type[DBDPolicy],
+        env: GymEnv | str | None,
+        learning_rate: float | Schedule = 6e-4,
+        actor_learning_rate: float = 8e-5,
+        critic_learning_rate: float = 8e-5,
+        buffer_size: int = 1_000_000,
+        learning_starts: int = 2500,
+        batch_size: int = 50,
+        sequence_length: int = 50,
+        imagination_horizon: int = 15,
+        gamma: float = 0.99,
+        td_lambda: float = 0.95,
+        train_freq: int | tuple[int, str] = 500,
+        gradient_steps: int = 100,
+        kl_free_nats: float = 3.0,
+        kl_coef: float = 1.0,
+        reward_coef: float = 1.0,
+        bisim_coef: float = 0.5,
+        reconstruction_coef: float = 0.0,
+        bisim_pairing: str = "same_action",
+        exploration_noise: float = 0.3,
+        max_grad_norm: float = 100.0,
+        replay_buffer_class: type[ReplayBuffer] | None = None,
+        replay_buffer_kwargs: dict[str, Any] | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
+    ):
+        super().__init__(
+            policy,
+            env,
+            learning_rate,
+            buffer_size=buffer_size,
+            learning_starts=learning_starts,
+            batch_size=batch_size,
+            gamma=gamma,
+            train_freq=train_freq,
+            gradient_steps=gradient_steps,
+            replay_buffer_class=replay_buffer_class,
+            replay_buffer_kwargs=replay_buffer_kwargs,
+            policy_kwargs=policy_kwargs,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            verbose=verbose,
+            device=device,
+            seed=seed,
+            sde_support=False,
+            support_multi_env=True,
+        )
+        if self.action_space is not None and not isinstance(self.action_space, spaces.Box):
+            raise ValueError(
+                f"{type(self).__name__} supports only continuous (Box) action spaces, got {self.action_space}. "
+                "Discrete actions would need a one-hot actor, which is not implemented."
+            )
+        self.actor_learning_rate = actor_learning_rate
+        self.critic_learning_rate = critic_learning_rate
+        self.sequence_length = sequence_length
+        self.imagination_horizon = imagination_horizon
+        self.td_lambda = td_lambda
+        self.kl_free_nats = kl_free_nats
+        self.kl_coef = kl_coef
+        self.reward_coef = reward_coef
+        self.bisim_coef = bisim_coef
+        self.reconstruction_coef = reconstruction_coef
+        self.bisim_pairing = bisim_pairing
+        self.exploration_noise = exploration_noise
+        self.max_grad_norm = max_grad_norm
+        self._last_latent: LatentState | None = None
+        if _init_setup_model:
+            self._setup_model()
+
+    # ------------------------------------------------------------------ setup
+    def _check_hyperparameters(self) -> None:
+        if self.bisim_pairing not in BISIM_PAIRINGS:
+            raise ValueError(f"bisim_pairing must be one of {BISIM_PAIRINGS}, got {self.bisim_pairing!r}")
+        for name in ("kl_coef", "reward_coef", "bisim_coef", "reconstruction_coef", "exploration_noise", "kl_free_nats"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.imagination_horizon < 1:
+            raise ValueError(f"imagination_horizon must be >= 1, got {self.imagination_horizon}")
+        if not 0.0 <= self.td_lambda <= 1.0:
+            raise ValueError(f"td_lambda must be in [0, 1], got {self.td_lambda}")
+        if "use_decoder" in self.policy_kwargs:
+            raise ValueError("Set reconstruction_coef > 0 instead of policy_kwargs['use_decoder'] to build a decoder")
+
+    def _make_replay_buffer(self) -> None:
+        if self.replay_buffer_class is None:
+            self.replay_buffer_class = SequenceReplayBuffer
+        kwargs = dict(self.replay_buffer_kwargs)
+        if issubclass(self.replay_buffer_class, SequenceReplayBuffer):
+            if kwargs.setdefault("sequence_length", self.sequence_length) != self.sequence_length:
+                raise ValueError("Set sequence_length on the algorithm, not in replay_buffer_kwargs")
+        else:
+            raise ValueError(f"replay_buffer_class must be a SequenceReplayBuffer subclass, got {self.replay_buffer_class}")
+        self.replay_buffer = self.replay_buffer_class(  # type: ignore[assignment]
+            self.buffer_size,
+            self.observation_space,
+            self.action_space,
+            device=self.device,
+            n_envs=self.n_envs,
+            optimize_memory_usage=self.optimize_memory_usage,
+            **kwargs,
+        )
+
+    def _setup_model(self) -> None:
+        self._check_hyperparameters()
+        self._setup_lr_schedule()
+        self.set_random_seed(self.seed)
+        if self.replay_buffer is None:
+            self._make_replay_buffer()
+        self.policy = self.policy_class(  # type: ignore[assignment]
+            self.observation_space,
+            self.action_space,
+            self.lr_schedule,
+            use_decoder=self.reconstruction_coef > 0,
+            actor_learning_rate=self.actor_learning_rate,
+            critic_learning_rate=self.critic_learning_rate,
+            **self.policy_kwargs,
+        )
+        self.policy = self.policy.to(self.device)
+        self._convert_train_freq()
+        self._create_aliases()
+
+    def _create_aliases(self) -> None:
+        self.world_model = self.policy.world_model
+        self.actor = self.policy.actor
+        self.critic = self.policy.critic
+
+    # ------------------------------------------------------------------ world model
+    def _world_model_losses(self, batch: SequenceReplayBufferSamples) -> tuple[dict[str, th.Tensor], RSSMState]:
+        """
+        Losses of the world model on a batch of sequences (``B`` windows of length ``T``).
+
+        :return: ``(losses, posterior)``: unweighted scalar losses by name and the posterior states ``(B, T, ·)``.
+        """
+        observations = self.policy.preprocess(batch.observations)  # [B, T, *obs_shape]
+        embed = self.world_model.embed(observations)  # [B, T, embed_dim]
+        posterior, prior_mean, prior_std = self.world_model.rssm.observe(embed, batch.actions, batch.is_first)
+        features = WorldModel.features(posterior)  # [B, T, feature_dim]
+        # r_{t-1} is predicted from the state it led to; the zero reward stored at episode starts is not learned.
+        valid = 1.0 - batch.is_first
+        reward_error = 0.5 * (self.world_model.reward(features) - batch.rewards).pow(2)
+        losses = {"reward_loss": (reward_error * valid).sum() / valid.sum().clamp(min=1.0)}
+        losses["kl_loss_clamped"], losses["kl_loss"] = kl_loss(
+            posterior.mean, posterior.std, prior_mean, prior_std, self.kl_free_nats
+        )
+        if self.world_model.continuation_head is not None:
+            logits = self.world_model.continuation_logits(features)
+            losses["continuation_loss"] = F.binary_cross_entropy_with_logits(logits, 1.0 - batch.is_terminal)
+        if self.bisim_coef > 0:
+            losses["bisim_loss"] = self._bisimulation_term(posterior, prior_mean, prior_std, batch)
+        if self.world_model.decoder is not None:
+            losses["reconstruction_loss"] = self._reconstruction_term(features, observations)
+        return losses, posterior
+
+    def _bisimulation_term(
+        self,
+        posterior: RSSMState,
+        prior_mean: th.Tensor,
+        prior_std: th.Tensor,
+        batch: SequenceReplayBufferSamples,
+    ) -> th.Tensor:
+        """
+        Eq. (3) over pairs formed by a random permutation of all ``(b, t)`` states that have a successor in
+        the same episode. For state ``s_t`` the reward is ``r_t`` (stored at ``t + 1``) and the next-state
+        Gaussian is the prior ``p(s_{t+1} | f(h_t, s_t, a_t))``.
+        """
+        has_next = batch.is_first[:, 1:] == 0  # [B, T-1]
+        latent = posterior.stoch[:, :-1][has_next]  # [N, Z]
+        reward = batch.rewards[:, 1:][has_next]  # [N]
+        action = batch.actions[:, 1:][has_next]  # [N, A]: a_t, stored with o_{t+1}
+        next_mean, next_std = prior_mean[:, 1:][has_next], prior_std[:, 1:][has_next]
+        permutation = th.randperm(latent.shape[0], device=latent.device)
+        if self.bisim_pairing == "same_action":
+            with th.no_grad():
+                rssm = self.world_model.rssm
+                deter = posterior.deter[:, :-1][has_next]
+                partner_deter = rssm.transition(deter[permutation], latent[permutation], action)
+                partner_next_mean, partner_next_std = rssm.prior(partner_deter)
+        else:
+            partner_next_mean, partner_next_std = next_mean[permutation], next_std[permutation]
+        return bisimulation_loss(
+            latent,
+            latent[permutation],
+            reward,
+            reward[permutation],
+            next_mean,
+            next_std,
+            partner_next_mean,
+            partner_next_std,
+            self.gamma,
+        )
+
+    def _reconstruction_term(self, features: th.Tensor, observations: th.Tensor) -> th.Tensor:
+        """Unit-Gaussian negative log-likelihood of the observations (up to its constant), summed over pixels."""
+        assert self.world_model.decoder is not None
+        target = observations.flatten(0, 1)  # [B*T, *obs_shape]
+        if target.ndim == 4:
+            target = target - 0.5  # images are modelled centred, as the encoder sees them
+        prediction = self.world_model.decoder(features.flatten(0, 1))
+        return 0.5 * (prediction - target).pow(2).flatten(1).sum(dim=1).mean()
+
+    def _weighted_world_model_loss(self, losses: dict[str, th.Tensor]) -> th.Tensor:
+        total = self.reward_coef * losses["reward_loss"] + self.kl_coef * losses["kl_loss_clamped"]
+        total = total + losses.get("continuation_loss", 0.0)
+        total = total + self.bisim_coef * losses.get("bisim_loss", 0.0)
+        return total + self.reconstruction_coef * losses.get("reconstruction_loss", 0.0)
+
+    # ------------------------------------------------------------------ behaviour
+    def _behavior_losses(self, posterior: RSSMState) -> dict[str, th.Tensor]:
+        """
+        Imagine ``H`` steps from every posterior state, then the actor loss −E[λ-return] (gradients through the
+        frozen world model and critic) and the value regression onto the detached λ-returns (Dreamer eq. 7–8).
+        """
+        deter = posterior.deter.detach().flatten(0, 1)  # [N, deter]
+        stoch = posterior.stoch.detach().flatten(0, 1)  # [N, stoch]
+        with frozen(self.world_model, self.critic):
+            features, _ = self.world_model.rssm.imagine(deter, stoch, self.actor, self.imagination_horizon)  # [H+1, N, F]
+            rewards = self.world_model.reward(features[1:])  # [H, N]
+            values = self.critic(features).squeeze(-1)  # [H+1, N]
+            if self.world_model.continuation_head is not None:
+                continues = self.gamma * th.sigmoid(self.world_model.continuation_logits(features[1:]))
+            else:
+                continues = th.full_like(rewards, self.gamma)
+            returns = lambda_return(rewards, values, continues, self.td_lambda)  # [H, N]
+            # Weight of state k: probability of still being in the episode, discounted (detached).
+            weights = th.cumprod(th.cat([th.ones_like(continues[:1]), continues[:-1]]), dim=0).detach()
+            actor_loss = -(weights * returns).mean()
+        value_prediction = self.critic(features[:-1].detach()).squeeze(-1)  # [H, N]
+        value_loss = (weights * 0.5 * (value_prediction - returns.detach()).pow(2)).mean()
+        return {"actor_loss": actor_loss, "value_loss": value_loss, "imagined_return": returns[0].mean().detach()}
+
+    # ------------------------------------------------------------------ training loop
+    def _step(self, optimizer: th.optim.Optimizer, module: nn.Module, loss: th.Tensor) -> th.Tensor:
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        return th.nn.utils.clip_grad_norm_(module.parameters(), self.max_grad_norm)
+
+    def _check_finite(self, losses: dict[str, th.Tensor]) -> None:
+        values = th.stack([loss.detach().float() for loss in losses.values()])
+        if not bool(th.isfinite(values).all()):
+            bad = [
+                f"{name}={value:.4g}" for name, value in zip(losses, values.tolist(), strict=True) if not np.isfinite(value)
+            ]
+            raise ValueError(
+                f"Non-finite loss at update {self._n_updates + 1}: {', '.join(bad)}. Parameters were not updated. "
+                "Try a lower learning rate, a smaller bisim_coef or max_grad_norm."
+            )
+
+    def _gradient_step(self, batch: SequenceReplayBufferSamples) -> dict[str, float]:
+        losses, posterior = self._world_model_losses(batch)
+        losses["world_model_loss"] = self._weighted_world_model_loss(losses)
+        self._check_finite(losses)
+        model_grad_norm = self._step(self.world_model.optimizer, self.world_model, losses["world_model_loss"])
+        self.world_model.optimizer.step()
+
+        behavior = self._behavior_losses(posterior)
+        self._check_finite(behavior)
+        actor_grad_norm = self._step(self.actor.optimizer, self.actor, behavior["actor_loss"])
+        self.actor.optimizer.step()
+        critic_grad_norm = self._step(self.critic.optimizer, self.critic, behavior["value_loss"])
+        self.critic.optimizer.step()
+
+        metrics = {name: loss.detach() for name, loss in {**losses, **behavior}.items() if name != "kl_loss_clamped"}
+        metrics.update(
+            model_grad_norm=model_grad_norm,
+            actor_grad_norm=actor_grad_norm,
+            critic_grad_norm=critic_grad_norm,
+            latent_l1_norm=posterior.stoch.detach().abs().sum(-1).mean(),
+        )
+        return {name: float(value) for name, value in metrics.items()}
+
+    def train(self, gradient_steps: int, batch_size: int = 50) -> None:
+        """
+        ``gradient_steps`` updates, each: one world-model step on ``batch_size`` sequences, then one actor and
+        one critic step on trajectories imagined from its posterior states.
+        """
+        self.policy.set_training_mode(True)
+        learning_rate = self.lr_schedule(self._current_progress_remaining)
+        update_learning_rate(self.world_model.optimizer, learning_rate)
+        history: dict[str, list[float]] = defaultdict(list)
+        for _ in range(gradient_steps):
+            batch = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
+            for name, value in self._gradient_step(batch).items():
+                history[name].append(value)
+            self._n_updates += 1
+        self.policy.set_training_mode(False)
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.logger.record("train/learning_rate", learning_rate)
+        for name, values in history.items():
+            self.logger.record(f"train/{name}", float(np.mean(values)))
+
+    # ------------------------------------------------------------------ acting with a recurrent latent
+    def _setup_learn(
+        self, total_timesteps: int, callback: MaybeCallback = None, reset_num_timesteps: bool = True, *args, **kwargs
+    ):
+        env_reset = reset_num_timesteps or self._last_obs is None
+        result = super()._setup_learn(total_timesteps, callback, reset_num_timesteps, *args, **kwargs)
+        if env_reset:
+            # The env was reset: restart the latent and open new episodes in the buffer.
+            self._last_latent = None
+            self.replay_buffer.start_new_episodes()
+        return result
+
+    def _sample_action(self, learning_starts: int, action_noise=None, n_envs: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        """
+        Filter the latent with the new observation (also during random warm-up, so it is valid when learning
+        starts), pick an action (uniform before ``learning_starts``, else the actor's sample plus Gaussian
+        exploration noise), and remember the action actually taken as ``a_{t-1}`` of the next step.
+        """
+        assert self._last_obs is not None, "self._last_obs was not set"
+        if self._last_latent is None:
+            self._last_latent = self.policy.initial_state(n_envs)
+        _, latent = self.policy.predict(
+            self._last_obs, state=self._last_latent, episode_start=self._last_episode_starts, deterministic=False
+        )
+        if self.num_timesteps < learning_starts:
+            scaled_action = self.policy.scale_action(np.array([self.action_space.sample() for _ in range(n_envs)]))
+        else:
+            scaled_action = latent[2] + self.exploration_noise * np.random.randn(*latent[2].shape)
+        buffer_action = np.clip(scaled_action, -1.0, 1.0).astype(np.float32)
+        self._last_latent = (latent[0], latent[1], buffer_action)
+        return self.policy.unscale_action(buffer_action), buffer_action
+
+    def _store_transition(self, replay_buffer, buffer_action, new_obs, reward, dones, infos) -> None:
+        super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
+        # new_obs of a finished env is already the first observation of its next episode.
+        self._last_episode_starts = np.asarray(dones, dtype=bool).copy()
+
+    def learn(
+        self: SelfDBD,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str | None = None,
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfDBD:
+        return super().learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name or self._tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
+        )
+
+    # ------------------------------------------------------------------ persistence
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "world_model", "actor", "critic", "_last_latent"]
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        return ["policy", "world_model.optimizer", "actor.optimizer", "critic.optimizer"], []
+
+    def save(self, path: str | pathlib.Path | io.BufferedIOBase, exclude=None, include=None) -> None:
+        """Save the model; a file path is written atomically (to a temporary file, then renamed)."""
+        if isinstance(path, io.BufferedIOBase):
+            super().save(path, exclude=exclude, include=include)
+            return
+        path = pathlib.Path(path)
+        if path.suffix == "":
+            path = path.with_suffix(".zip")
+        buffer = io.BytesIO()
+        super().save(buffer, exclude=exclude, include=include)
+        _atomic_write(path, buffer.getvalue())
+
+    def save_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
+        """Pickle the replay buffer; a file path is written atomically (to a temporary file, then renamed)."""
+        if isinstance(path, io.BufferedIOBase):
+            super().save_replay_buffer(path)
+            return
+        path = pathlib.Path(path)
+        if path.suffix == "":
+            path = path.with_suffix(".pkl")
+        _atomic_write(path, pickle.dumps(self.replay_buffer, protocol=pickle.HIGHEST_PROTOCOL))
+
+    def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
+        """Load a replay buffer saved by :meth:`save_replay_buffer`; a corrupt file raises a ``ValueError``."""
+        try:
+            super().load_replay_buffer(path, truncate_last_traj)
+        except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, IndexError) as error:
+            raise ValueError(
+                f"Could not load the replay buffer from {path}: the file is corrupt or truncated ({error})"
+            ) from error
+        self.replay_buffer.start_new_episodes()
+
+    @classmethod
+    def load(cls, path, env=None, device="auto", custom_objects=None, print_system_info=False, force_reset=True, **kwargs):  # type: ignore[override]
+        """SB3's ``load``; a corrupt or truncated file raises a ``ValueError`` naming it."""
+        try:
+            return super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
+        except (zipfile.BadZipFile, EOFError, KeyError, pickle.UnpicklingError, RuntimeError) as error:
+            raise ValueError(
+                f"Could not load a {cls.__name__} model from {path}: the file is corrupt or truncated ({error})"
+            ) from error
+
+
+class Dreamer(DBD):
+    """
+    The Dreamer (v1) baseline: the same agent with a convolutional observation decoder trained by pixel
+    reconstruction and no bisimulation term (``reconstruction_coef=1``, ``bisim_coef=0``). Any other
+    :class:`DBD` argument is accepted; a non-zero ``bisim_coef`` gives the hybrid.
+
+    :param policy: The policy (see :class:`DBD`).
+    :param env: The environment.
+    :param bisim_coef: Weight of the bisimulation loss (0).
+    :param reconstruction_coef: Weight of the reconstruction loss (1).
+    :param kwargs: Other :class:`DBD` arguments.
+    """
+
+    _tb_log_name: ClassVar[str] = "Dreamer"
+
+    def __init__(
+        self,
+        policy: str | type[DBDPolicy],
+        env: GymEnv | str | None,
+        bisim_coef: float = 0.0,
+        reconstruction_coef: float = 1.0,
+        **kwargs: Any,
+    ):
+        super().__init__(policy, env, bisim_coef=bisim_coef, reconstruction_coef=reconstruction_coef, **kwargs)

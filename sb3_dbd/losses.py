@@ -1,0 +1,165 @@
+"""Loss functions of Deep Bisimulation Dreaming, as pure functions of tensors.
+
+Equation numbers refer to the DBD paper ("Deep Bisimulation Dreaming: Combating Distractions with State
+Abstractions"); the Dreamer-v1 terms follow Hafner et al. (2020), "Dream to Control".
+"""
+
+import torch as th
+from torch.distributions import Normal, kl_divergence
+
+__all__ = [
+    "bisimulation_loss",
+    "kl_loss",
+    "lambda_return",
+    "w2_diag_gaussian",
+]
+
+
+def _check_same_shape(name_a: str, a: th.Tensor, name_b: str, b: th.Tensor) -> None:
+    if a.shape != b.shape:
+        raise ValueError(f"`{name_a}` and `{name_b}` must have the same shape, got {tuple(a.shape)} and {tuple(b.shape)}")
+
+
+def _check_ndim(name: str, tensor: th.Tensor, ndim: int, what: str) -> None:
+    if tensor.ndim != ndim:
+        raise ValueError(f"`{name}` must be a {ndim}-D tensor of shape {what}, got shape {tuple(tensor.shape)}")
+
+
+def w2_diag_gaussian(mean_a: th.Tensor, std_a: th.Tensor, mean_b: th.Tensor, std_b: th.Tensor) -> th.Tensor:
+    """
+    2-Wasserstein distance between diagonal Gaussians, row by row (closed form, DBD §3.2):
+
+    ``W2(N(μa, σa²), N(μb, σb²)) = sqrt(‖μa − μb‖²₂ + ‖σa − σb‖²₂)``
+
+    (for diagonal covariances the Frobenius norm of the difference of the covariance square roots is the
+    Euclidean norm of the difference of the standard deviations).
+
+    :param mean_a: Means of the first Gaussians, shape ``(N, D)``.
+    :param std_a: Standard deviations of the first Gaussians, shape ``(N, D)``.
+    :param mean_b: Means of the second Gaussians, shape ``(N, D)``.
+    :param std_b: Standard deviations of the second Gaussians, shape ``(N, D)``.
+    :return: The distances, shape ``(N,)``.
+    """
+    _check_ndim("mean_a", mean_a, 2, "(N, D)")
+    for name, tensor in (("std_a", std_a), ("mean_b", mean_b), ("std_b", std_b)):
+        _check_same_shape("mean_a", mean_a, name, tensor)
+    squared = (mean_a - mean_b).pow(2).sum(dim=-1) + (std_a - std_b).pow(2).sum(dim=-1)
+    return squared.sqrt()
+
+
+def bisimulation_loss(
+    latent: th.Tensor,
+    partner_latent: th.Tensor,
+    reward: th.Tensor,
+    partner_reward: th.Tensor,
+    next_mean: th.Tensor,
+    next_std: th.Tensor,
+    partner_next_mean: th.Tensor,
+    partner_next_std: th.Tensor,
+    gamma: float,
+) -> th.Tensor:
+    """
+    Bisimulation regulariser of DBD, eq. (3):
+
+    ``mean_i ( ‖s_i − s'_i‖₁ − (1 − γ)|r_i − r'_i| − γ·W2(P̂(·|s_i, a_i), P̂(·|s'_i, a'_i)) )²``
+
+    Row ``i`` of every argument describes the pair (state ``i``, its partner); the caller forms the
+    partners, e.g. with a random permutation of the flattened batch. ``latent`` is the reparameterised
+    posterior sample, so gradients flow into it (and into ``partner_latent``); the target part
+    (reward difference and transition distance) is detached here, as in DBC.
+
+    :param latent: Stochastic latent states ``s``, shape ``(N, Z)``.
+    :param partner_latent: Partner latent states ``s'``, shape ``(N, Z)``.
+    :param reward: Rewards ``r`` obtained from ``s``, shape ``(N,)``.
+    :param partner_reward: Rewards ``r'`` obtained from ``s'``, shape ``(N,)``.
+    :param next_mean: Mean of the predicted next-state Gaussian from ``s``, shape ``(N, Z)``.
+    :param next_std: Its standard deviation, shape ``(N, Z)``.
+    :param partner_next_mean: Mean of the predicted next-state Gaussian from ``s'``, shape ``(N, Z)``.
+    :param partner_next_std: Its standard deviation, shape ``(N, Z)``.
+    :param gamma: Discount factor γ of the bisimulation metric, in ``[0, 1)``.
+    :return: The scalar loss.
+    """
+    _check_ndim("latent", latent, 2, "(N, Z)")
+    _check_same_shape("latent", latent, "partner_latent", partner_latent)
+    _check_ndim("reward", reward, 1, "(N,)")
+    _check_same_shape("reward", reward, "partner_reward", partner_reward)
+    if reward.shape[0] != latent.shape[0]:
+        raise ValueError(f"`reward` must have one entry per latent row: {reward.shape[0]} rewards for {latent.shape[0]} rows")
+    for name, tensor in (
+        ("next_mean", next_mean),
+        ("next_std", next_std),
+        ("partner_next_mean", partner_next_mean),
+        ("partner_next_std", partner_next_std),
+    ):
+        _check_ndim(name, tensor, 2, "(N, Z)")
+        if tensor.shape[0] != latent.shape[0]:
+            raise ValueError(f"`{name}` must have {latent.shape[0]} rows like `latent`, got shape {tuple(tensor.shape)}")
+    if not 0.0 <= gamma < 1.0:
+        raise ValueError(f"`gamma` must be in [0, 1), got {gamma}")
+
+    # ‖s − s'‖₁: the latent distance that is regularised (gradients flow here)
+    latent_distance = (latent - partner_latent).abs().sum(dim=-1)
+    with th.no_grad():
+        # (1 − γ)|r − r'| + γ·W2(next, partner_next): the bisimulation target (eq. 2 with W1 → W2)
+        reward_distance = (reward - partner_reward).abs()
+        transition_distance = w2_diag_gaussian(next_mean, next_std, partner_next_mean, partner_next_std)
+        target = (1.0 - gamma) * reward_distance + gamma * transition_distance
+    return (latent_distance - target).pow(2).mean()
+
+
+def kl_loss(
+    posterior_mean: th.Tensor,
+    posterior_std: th.Tensor,
+    prior_mean: th.Tensor,
+    prior_std: th.Tensor,
+    free_nats: float,
+) -> tuple[th.Tensor, th.Tensor]:
+    """
+    KL(posterior ‖ prior) term of the ELBO (DBD eq. 1), summed over latent dimensions and averaged over
+    the batch, with Dreamer-v1 free nats: the *batch mean* is clamped from below at ``free_nats``, so no
+    gradient flows while the model already spends fewer nats than that.
+
+    :param posterior_mean: Posterior means, shape ``(..., Z)``.
+    :param posterior_std: Posterior standard deviations, shape ``(..., Z)``.
+    :param prior_mean: Prior means, shape ``(..., Z)``.
+    :param prior_std: Prior standard deviations, shape ``(..., Z)``.
+    :param free_nats: The floor on the batch-mean KL.
+    :return: ``(loss, kl)``: the clamped loss and the unclamped batch-mean KL (for logging), both scalars.
+    """
+    for name, tensor in (("posterior_std", posterior_std), ("prior_mean", prior_mean), ("prior_std", prior_std)):
+        _check_same_shape("posterior_mean", posterior_mean, name, tensor)
+    kl = kl_divergence(Normal(posterior_mean, posterior_std), Normal(prior_mean, prior_std)).sum(dim=-1).mean()
+    return th.clamp(kl, min=free_nats), kl
+
+
+def lambda_return(
+    rewards: th.Tensor,
+    values: th.Tensor,
+    continues: th.Tensor,
+    td_lambda: float,
+) -> th.Tensor:
+    """
+    TD(λ) returns over an imagined trajectory (Dreamer eq. 6), computed backwards in time:
+
+    ``G_k = r_k + c_k·((1 − λ)·v_{k+1} + λ·G_{k+1})``, with ``G_H = v_H``.
+
+    Time is the first dimension. ``r_k`` and ``c_k`` belong to the transition from state ``k`` to ``k+1``
+    (``c_k`` is the discount γ times the probability that the episode continues).
+
+    :param rewards: Rewards ``r_0 … r_{H-1}``, shape ``(H, N)``.
+    :param values: Values ``v_0 … v_H`` of the states, shape ``(H + 1, N)``.
+    :param continues: Discounts ``c_0 … c_{H-1}``, shape ``(H, N)``.
+    :param td_lambda: λ in ``[0, 1]``: 0 gives one-step TD targets, 1 Monte-Carlo returns bootstrapped at ``H``.
+    :return: The returns ``G_0 … G_{H-1}``, shape ``(H, N)``.
+    """
+    _check_same_shape("rewards", rewards, "continues", continues)
+    if values.shape[0] != rewards.shape[0] + 1 or values.shape[1:] != rewards.shape[1:]:
+        raise ValueError(
+            f"`values` must have shape (H + 1, N) = {(rewards.shape[0] + 1, *rewards.shape[1:])}, got {tuple(values.shape)}"
+        )
+    next_return = values[-1]
+    returns = []
+    for k in reversed(range(rewards.shape[0])):
+        next_return = rewards[k] + continues[k] * ((1.0 - td_lambda) * values[k + 1] + td_lambda * next_return)
+        returns.append(next_return)
+    return th.stack(returns[::-1])
