@@ -23,7 +23,7 @@ from torch.nn import functional as F
 
 from sb3_dbd.buffers import SequenceReplayBuffer
 from sb3_dbd.losses import bisimulation_loss, kl_loss, lambda_return
-from sb3_dbd.policies import Actor, CnnPolicy, DBDPolicy, MlpPolicy
+from sb3_dbd.policies import Actor, CnnPolicy, DBDPolicy, MlpPolicy, MultiInputPolicy
 from sb3_dbd.type_aliases import LatentState, RSSMState, SequenceReplayBufferSamples
 from sb3_dbd.world_model import WorldModel
 
@@ -108,7 +108,11 @@ class DBD(OffPolicyAlgorithm):
     :param _init_setup_model: Whether to build the networks at creation.
     """
 
-    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": MlpPolicy, "CnnPolicy": CnnPolicy}
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
+        "MlpPolicy": MlpPolicy,
+        "CnnPolicy": CnnPolicy,
+        "MultiInputPolicy": MultiInputPolicy,
+    }
     policy: DBDPolicy
     replay_buffer: SequenceReplayBuffer
     world_model: WorldModel
@@ -204,6 +208,11 @@ class DBD(OffPolicyAlgorithm):
             raise ValueError(f"imagination_horizon must be >= 1, got {self.imagination_horizon}")
         if not 0.0 <= self.td_lambda <= 1.0:
             raise ValueError(f"td_lambda must be in [0, 1], got {self.td_lambda}")
+        if isinstance(self.observation_space, spaces.Dict):
+            raise ValueError(
+                f"{type(self).__name__} does not support Dict observations yet: wrap the env in gymnasium's "
+                "FlattenObservation and use MlpPolicy, or keep a single image observation and use CnnPolicy"
+            )
         if "use_decoder" in self.policy_kwargs:
             raise ValueError("Set reconstruction_coef > 0 instead of policy_kwargs['use_decoder'] to build a decoder")
 

@@ -18,7 +18,7 @@ from sb3_dbd.torch_layers import ConvDecoder, ConvEncoder, MlpDecoder, MlpEncode
 from sb3_dbd.type_aliases import LatentState
 from sb3_dbd.world_model import RSSM, WorldModel
 
-__all__ = ["Actor", "CnnPolicy", "DBDPolicy", "MlpPolicy"]
+__all__ = ["Actor", "CnnPolicy", "DBDPolicy", "MlpPolicy", "MultiInputPolicy"]
 
 
 class Actor(nn.Module):
@@ -341,3 +341,13 @@ class MlpPolicy(DBDPolicy):
     def __init__(self, observation_space: spaces.Space, *args, **kwargs):
         kwargs.setdefault("features_extractor_class", MlpEncoder)
         super().__init__(observation_space, *args, **kwargs)
+
+
+class MultiInputPolicy(DBDPolicy):
+    """Placeholder alias so that SB3's advice for Dict observations leads to a clear message."""
+
+    def __init__(self, observation_space: spaces.Space, *args, **kwargs):
+        raise ValueError(
+            "DBD policies do not support Dict observations yet: wrap the env in gymnasium's FlattenObservation "
+            "(vectors) and use MlpPolicy, or keep a single image observation and use CnnPolicy"
+        )

@@ -1,0 +1,142 @@
+import pickle
+
+import numpy as np
+import pytest
+from gymnasium import spaces
+
+from sb3_dbd.buffers import SequenceReplayBuffer
+
+OBS_SPACE = spaces.Box(-np.inf, np.inf, (1,), np.float32)
+ACTION_SPACE = spaces.Box(-1, 1, (1,), np.float32)
+
+
+def make_buffer(buffer_size=20, n_envs=1, sequence_length=3, **kwargs):
+    return SequenceReplayBuffer(buffer_size, OBS_SPACE, ACTION_SPACE, "cpu", n_envs, sequence_length=sequence_length, **kwargs)
+
+
+def run_episodes(buffer, lengths, truncated=False):
+    """Add episodes of the given lengths to a 1-env buffer; observation value = 100·episode + step."""
+    for episode, length in enumerate(lengths):
+        for step in range(length):
+            done = step == length - 1
+            infos = [{"TimeLimit.truncated": truncated and done}]
+            obs, next_obs = [[100 * episode + step]], [[100 * episode + step + 1]]
+            buffer.add(obs, next_obs, [[0.1 * step]], [float(step)], [done], infos)
+
+
+def test_layout_stores_each_observation_once_with_first_and_terminal_flags():
+    buffer = make_buffer()
+    run_episodes(buffer, [3, 2])
+    n = buffer.size()
+    assert n == 3 + 1 + 2 + 1  # one extra entry per episode: its first observation
+    np.testing.assert_array_equal(buffer.observations[:n, 0, 0], [0, 1, 2, 3, 100, 101, 102])
+    np.testing.assert_allclose(buffer.actions[:n, 0, 0], [0, 0.0, 0.1, 0.2, 0, 0.0, 0.1])
+    np.testing.assert_array_equal(buffer.rewards[:n, 0], [0, 0, 1, 2, 0, 0, 1])
+    np.testing.assert_array_equal(buffer.is_first[:n, 0], [1, 0, 0, 0, 1, 0, 0])
+    # the final observation (SB3's terminal_observation) is stored and flagged terminal
+    np.testing.assert_array_equal(buffer.is_terminal[:n, 0], [0, 0, 0, 1, 0, 0, 1])
+
+
+def test_time_limit_ends_are_not_terminal():
+    buffer = make_buffer()
+    run_episodes(buffer, [3], truncated=True)
+    assert not buffer.is_terminal[: buffer.size(), 0].any()
+    assert not buffer.episode_open[0]
+
+
+def test_samples_have_sequence_shapes_and_dtypes():
+    image_space = spaces.Box(0, 255, (3, 8, 8), np.uint8)
+    buffer = SequenceReplayBuffer(100, image_space, ACTION_SPACE, "cpu", 2, sequence_length=5)
+    for step in range(30):
+        obs = np.full((2, 3, 8, 8), step, np.uint8)
+        buffer.add(obs, obs + 1, np.zeros((2, 1)), np.zeros(2), np.array([step % 7 == 6, False]), [{}, {}])
+    batch = buffer.sample(6)
+    assert batch.observations.shape == (6, 5, 3, 8, 8) and batch.observations.dtype.is_floating_point is False
+    assert batch.actions.shape == (6, 5, 1)
+    assert batch.rewards.shape == batch.is_first.shape == batch.is_terminal.shape == (6, 5)
+
+
+def assert_windows_are_contiguous(values, is_first):
+    """Inside a window values grow by 1 except where a new episode starts (value jumps to a new hundred)."""
+    steps = np.diff(values, axis=1)
+    new_episode = is_first[:, 1:].astype(bool)
+    assert np.all(steps[~new_episode] == 1), "a window skips entries or crosses the write position"
+    assert np.all(values[:, 1:][new_episode] % 100 == 0)
+    assert np.all(steps[new_episode] > 0), "a window wraps around from the newest to the oldest entry"
+
+
+@pytest.mark.parametrize("lengths", [[5, 4, 6], [7] * 9, [3, 11, 2, 9, 4, 8, 6]])
+def test_windows_never_cross_the_write_position_and_mark_every_episode_start(lengths):
+    np.random.seed(0)
+    buffer = make_buffer(buffer_size=20, sequence_length=6)
+    run_episodes(buffer, lengths)
+    time_indices, env_indices = buffer.window_indices(500)
+    values = buffer.observations[time_indices, env_indices][..., 0]
+    is_first = buffer.is_first[time_indices, env_indices]
+    assert_windows_are_contiguous(values, is_first)
+    # every stored episode start is flagged
+    stored = buffer.observations[:, 0, 0][: buffer.size()]
+    flags = buffer.is_first[: buffer.size(), 0]
+    np.testing.assert_array_equal(flags, stored % 100 == 0)
+
+
+def test_full_ring_samples_every_valid_window_and_only_those():
+    np.random.seed(1)
+    buffer = make_buffer(buffer_size=10, sequence_length=4)
+    run_episodes(buffer, [6, 6])  # 14 entries in a ring of 10: the 4 oldest were overwritten
+    assert buffer.full[0] and buffer.size() == 10
+    starts = buffer.window_indices(2000)[0][:, 0]
+    oldest = buffer.pos[0]
+    offsets = (starts - oldest) % buffer.buffer_size
+    assert set(offsets.tolist()) == set(range(10 - 4 + 1))
+
+
+def test_env_streams_are_separate():
+    np.random.seed(2)
+    buffer = make_buffer(buffer_size=40, n_envs=2, sequence_length=4)
+    for step in range(12):
+        obs = np.array([[step], [1000 + step]], np.float32)
+        done = np.array([step % 4 == 3, step % 6 == 5])
+        buffer.add(obs, obs + 1, np.zeros((2, 1)), np.zeros(2), done, [{}, {}])
+    time_indices, env_indices = buffer.window_indices(300)
+    values = buffer.observations[time_indices, env_indices][..., 0]
+    assert np.all((values < 1000).all(axis=1) | (values >= 1000).all(axis=1))
+    # env 0 ends an episode every 4 steps, env 1 every 6: 3 and 2 extra first entries
+    np.testing.assert_array_equal(buffer.stream_sizes(), [12 + 3, 12 + 2])
+
+
+def test_storage_is_lazy_and_about_one_observation_per_step():
+    image_space = spaces.Box(0, 255, (3, 64, 64), np.uint8)
+    buffer = SequenceReplayBuffer(1000, image_space, ACTION_SPACE, "cpu", 1, sequence_length=50)
+    assert buffer.nbytes == 0
+    obs = np.zeros((1, 3, 64, 64), np.uint8)
+    buffer.add(obs, obs, np.zeros((1, 1)), np.zeros(1), np.zeros(1, bool), [{}])
+    per_entry = buffer.nbytes / buffer.buffer_size
+    assert per_entry <= 1.05 * 64 * 64 * 3
+
+
+def test_sampling_too_early_explains_what_to_do():
+    buffer = make_buffer(sequence_length=6)
+    run_episodes(buffer, [3])
+    with pytest.raises(ValueError, match="longest env stream holds 4 entries"):
+        buffer.sample(2)
+
+
+def test_bad_arguments_raise():
+    with pytest.raises(ValueError, match="sequence_length"):
+        make_buffer(buffer_size=4, sequence_length=5)
+    with pytest.raises(ValueError, match="Dict"):
+        SequenceReplayBuffer(10, spaces.Dict({"a": OBS_SPACE}), ACTION_SPACE, sequence_length=2)
+
+
+def test_pickle_round_trip_keeps_data_and_episode_state():
+    buffer = make_buffer()
+    run_episodes(buffer, [3, 2])
+    buffer.add([[200]], [[201]], [[0.5]], [1.0], [False], [{}])  # episode left open
+    restored = pickle.loads(pickle.dumps(buffer))
+    np.testing.assert_array_equal(restored.observations, buffer.observations)
+    np.testing.assert_array_equal(restored.pos, buffer.pos)
+    assert restored.episode_open[0]
+    restored.start_new_episodes()
+    restored.add([[300]], [[301]], [[0.0]], [0.0], [False], [{}])
+    assert restored.is_first[restored.pos[0] - 2, 0]

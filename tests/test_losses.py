@@ -1,0 +1,144 @@
+import pytest
+import torch as th
+
+from sb3_dbd.losses import bisimulation_loss, kl_loss, lambda_return, w2_diag_gaussian
+
+
+def test_w2_matches_hand_computed_values():
+    mean_a = th.tensor([[0.0, 0.0], [1.0, 1.0]])
+    std_a = th.tensor([[1.0, 1.0], [1.0, 2.0]])
+    mean_b = th.tensor([[3.0, 4.0], [1.0, 1.0]])
+    std_b = th.tensor([[1.0, 1.0], [1.0, 0.0]])
+    # row 0: sqrt(3² + 4²) = 5; row 1: sqrt(0 + (2 − 0)²) = 2
+    assert th.allclose(w2_diag_gaussian(mean_a, std_a, mean_b, std_b), th.tensor([5.0, 2.0]))
+
+
+def test_w2_is_symmetric_and_zero_on_identical_gaussians():
+    generator = th.Generator().manual_seed(0)
+    mean_a, mean_b = th.randn(6, 3, generator=generator), th.randn(6, 3, generator=generator)
+    std_a, std_b = th.rand(6, 3, generator=generator) + 0.1, th.rand(6, 3, generator=generator) + 0.1
+    assert th.allclose(w2_diag_gaussian(mean_a, std_a, mean_b, std_b), w2_diag_gaussian(mean_b, std_b, mean_a, std_a))
+    assert th.allclose(w2_diag_gaussian(mean_a, std_a, mean_a, std_a), th.zeros(6))
+
+
+def _bisim_case():
+    latent = th.tensor([[1.0, 0.0], [0.0, 0.0]], requires_grad=True)
+    partner = th.tensor([[0.0, 0.0], [1.0, 0.0]], requires_grad=True)
+    reward = th.tensor([1.0, 0.0], requires_grad=True)
+    partner_reward = th.tensor([0.0, 1.0], requires_grad=True)
+    next_mean = th.tensor([[0.0, 0.0], [2.0, 2.0]], requires_grad=True)
+    next_std = th.ones(2, 2, requires_grad=True)
+    partner_next_mean = th.tensor([[3.0, 4.0], [2.0, 2.0]], requires_grad=True)
+    partner_next_std = th.ones(2, 2, requires_grad=True)
+    return latent, partner, reward, partner_reward, next_mean, next_std, partner_next_mean, partner_next_std
+
+
+def test_bisimulation_loss_matches_hand_computed_value():
+    inputs = _bisim_case()
+    loss = bisimulation_loss(*inputs, gamma=0.5)
+    # row 0: ‖Δs‖₁ = 1, target = 0.5·|1 − 0| + 0.5·W2 = 0.5 + 0.5·5 = 3 → (1 − 3)² = 4
+    # row 1: ‖Δs‖₁ = 1, target = 0.5·|0 − 1| + 0.5·0 = 0.5 → (1 − 0.5)² = 0.25
+    assert loss.item() == pytest.approx((4.0 + 0.25) / 2)
+
+
+def test_bisimulation_loss_gradients_reach_only_the_latents():
+    inputs = _bisim_case()
+    bisimulation_loss(*inputs, gamma=0.5).backward()
+    latent, partner, *targets = inputs
+    # d/ds[0,0] of mean((|s − s'|₁ − target)²) = 2·(1 − 3)·1 / 2 = −2 ; dimension 1 has Δ = 0.
+    assert th.allclose(latent.grad, th.tensor([[-2.0, 0.0], [-0.5, 0.0]]))
+    assert th.allclose(partner.grad, -latent.grad)
+    for target in targets:
+        assert target.grad is None
+
+
+def test_bisimulation_loss_is_zero_when_distances_match_the_metric():
+    latent = th.tensor([[0.0, 0.0], [3.0, 0.0]])
+    partner = latent.flip(0)
+    reward = th.tensor([0.0, 2.0])
+    next_mean = th.tensor([[0.0, 0.0], [0.0, 0.0]])
+    std = th.ones(2, 2)
+    # ‖Δs‖₁ = 3 and target = 0.5·|Δr| + 0.5·W2 = 1 + 0.5·W2, so W2 = 4 makes them equal
+    partner_next_mean = th.tensor([[0.0, 4.0], [0.0, -4.0]])
+    loss = bisimulation_loss(latent, partner, reward, reward.flip(0), next_mean, std, partner_next_mean, std, gamma=0.5)
+    assert loss.item() == pytest.approx(0.0)
+
+
+@pytest.mark.parametrize(
+    "position, bad, match",
+    [
+        (0, th.zeros(2, 3), "same shape"),
+        (2, th.zeros(2, 1), "1-D tensor"),
+        (3, th.zeros(3), "same shape"),
+        (4, th.zeros(3, 2), "must have 2 rows"),
+        (0, th.zeros(2), "2-D tensor"),
+    ],
+)
+def test_bisimulation_loss_rejects_bad_shapes(position, bad, match):
+    inputs = [x.detach() for x in _bisim_case()]
+    if position == 0:
+        inputs[1] = th.zeros(2, 2)
+    inputs[position] = bad
+    with pytest.raises(ValueError, match=match):
+        bisimulation_loss(*inputs, gamma=0.5)
+
+
+def test_bisimulation_loss_rejects_bad_gamma():
+    with pytest.raises(ValueError, match=r"\[0, 1\)"):
+        bisimulation_loss(*_bisim_case(), gamma=1.0)
+
+
+def test_w2_rejects_mismatched_shapes():
+    with pytest.raises(ValueError, match="same shape"):
+        w2_diag_gaussian(th.zeros(2, 3), th.zeros(2, 3), th.zeros(2, 2), th.zeros(2, 3))
+
+
+def test_kl_loss_free_nats_clamp_and_value():
+    mean = th.zeros(4, 2)
+    std = th.ones(4, 2)
+    # KL(N(0,1) ‖ N(1,1)) = 0.5 per dimension → 1.0 per row; the batch mean is 1.0
+    loss, kl = kl_loss(mean, std, mean + 1.0, std, free_nats=3.0)
+    assert kl.item() == pytest.approx(1.0)
+    assert loss.item() == pytest.approx(3.0)
+    loss, kl = kl_loss(mean, std, mean + 3.0, std, free_nats=3.0)
+    assert kl.item() == pytest.approx(9.0) and loss.item() == pytest.approx(9.0)
+
+
+def test_kl_loss_has_no_gradient_below_free_nats():
+    mean = th.zeros(3, 2, requires_grad=True)
+    loss, _ = kl_loss(mean, th.ones(3, 2), th.full((3, 2), 0.1), th.ones(3, 2), free_nats=3.0)
+    loss.backward()
+    assert th.all(mean.grad == 0)
+
+
+def _lambda_return_loop(rewards, values, continues, lam):
+    horizon = rewards.shape[0]
+    returns = th.zeros_like(rewards)
+    next_return = values[horizon]
+    for k in range(horizon - 1, -1, -1):
+        next_return = rewards[k] + continues[k] * ((1 - lam) * values[k + 1] + lam * next_return)
+        returns[k] = next_return
+    return returns
+
+
+@pytest.mark.parametrize("lam", [0.0, 0.5, 0.95, 1.0])
+def test_lambda_return_matches_a_plain_loop(lam):
+    generator = th.Generator().manual_seed(1)
+    rewards, continues = th.randn(5, 3, generator=generator), th.rand(5, 3, generator=generator)
+    values = th.randn(6, 3, generator=generator)
+    assert th.allclose(lambda_return(rewards, values, continues, lam), _lambda_return_loop(rewards, values, continues, lam))
+
+
+def test_lambda_return_special_cases():
+    rewards = th.tensor([[1.0], [2.0]])
+    values = th.tensor([[0.0], [10.0], [20.0]])
+    continues = th.full((2, 1), 0.5)
+    # λ = 0: one-step targets r_k + c_k·v_{k+1}
+    assert th.allclose(lambda_return(rewards, values, continues, 0.0), th.tensor([[6.0], [12.0]]))
+    # λ = 1: discounted returns bootstrapped with v_H: G_1 = 2 + 0.5·20 = 12, G_0 = 1 + 0.5·12 = 7
+    assert th.allclose(lambda_return(rewards, values, continues, 1.0), th.tensor([[7.0], [12.0]]))
+
+
+def test_lambda_return_rejects_bad_value_shape():
+    with pytest.raises(ValueError, match=r"\(H \+ 1, N\)"):
+        lambda_return(th.zeros(3, 2), th.zeros(3, 2), th.zeros(3, 2), 0.95)

@@ -1,0 +1,177 @@
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3.common.callbacks import EvalCallback
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.envs import FakeImageEnv, IdentityEnv, SimpleMultiObsEnv
+
+from conftest import TINY_ALGO_KWARGS, TINY_POLICY_KWARGS
+from sb3_dbd import DBD, Dreamer
+from sb3_dbd.buffers import SequenceReplayBuffer
+
+LOSS_KEYS = ["world_model_loss", "reward_loss", "kl_loss", "actor_loss", "value_loss", "imagined_return"]
+
+
+def image_env():
+    return FakeImageEnv(screen_height=64, screen_width=64, n_channels=3, discrete=False)
+
+
+def logged(model, key):
+    return model.logger.name_to_value[f"train/{key}"]
+
+
+@pytest.mark.parametrize("n_envs", [1, 2])
+def test_mlp_policy_learns_on_pendulum(n_envs):
+    model = DBD("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=n_envs, seed=0), seed=0, **TINY_ALGO_KWARGS)
+    model.learn(200 * n_envs)
+    assert model.num_timesteps == 200 * n_envs
+    assert model._n_updates > 0
+    for key in [*LOSS_KEYS, "bisim_loss"]:
+        assert np.isfinite(logged(model, key)), key
+    assert "train/reconstruction_loss" not in model.logger.name_to_value
+    assert model.world_model.decoder is None
+
+
+@pytest.mark.parametrize("n_envs", [1, 2])
+@pytest.mark.parametrize("algo, extra", [(DBD, {}), (Dreamer, {}), (DBD, {"reconstruction_coef": 1.0})])
+def test_cnn_policy_on_images(algo, extra, n_envs):
+    env = make_vec_env(image_env, n_envs=n_envs)
+    model = algo("CnnPolicy", env, seed=0, **TINY_ALGO_KWARGS, **extra)
+    model.learn(150 * n_envs)
+    keys = set(model.logger.name_to_value)
+    has_decoder = model.reconstruction_coef > 0
+    assert ("train/reconstruction_loss" in keys) == has_decoder
+    assert ("train/bisim_loss" in keys) == (model.bisim_coef > 0)
+    assert (model.world_model.decoder is not None) == has_decoder
+
+
+def test_dreamer_defaults_are_the_reconstruction_baseline():
+    model = Dreamer("MlpPolicy", "Pendulum-v1", **TINY_ALGO_KWARGS)
+    assert model.bisim_coef == 0.0 and model.reconstruction_coef == 1.0
+    dbd = DBD("MlpPolicy", "Pendulum-v1", **TINY_ALGO_KWARGS)
+    assert dbd.reconstruction_coef == 0.0 and dbd.bisim_coef > 0
+
+
+@pytest.mark.parametrize("pairing", ["same_action", "own_action"])
+def test_bisim_pairings_and_train_freq_forms(pairing):
+    for train_freq in [50, (50, "step"), (1, "episode")]:
+        model = DBD("MlpPolicy", "Pendulum-v1", bisim_pairing=pairing, **{**TINY_ALGO_KWARGS, "train_freq": train_freq})
+        model.learn(250)
+        assert np.isfinite(logged(model, "bisim_loss"))
+
+
+def test_sac_style_net_arch_and_continuation_switch():
+    kwargs = {**TINY_ALGO_KWARGS, "policy_kwargs": dict(net_arch=[16], use_continuation=False, **TINY_POLICY_KWARGS)}
+    model = DBD("MlpPolicy", "Pendulum-v1", **kwargs)
+    model.learn(150)
+    assert model.world_model.continuation_head is None
+    linear_layers = [m for m in model.actor.net if isinstance(m, th.nn.Linear)]
+    assert [layer.out_features for layer in linear_layers] == [16, 2]
+    dict_arch = {**TINY_POLICY_KWARGS, "net_arch": dict(pi=[8, 8], qf=[12])}
+    model = DBD("MlpPolicy", "Pendulum-v1", **{**TINY_ALGO_KWARGS, "policy_kwargs": dict_arch})
+    assert [m.out_features for m in model.critic if isinstance(m, th.nn.Linear)] == [12, 1]
+
+
+def test_default_hyperparameters_are_dreamer_v1():
+    model = DBD("MlpPolicy", "Pendulum-v1", policy_kwargs=TINY_POLICY_KWARGS, buffer_size=100)
+    expected = dict(
+        learning_rate=6e-4,
+        actor_learning_rate=8e-5,
+        critic_learning_rate=8e-5,
+        batch_size=50,
+        sequence_length=50,
+        imagination_horizon=15,
+        gamma=0.99,
+        td_lambda=0.95,
+        gradient_steps=100,
+        kl_free_nats=3.0,
+        exploration_noise=0.3,
+        max_grad_norm=100.0,
+        learning_starts=2500,
+    )
+    for name, value in expected.items():
+        assert getattr(model, name) == value, name
+    assert model.train_freq.frequency == 500
+    assert isinstance(model.replay_buffer, SequenceReplayBuffer)
+    policy = DBD("CnnPolicy", image_env(), buffer_size=100).policy
+    assert (policy.deter_size, policy.stoch_size, policy.rssm_hidden_size, policy.hidden_size) == (200, 30, 200, 400)
+    assert policy.world_model.encoder.features_dim == 1024  # Dreamer v1 at 64×64, depth 32
+
+
+def test_unsupported_spaces_raise_clear_errors():
+    with pytest.raises(ValueError, match="Box"):
+        DBD("MlpPolicy", IdentityEnv(4), **TINY_ALGO_KWARGS)
+    with pytest.raises(ValueError, match="MultiInputPolicy"):
+        DBD("MlpPolicy", SimpleMultiObsEnv(), **TINY_ALGO_KWARGS)
+    with pytest.raises(ValueError, match="does not support Dict observations"):
+        DBD("MultiInputPolicy", SimpleMultiObsEnv(discrete_actions=False), **TINY_ALGO_KWARGS)
+    with pytest.raises(ValueError, match="image observations"):
+        DBD("CnnPolicy", "Pendulum-v1", **TINY_ALGO_KWARGS)
+    with pytest.raises(ValueError, match="too small"):
+        DBD("CnnPolicy", FakeImageEnv(screen_height=32, screen_width=32, n_channels=3, discrete=False), **TINY_ALGO_KWARGS)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"bisim_pairing": "nearest"}, "bisim_pairing"),
+        ({"bisim_coef": -1.0}, "bisim_coef"),
+        ({"td_lambda": 1.5}, "td_lambda"),
+        ({"imagination_horizon": 0}, "imagination_horizon"),
+        ({"replay_buffer_kwargs": {"sequence_length": 3}}, "sequence_length"),
+    ],
+)
+def test_bad_hyperparameters_raise(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        DBD("MlpPolicy", "Pendulum-v1", **{**TINY_ALGO_KWARGS, **kwargs})
+
+
+def test_latent_is_carried_during_warmup_with_the_action_taken():
+    model = DBD("MlpPolicy", "Pendulum-v1", seed=0, **{**TINY_ALGO_KWARGS, "learning_starts": 1000})
+    model.learn(30)
+    h, s, last_action = model._last_latent
+    buffer = model.replay_buffer
+    newest = (buffer.pos[0] - 1) % buffer.buffer_size
+    np.testing.assert_allclose(last_action, buffer.actions[newest], atol=1e-6)
+    assert np.abs(h).sum() > 0 and np.abs(s).sum() > 0
+
+
+def test_eval_callback_mid_training_does_not_disturb_the_training_latent(tmp_path):
+    eval_env = make_vec_env("Pendulum-v1", n_envs=1, seed=1)
+    callback = EvalCallback(eval_env, eval_freq=120, n_eval_episodes=1, warn=False, log_path=str(tmp_path), verbose=0)
+    model = DBD("MlpPolicy", "Pendulum-v1", seed=0, **TINY_ALGO_KWARGS)
+    model.learn(250, callback=callback)
+    assert len(callback.evaluations_results) == 2
+    buffer = model.replay_buffer
+    newest = (buffer.pos[0] - 1) % buffer.buffer_size
+    np.testing.assert_allclose(model._last_latent[2], buffer.actions[newest], atol=1e-6)
+
+
+def test_same_seed_gives_identical_parameters():
+    def train():
+        model = DBD("MlpPolicy", "Pendulum-v1", seed=3, **TINY_ALGO_KWARGS)
+        model.learn(200)
+        return model.policy.state_dict()
+
+    first, second = train(), train()
+    for key in first:
+        assert th.equal(first[key], second[key]), key
+
+
+def test_non_finite_loss_stops_training_without_touching_parameters():
+    model = DBD("MlpPolicy", "Pendulum-v1", seed=0, **TINY_ALGO_KWARGS)
+    model.learn(120)
+    model.replay_buffer.rewards[:] = np.nan
+    before = {k: v.clone() for k, v in model.policy.state_dict().items()}
+    updates = model._n_updates
+    with pytest.raises(ValueError, match=rf"Non-finite loss at update {updates + 1}: .*reward_loss=nan"):
+        model.train(gradient_steps=1, batch_size=4)
+    for key, value in model.policy.state_dict().items():
+        assert th.equal(value, before[key]), key
+
+
+def test_learns_with_gymnasium_env_instance_and_progress_bar():
+    model = DBD("MlpPolicy", gym.make("Pendulum-v1"), **TINY_ALGO_KWARGS)
+    model.learn(150, progress_bar=True)
+    assert model.num_timesteps == 150
