@@ -175,7 +175,7 @@ class DBD(OffPolicyAlgorithm):
             sde_support=False,
             support_multi_env=True,
         )
-        if self.action_space is not None and not isinstance(self.action_space, spaces.Box):
+        if getattr(self, "action_space", None) is not None and not isinstance(self.action_space, spaces.Box):
             raise ValueError(
                 f"{type(self).__name__} supports only continuous (Box) action spaces, got {self.action_space}. "
                 "Discrete actions would need a one-hot actor, which is not implemented."
@@ -522,7 +522,7 @@ class DBD(OffPolicyAlgorithm):
         """SB3's ``load``; a corrupt or truncated file raises a ``ValueError`` naming it."""
         try:
             return super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
-        except (zipfile.BadZipFile, EOFError, KeyError, pickle.UnpicklingError, RuntimeError) as error:
+        except (zipfile.BadZipFile, EOFError, KeyError, pickle.UnpicklingError, RuntimeError, AssertionError) as error:
             raise ValueError(
                 f"Could not load a {cls.__name__} model from {path}: the file is corrupt or truncated ({error})"
             ) from error
