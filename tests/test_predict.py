@@ -27,7 +27,7 @@ def test_episode_start_resets_only_its_env(model):
     obs = np.random.default_rng(0).normal(size=(2, 3)).astype(np.float32)
     _, state = model.predict(obs, deterministic=True)
     fresh, fresh_state = model.predict(obs, state=None, deterministic=True)
-    reset, reset_state = model.predict(obs, state=state, episode_start=np.array([True, False]), deterministic=True)
+    reset, _ = model.predict(obs, state=state, episode_start=np.array([True, False]), deterministic=True)
     carried, carried_state = model.predict(obs, state=state, episode_start=np.array([False, False]), deterministic=True)
     np.testing.assert_array_equal(reset[0], fresh[0])
     np.testing.assert_array_equal(reset[1], carried[1])

@@ -85,13 +85,13 @@ def test_replay_buffer_round_trip(tmp_path):
 def test_corrupt_or_truncated_files_raise_errors_naming_the_file(tmp_path):
     garbage = tmp_path / "garbage.zip"
     garbage.write_bytes(b"not a model at all")
-    with pytest.raises(ValueError, match="garbage.zip"):
+    with pytest.raises(ValueError, match=r"garbage\.zip"):
         DBD.load(garbage)
     good = tmp_path / "good.zip"
     trained().save(good)
     truncated = tmp_path / "truncated.zip"
     truncated.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
-    with pytest.raises(ValueError, match="truncated.zip"):
+    with pytest.raises(ValueError, match=r"truncated\.zip"):
         DBD.load(truncated)
     bad_buffer = tmp_path / "buffer.pkl"
     bad_buffer.write_bytes(b"\x80\x05garbage")
