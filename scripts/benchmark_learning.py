@@ -1,0 +1,136 @@
+"""Learning checks on 2 CPU cores, reported as curves with honest numbers (not CI tests).
+
+- ``pendulum``: ``MlpPolicy`` on ``Pendulum-v1`` for 10k steps, evaluated on 10 episodes every 2k steps, next to
+  SB3's SAC with default settings measured in the same run (the model-free reference).
+- ``cartpole-balance``: a small pixel config on ``sb3_dbd/cartpole-balance-video-train-v0``, evaluated on the
+  held-out ``-video-test-`` distractors, next to a uniformly random policy measured in the same run.
+
+Each run writes ``curve.csv`` (steps, wall-clock seconds, mean and std of the evaluation return) under
+``--out/<task>/<algo>/`` and prints a summary line.
+
+Usage::
+
+    python scripts/benchmark_learning.py pendulum --algos dbd sac
+    python scripts/benchmark_learning.py cartpole-balance --algos dbd random --steps 30000
+"""
+
+import argparse
+import csv
+import pathlib
+import time
+
+import gymnasium as gym
+import numpy as np
+from stable_baselines3 import SAC
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.evaluation import evaluate_policy
+
+import sb3_dbd  # noqa: F401  (registers the pixel env ids)
+from sb3_dbd import DBD, Dreamer
+
+PENDULUM_KWARGS = dict(
+    learning_starts=1000,
+    batch_size=32,
+    sequence_length=32,
+    train_freq=200,
+    gradient_steps=100,
+    imagination_horizon=15,
+    buffer_size=100_000,
+    policy_kwargs=dict(deter_size=128, stoch_size=16, rssm_hidden_size=128, hidden_size=128),
+)
+CARTPOLE_KWARGS = dict(
+    learning_starts=2500,
+    batch_size=16,
+    sequence_length=32,
+    train_freq=500,
+    gradient_steps=50,
+    imagination_horizon=10,
+    buffer_size=100_000,
+    policy_kwargs=dict(deter_size=64, stoch_size=16, rssm_hidden_size=64, hidden_size=64, cnn_depth=8),
+)
+TASKS = {
+    "pendulum": dict(
+        train_env="Pendulum-v1", eval_env="Pendulum-v1", policy="MlpPolicy", steps=10_000, kwargs=PENDULUM_KWARGS
+    ),
+    "cartpole-balance": dict(
+        train_env="sb3_dbd/cartpole-balance-video-train-v0",
+        eval_env="sb3_dbd/cartpole-balance-video-test-v0",
+        policy="CnnPolicy",
+        steps=30_000,
+        kwargs=CARTPOLE_KWARGS,
+    ),
+}
+
+
+class CurveCallback(BaseCallback):
+    """Evaluate every ``eval_freq`` steps and append a row to ``rows``."""
+
+    def __init__(self, eval_env, eval_freq: int, n_eval_episodes: int, rows: list[dict]):
+        super().__init__()
+        self.eval_env, self.eval_freq, self.n_eval_episodes, self.rows = eval_env, eval_freq, n_eval_episodes, rows
+        self.start = time.perf_counter()
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps % self.eval_freq == 0:
+            mean, std = evaluate_policy(self.model, self.eval_env, self.n_eval_episodes, deterministic=True)
+            seconds = time.perf_counter() - self.start
+            self.rows.append(dict(steps=self.num_timesteps, seconds=seconds, mean=mean, std=std))
+            print(f"  {self.num_timesteps:>7} steps  {seconds:>7.0f} s  return {mean:8.1f} ± {std:.1f}", flush=True)
+        return True
+
+
+def random_policy_rows(eval_env, n_eval_episodes: int) -> list[dict]:
+    returns = []
+    for episode in range(n_eval_episodes):
+        eval_env.reset(seed=episode)
+        done, total = False, 0.0
+        while not done:
+            _, reward, terminated, truncated, _ = eval_env.step(eval_env.action_space.sample())
+            total += float(reward)
+            done = terminated or truncated
+        returns.append(total)
+    return [dict(steps=0, seconds=0.0, mean=float(np.mean(returns)), std=float(np.std(returns)))]
+
+
+def run(task: dict, algo: str, steps: int, eval_freq: int, n_eval_episodes: int, seed: int) -> list[dict]:
+    rows: list[dict] = []
+    if algo == "random":
+        return random_policy_rows(gym.make(task["eval_env"]), n_eval_episodes)
+    eval_env = make_vec_env(task["eval_env"], n_envs=1, seed=seed + 1000)
+    callback = CurveCallback(eval_env, eval_freq, n_eval_episodes, rows)
+    if algo == "sac":
+        model = SAC(task["policy"], task["train_env"], seed=seed)
+    else:
+        model = {"dbd": DBD, "dreamer": Dreamer}[algo](task["policy"], task["train_env"], seed=seed, **task["kwargs"])
+    model.learn(steps, callback=callback)
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("task", choices=list(TASKS))
+    parser.add_argument("--algos", nargs="+", default=["dbd", "sac"], choices=["dbd", "dreamer", "sac", "random"])
+    parser.add_argument("--steps", type=int, help="agent steps (default: 10k for pendulum, 30k for cartpole-balance)")
+    parser.add_argument("--eval-freq", type=int, default=2000)
+    parser.add_argument("--eval-episodes", type=int, default=10)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/learning"))
+    args = parser.parse_args()
+    task = TASKS[args.task]
+    for algo in args.algos:
+        print(f"{args.task} / {algo}", flush=True)
+        rows = run(task, algo, args.steps or task["steps"], args.eval_freq, args.eval_episodes, args.seed)
+        folder = args.out / args.task / algo
+        folder.mkdir(parents=True, exist_ok=True)
+        with open(folder / "curve.csv", "w", newline="") as file:
+            writer = csv.DictWriter(file, fieldnames=["steps", "seconds", "mean", "std"])
+            writer.writeheader()
+            writer.writerows(rows)
+        last = rows[-1]
+        summary = f"{last['mean']:.1f} ± {last['std']:.1f} after {last['steps']} steps ({last['seconds']:.0f} s)"
+        print(f"{args.task} {algo}: {summary}")
+
+
+if __name__ == "__main__":
+    main()
