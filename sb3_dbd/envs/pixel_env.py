@@ -76,6 +76,9 @@ class DMCPixelEnv(gym.Env[np.ndarray, np.ndarray]):
         if video_source is not None and video_source.size != size:
             raise ValueError(f"The video source has {video_source.size}x{video_source.size} frames but size={size}")
         self._task = DMCTask(domain, task, action_repeat=action_repeat, seed=seed)
+        n_cameras = self._task.model.ncam
+        if not 0 <= camera_id < n_cameras:
+            raise ValueError(f"camera_id={camera_id} is out of range: {domain}-{task} has cameras 0..{n_cameras - 1}")
         self.domain, self.task_name = self._task.domain, task
         self.size, self.camera_id, self.render_size = size, camera_id, render_size
         self.render_mode = render_mode
