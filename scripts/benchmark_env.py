@@ -28,49 +28,71 @@ from sb3_dbd.envs.dmc import resolve_domain
 from sb3_dbd.envs.rendering import AgentMask
 
 
-def run_ours(args: argparse.Namespace, actions: np.ndarray) -> tuple[float, np.ndarray]:
-    """:return: agent steps per second, and the states of the first ``len(actions)`` steps"""
-    env = make_dmc_env(args.domain, args.task, distractor="video", size=args.size, action_repeat=args.action_repeat)
-    env.reset(seed=args.seed)
-    env.step(actions[0])  # warm-up: GL context and first video
-    env.reset(seed=args.seed)
-    states = []
-    start = time.perf_counter()
-    for step in range(args.steps):
-        _, _, terminated, truncated, info = env.step(actions[step % len(actions)])
-        if step < args.baseline_steps:
-            states.append(info["state"])
+class OurPipeline:
+    """``make_dmc_env(..., distractor="video")``: reused ``mujoco.Renderer``, one scene update, colour + segmentation."""
+
+    name = "sb3_dbd (reused mujoco.Renderer, fast flags)"
+
+    def __init__(self, args: argparse.Namespace) -> None:
+        self.env = make_dmc_env(args.domain, args.task, distractor="video", size=args.size, action_repeat=args.action_repeat)
+        self.env.reset(seed=args.seed)  # creates the renderer and loads the first video
+
+    def step(self, action: np.ndarray) -> np.ndarray:
+        _, _, terminated, truncated, info = self.env.step(action)
         if terminated or truncated:
-            env.reset()
-    elapsed = time.perf_counter() - start
-    env.close()
-    return args.steps / elapsed, np.array(states)
+            self.env.reset()
+        return info["state"]
+
+    def close(self) -> None:
+        self.env.close()
 
 
-def run_baseline(args: argparse.Namespace, actions: np.ndarray, render_every_repeat: bool) -> tuple[float, np.ndarray]:
-    """:return: agent steps per second, and the states of every step"""
-    domain = resolve_domain(args.domain)
-    env = suite.load(domain, args.task, task_kwargs={"random": args.seed})
-    physics = env.physics
-    mask_of = AgentMask(physics.model.ptr, domain)
-    background = VideoBackground(BuiltinVideoSource("train", size=args.size))
-    background.reset(np.random.default_rng(args.seed))  # the generator gymnasium's reset(seed=...) makes
-    env.reset()
-    physics.render(args.size, args.size, camera_id=0)  # warm-up: GL context
-    states = []
-    start = time.perf_counter()
-    for action in actions:
-        for repeat in range(args.action_repeat):
-            env.step(action)
-            if render_every_repeat or repeat == args.action_repeat - 1:
-                rgb = physics.render(args.size, args.size, camera_id=0)
-                segmentation = physics.render(args.size, args.size, camera_id=0, segmentation=True)
-        background.advance()
-        composite(rgb, mask_of(segmentation), background.frame())
-        states.append(np.concatenate([physics.data.qpos, physics.data.qvel, physics.data.act]))
-    elapsed = time.perf_counter() - start
-    env.close()
-    return len(actions) / elapsed, np.array(states)
+class BaselinePipeline:
+    """dm_control ``physics.render`` for colour and segmentation, composited with the same mask and videos."""
+
+    def __init__(self, args: argparse.Namespace, render_every_repeat: bool) -> None:
+        self.name = f"baseline: physics.render {'after each repeated step' if render_every_repeat else 'once per agent step'}"
+        self.size, self.action_repeat, self.render_every_repeat = args.size, args.action_repeat, render_every_repeat
+        domain = resolve_domain(args.domain)
+        self.env = suite.load(domain, args.task, task_kwargs={"random": args.seed})
+        self.mask_of = AgentMask(self.env.physics.model.ptr, domain)
+        self.background = VideoBackground(BuiltinVideoSource("train", size=args.size))
+        self.background.reset(np.random.default_rng(args.seed))  # the generator gymnasium's reset(seed=...) makes
+        self.env.reset()
+        self.env.physics.render(self.size, self.size, camera_id=0)  # creates the GL context; the state is unchanged
+
+    def step(self, action: np.ndarray) -> np.ndarray:
+        physics = self.env.physics
+        for repeat in range(self.action_repeat):
+            self.env.step(action)
+            if self.render_every_repeat or repeat == self.action_repeat - 1:
+                rgb = physics.render(self.size, self.size, camera_id=0)
+                segmentation = physics.render(self.size, self.size, camera_id=0, segmentation=True)
+        self.background.advance()
+        composite(rgb, self.mask_of(segmentation), self.background.frame())
+        return np.concatenate([physics.data.qpos, physics.data.qvel, physics.data.act])
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def benchmark(pipelines: list, actions: list[np.ndarray], rounds: int) -> tuple[list[float], list[np.ndarray]]:
+    """
+    Time the pipelines in alternating rounds, so that all of them see the same machine load.
+
+    :param pipelines: objects with ``step(action) -> state``
+    :param actions: the actions of each pipeline, ``(n_steps, *action_shape)``
+    :param rounds: number of alternating rounds
+    :return: agent steps per second and the visited states, per pipeline
+    """
+    seconds, states = [0.0] * len(pipelines), [[] for _ in pipelines]
+    for round_ in range(rounds):
+        for i, (pipeline, pipeline_actions) in enumerate(zip(pipelines, actions, strict=True)):
+            chunk = np.array_split(pipeline_actions, rounds)[round_]
+            start = time.perf_counter()
+            states[i].extend(pipeline.step(action) for action in chunk)
+            seconds[i] += time.perf_counter() - start
+    return [len(a) / s for a, s in zip(actions, seconds, strict=True)], [np.array(s) for s in states]
 
 
 def main() -> None:
@@ -84,26 +106,29 @@ def main() -> None:
         "--baseline-steps", type=int, default=500, help="agent steps timed for each baseline (at most one episode)"
     )
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--rounds", type=int, default=5, help="alternating timing rounds")
     args = parser.parse_args()
     args.baseline_steps = min(args.baseline_steps, args.steps, 1000 // args.action_repeat)
 
     action_shape = suite.load(resolve_domain(args.domain), args.task).action_spec().shape
-    actions = np.random.default_rng(args.seed).uniform(-1, 1, (args.baseline_steps, *action_shape)).astype(np.float32)
-    ours, our_states = run_ours(args, actions)
-    every_repeat, states_every = run_baseline(args, actions, render_every_repeat=True)
-    once, states_once = run_baseline(args, actions, render_every_repeat=False)
+    actions = np.random.default_rng(args.seed).uniform(-1, 1, (args.steps, *action_shape)).astype(np.float32)
+    pipelines = [
+        OurPipeline(args),
+        BaselinePipeline(args, render_every_repeat=True),
+        BaselinePipeline(args, render_every_repeat=False),
+    ]
+    baseline_actions = actions[: args.baseline_steps]
+    rates, states = benchmark(pipelines, [actions, baseline_actions, baseline_actions], args.rounds)
+    for pipeline in pipelines:
+        pipeline.close()
 
     print(f"{args.domain}-{args.task}, {args.size}x{args.size} pixels, video background, action_repeat={args.action_repeat}")
     print(f"{'pipeline':<58} {'steps/s':>9} {'ms/step':>9} {'speed-up':>9}")
-    rows = [
-        ("sb3_dbd (reused mujoco.Renderer, fast flags)", ours),
-        ("baseline: physics.render after each repeated step", every_repeat),
-        ("baseline: physics.render once per agent step", once),
-    ]
-    for name, rate in rows:
-        print(f"{name:<58} {rate:>9.1f} {1000 / rate:>9.2f} {ours / rate:>8.1f}x")
-    deviation = max(np.abs(our_states - states_every).max(), np.abs(our_states - states_once).max())
-    print(f"identical physics over {args.baseline_steps} steps: {deviation == 0.0} (max |state difference| = {deviation:.3g})")
+    for pipeline, rate in zip(pipelines, rates, strict=True):
+        print(f"{pipeline.name:<58} {rate:>9.1f} {1000 / rate:>9.2f} {rates[0] / rate:>8.1f}x")
+    n = args.baseline_steps
+    deviation = max(np.abs(states[0][:n] - baseline).max() for baseline in states[1:])
+    print(f"identical physics over {n} steps: {deviation == 0.0} (max |state difference| = {deviation:.3g})")
 
 
 if __name__ == "__main__":

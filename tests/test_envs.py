@@ -48,7 +48,7 @@ def video_root(tmp_path) -> Path:
     write_clip(root / "arranging_flowers" / "a.mp4", range(0, 100, 10))
     write_clip(root / "arranging_flowers" / "b.avi", range(5, 100, 10), fourcc="MJPG")
     write_clip(root / "blowing glass" / "c.mp4", [200] * 12)
-    write_clip(root / "brush painting" / "d.mp4", [50] * 8)
+    write_clip(root / "brush painting" / "d.mp4", [77] * 8)
     (root / "brush painting" / "notes.txt").write_text("not a video")
     return root
 
@@ -256,6 +256,15 @@ def test_folder_source_loads_cv2_videos(video_root, tmp_path):
     assert glass.shape == (12, 8, 8) and abs(float(glass.mean()) - 200) < 4
     colour = FolderVideoSource(video_root, ["brush painting"], size=8, grayscale=False, cache_dir=tmp_path / "c")
     assert colour.video(0).shape == (8, 8, 8, 3)
+
+
+def test_folder_train_and_test_share_no_clip_or_frame(video_root, tmp_path):
+    kwargs = dict(video_dir=video_root, size=8, frame_budget=40, cache_dir=tmp_path / "c", progress_bar=False)
+    categories = dict(train_categories=["arranging flowers", "blowing glass"], test_categories=["brush painting"])
+    train, test = (make_video_source(split, **kwargs, **categories) for split in ("train", "test"))
+    assert not set(train.names) & set(test.names)
+    hashes = [{hashlib.sha1(frame.tobytes()).hexdigest() for frame in source.iter_frames()} for source in (train, test)]
+    assert not hashes[0] & hashes[1]
 
 
 def test_env_uses_folder_from_argument_or_environment_variable(video_root, monkeypatch):
