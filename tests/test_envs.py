@@ -169,7 +169,8 @@ def test_mask_keeps_every_agent_pixel_and_replaces_the_rest(domain, task):
     action = np.full(clean.action_space.shape, 0.5, dtype=np.float32)
     for _ in range(3):
         clean_observation, *_ = clean.step(action)
-        observation, *_ = distracted.step(action)
+        observation, _, _, _, info = distracted.step(action)
+    assert info["state"].shape == (len(distracted.state_names),)
     mask = distracted.agent_mask()
     assert 0 < mask.sum() < mask.size
     np.testing.assert_array_equal(observation[mask], clean_observation[mask])

@@ -71,7 +71,9 @@ def load_photo(name: str, short_side: int, grayscale: bool) -> np.ndarray:
     image = image[..., :3]
     scale = short_side / min(image.shape[:2])
     image = cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_CUBIC)
-    return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if grayscale else np.ascontiguousarray(image)
+    image = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if grayscale else np.ascontiguousarray(image)
+    image.setflags(write=False)  # shared by every video made from this photo
+    return image
 
 
 def _triangle(x: np.ndarray, low: float, high: float) -> np.ndarray:

@@ -37,7 +37,7 @@ class VideoBackground:
         self.source = source
         self.video_index = 0
         self.position = 0
-        self._frames = source.video(0)
+        self._frames: np.ndarray | None = None  # chosen by reset()
 
     @property
     def video_name(self) -> str:
@@ -56,6 +56,8 @@ class VideoBackground:
 
     def advance(self) -> None:
         """Move to the next frame, wrapping around at the end of the video."""
+        if self._frames is None:
+            raise RuntimeError("Call reset() before advancing the background")
         self.position = (self.position + 1) % len(self._frames)
 
     def frame(self, size: int | None = None) -> np.ndarray:
@@ -63,6 +65,8 @@ class VideoBackground:
         :param size: return the frame resized to ``size x size`` (for larger renders); ``None`` keeps the source size
         :return: current frame, ``(H, W)`` gray or ``(H, W, 3)`` RGB uint8
         """
+        if self._frames is None:
+            raise RuntimeError("Call reset() before reading background frames")
         frame = np.asarray(self._frames[self.position])
         if size is not None and size != frame.shape[0]:
             frame = cv2.resize(frame, (size, size), interpolation=cv2.INTER_LINEAR)

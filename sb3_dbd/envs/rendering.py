@@ -31,7 +31,7 @@ _OBJ_TYPES = {
     "tendon": int(mujoco.mjtObj.mjOBJ_TENDON),
 }
 
-# Effects turned off by ``fast=True``; none of them changes the agent's own pixels' geometry.
+# Effects turned off by ``fast=True``: they change shading, not which pixels an object covers.
 _FAST_OFF_FLAGS = (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION)
 
 
@@ -73,8 +73,9 @@ class AgentMask:
         :return: ``(H, W)`` bool mask, ``True`` on agent pixels
         """
         object_id, object_type = segmentation[..., 0], segmentation[..., 1]
-        start = self._start[np.clip(object_type, 0, len(self._start) - 1)]
-        index = np.where((object_type >= 0) & (start >= 0), start + object_id, self._background)
+        known = (object_type >= 0) & (object_type < len(self._start))
+        start = np.where(known, self._start[np.where(known, object_type, 0)], -1)
+        index = np.where(start >= 0, start + object_id, self._background)
         return self._table[index]
 
 
