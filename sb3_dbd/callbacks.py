@@ -1,0 +1,296 @@
+"""Training callbacks: evaluation on held-out distractors, and a CSV copy of the training log.
+
+Both can be listed under ``callback:`` in an rl_zoo3 YAML file::
+
+    callback:
+      - sb3_dbd.callbacks.HeldOutEvalCallback:
+          eval_freq: 10000
+          n_eval_episodes: 10
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback, EventCallback
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.logger import CSVOutputFormat
+from stable_baselines3.common.preprocessing import is_image_space, is_image_space_channels_first
+from stable_baselines3.common.vec_env import (
+    VecEnv,
+    VecEnvWrapper,
+    VecFrameStack,
+    VecNormalize,
+    VecTransposeImage,
+    sync_envs_normalization,
+)
+
+from sb3_dbd.evaluation import LATENT_FEATURES, EvaluationResults, evaluate, heldout_env_id, representation_metrics
+
+__all__ = ["HeldOutEvalCallback", "ProgressCSVCallback", "training_env_id"]
+
+
+def training_env_id(env: VecEnv) -> str | None:
+    """Gymnasium id of the (first) env inside a VecEnv, or ``None`` if it was not made from an id."""
+    try:
+        spec = env.get_attr("spec", indices=[0])[0]
+    except (AttributeError, IndexError):
+        return None
+    return None if spec is None else spec.id
+
+
+def _mirror_wrappers(training_env: VecEnv, eval_env: VecEnv) -> VecEnv:
+    """Wrap ``eval_env`` like ``training_env`` (frame stacking, normalisation, image transposition)."""
+    chain = []
+    env: VecEnv = training_env
+    while isinstance(env, VecEnvWrapper):
+        chain.append(env)
+        env = env.venv
+    for wrapper in reversed(chain):  # innermost first
+        if isinstance(wrapper, VecNormalize):
+            eval_env = VecNormalize(eval_env, training=False, norm_obs=wrapper.norm_obs, norm_reward=False)
+        elif isinstance(wrapper, VecFrameStack):
+            eval_env = VecFrameStack(eval_env, wrapper.stacked_obs.n_stack)
+        elif isinstance(wrapper, VecTransposeImage):
+            eval_env = VecTransposeImage(eval_env)
+    space = eval_env.observation_space
+    if (
+        not any(isinstance(wrapper, VecTransposeImage) for wrapper in chain)
+        and is_image_space(space)
+        and not is_image_space_channels_first(space)  # type: ignore[arg-type]
+    ):
+        eval_env = VecTransposeImage(eval_env)
+    return eval_env
+
+
+class HeldOutEvalCallback(EventCallback):
+    """
+    Evaluate the agent every ``eval_freq`` agent steps on the held-out distractors of its task, i.e. on the
+    ``-video-test-`` counterpart of the training env id (or on ``eval_env_id``), with the recurrent ``predict``.
+
+    It logs under ``eval/heldout/``: ``mean_reward``, ``std_reward``, ``mean_discounted_reward`` and
+    ``std_discounted_reward`` (discounted with the model's ``gamma``, the paper's metric), ``mean_ep_length``, and,
+    if ``representation_metrics``, ``rank_correlation``, ``order_distance`` and ``linear_probe_r2`` of the latents
+    visited during those episodes against ``info["state"]`` (on a random subsample of ``max_metric_samples``
+    observations, so that values stay comparable). With a ``log_path`` it writes ``heldout_evaluations.npz`` (SB3
+    ``EvalCallback`` format: ``timesteps``, ``results``, ``ep_lengths``, plus ``discounted_results``) and, at the end
+    of training, ``latents.npz`` (``latents`` (N, D), ``states`` (N, S)) from the last evaluation.
+
+    It runs beside rl_zoo3's ``EvalCallback`` on the training distractors. When trained through
+    ``python -m sb3_dbd.zoo train``, ``log_path`` defaults to the run folder.
+
+    :param eval_env_id: Gymnasium id to evaluate on; ``None`` derives it from the training env id
+        (:func:`~sb3_dbd.evaluation.heldout_env_id`).
+    :param eval_freq: Evaluate every ``eval_freq`` agent steps (summed over the training envs); <= 0 disables.
+    :param n_eval_episodes: Episodes per evaluation.
+    :param deterministic: Deterministic actions.
+    :param representation_metrics: Compute the representation metrics (needs ``info["state"]``).
+    :param latent_feature: ``"stoch"`` (posterior ``s_t``) or ``"full"`` (``[s_t, h_t]``) for the metrics.
+    :param max_metric_samples: Size of the random subsample of observations used for the metrics.
+    :param log_path: Folder of ``heldout_evaluations.npz`` and ``latents.npz``; ``None`` writes no file.
+    :param save_latents: Write ``latents.npz`` at the end of training (requires ``log_path``).
+    :param eval_at_end: Evaluate once more at the end of training if the last evaluation was earlier.
+    :param n_eval_envs: Number of evaluation envs.
+    :param eval_env_kwargs: Keyword arguments of ``gym.make`` for the evaluation env.
+    :param seed: Seed of the evaluation env; ``None`` uses the model's seed (+ 10 000).
+    :param callback_after_eval: Callback triggered after every evaluation.
+    :param verbose: 1 prints a line per evaluation.
+    """
+
+    def __init__(
+        self,
+        eval_env_id: str | None = None,
+        eval_freq: int = 10_000,
+        n_eval_episodes: int = 10,
+        deterministic: bool = True,
+        representation_metrics: bool = True,
+        latent_feature: str = "stoch",
+        max_metric_samples: int = 1000,
+        log_path: str | None = None,
+        save_latents: bool = True,
+        eval_at_end: bool = True,
+        n_eval_envs: int = 1,
+        eval_env_kwargs: dict[str, Any] | None = None,
+        seed: int | None = None,
+        callback_after_eval: BaseCallback | None = None,
+        verbose: int = 1,
+    ):
+        super().__init__(callback_after_eval, verbose=verbose)
+        if latent_feature not in LATENT_FEATURES:
+            raise ValueError(f"latent_feature must be one of {LATENT_FEATURES}, got {latent_feature!r}")
+        if n_eval_episodes < 1:
+            raise ValueError(f"n_eval_episodes must be >= 1, got {n_eval_episodes}")
+        self.eval_env_id = eval_env_id
+        self.eval_freq = eval_freq
+        self.n_eval_episodes = n_eval_episodes
+        self.deterministic = deterministic
+        self.representation_metrics = representation_metrics
+        self.latent_feature = latent_feature
+        self.max_metric_samples = max_metric_samples
+        self.log_path = log_path
+        self.save_latents = save_latents
+        self.eval_at_end = eval_at_end
+        self.n_eval_envs = n_eval_envs
+        self.eval_env_kwargs = eval_env_kwargs or {}
+        self.seed = seed
+        self.eval_env: VecEnv | None = None
+        self.last_results: EvaluationResults | None = None
+        self.last_metrics: dict[str, float] = {}
+        self._last_eval_timestep = -1
+        self.evaluations_timesteps: list[int] = []
+        self.evaluations_results: list[np.ndarray] = []
+        self.evaluations_discounted: list[np.ndarray] = []
+        self.evaluations_length: list[np.ndarray] = []
+
+    @property
+    def _collect(self) -> bool:
+        return self.representation_metrics or (self.save_latents and self.log_path is not None)
+
+    def _init_callback(self) -> None:
+        super()._init_callback()
+        if self.eval_env_id is None:
+            train_id = training_env_id(self.training_env)
+            if train_id is None:
+                raise ValueError("HeldOutEvalCallback: the training env has no gymnasium id; pass eval_env_id explicitly")
+            self.eval_env_id = heldout_env_id(train_id)
+        gym.spec(self.eval_env_id)  # fail early on unknown ids
+        if self.seed is None and self.model.seed is not None:
+            self.seed = int(self.model.seed) + 10_000
+        eval_env = make_vec_env(self.eval_env_id, n_envs=self.n_eval_envs, seed=self.seed, env_kwargs=self.eval_env_kwargs)
+        self.eval_env = _mirror_wrappers(self.training_env, eval_env)
+        # Count agent steps, like rl_zoo3 does for its EvalCallback.
+        self._eval_every = max(self.eval_freq // self.training_env.num_envs, 1) if self.eval_freq > 0 else 0
+        if self.log_path is not None:
+            os.makedirs(self.log_path, exist_ok=True)
+        if self.verbose >= 1:
+            print(f"Held-out evaluation on {self.eval_env_id}")
+
+    def _on_step(self) -> bool:
+        if self._eval_every > 0 and self.n_calls % self._eval_every == 0:
+            return self.run_evaluation()
+        return True
+
+    def _on_training_end(self) -> None:
+        # rl_zoo3 calls on_training_end() of its first callback a second time: do the work once.
+        if self.eval_env is None:
+            return
+        if self.eval_at_end and self._last_eval_timestep != self.num_timesteps:
+            self.run_evaluation()
+        if self.save_latents and self.log_path is not None and self.last_results is not None:
+            assert self.last_results.latents is not None and self.last_results.states is not None
+            np.savez(
+                os.path.join(self.log_path, "latents.npz"),
+                latents=self.last_results.latents,
+                states=self.last_results.states,
+                timestep=self._last_eval_timestep,
+                feature=self.latent_feature,
+            )
+        self.eval_env.close()
+        self.eval_env = None
+
+    def run_evaluation(self) -> bool:
+        """Evaluate now, log and save the results; returns the ``callback_after_eval`` verdict."""
+        assert self.eval_env is not None, "run_evaluation() needs the callback to be initialised"
+        if self.model.get_vec_normalize_env() is not None:
+            sync_envs_normalization(self.training_env, self.eval_env)
+        results = evaluate(
+            self.model,
+            self.eval_env,
+            self.n_eval_episodes,
+            gamma=self.model.gamma,  # type: ignore[attr-defined]
+            deterministic=self.deterministic,
+            collect_latents=self._collect,
+            feature=self.latent_feature,
+        )
+        self.last_results = results
+        self._last_eval_timestep = self.num_timesteps
+        self._log(results)
+        self._save_npz(results)
+        if self.callback is not None:
+            return self.callback.on_step()
+        return True
+
+    def _metrics(self, results: EvaluationResults) -> dict[str, float]:
+        if not self.representation_metrics:
+            return {}
+        assert results.latents is not None and results.states is not None
+        try:
+            return representation_metrics(results.latents, results.states, self.max_metric_samples)
+        except ValueError as error:  # e.g. non-finite latents of a diverged model
+            warnings.warn(f"Representation metrics skipped: {error}", stacklevel=2)
+            return {"rank_correlation": float("nan"), "order_distance": float("nan"), "linear_probe_r2": float("nan")}
+
+    def _log(self, results: EvaluationResults) -> None:
+        prefix = "eval/heldout"
+        values = {
+            "mean_reward": float(np.mean(results.returns)),
+            "std_reward": float(np.std(results.returns)),
+            "mean_discounted_reward": float(np.mean(results.discounted_returns)),
+            "std_discounted_reward": float(np.std(results.discounted_returns)),
+            "mean_ep_length": float(np.mean(results.lengths)),
+        }
+        self.last_metrics = self._metrics(results)
+        values.update(self.last_metrics)
+        for name, value in values.items():
+            self.logger.record(f"{prefix}/{name}", value)
+        if self.verbose >= 1:
+            extra = "".join(f", {name}={value:.3f}" for name, value in self.last_metrics.items())
+            print(
+                f"Held-out eval num_timesteps={self.num_timesteps}, episode_reward={values['mean_reward']:.2f} "
+                f"+/- {values['std_reward']:.2f}, discounted={values['mean_discounted_reward']:.2f}{extra}"
+            )
+        self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
+        self.logger.dump(self.num_timesteps)
+
+    def _save_npz(self, results: EvaluationResults) -> None:
+        self.evaluations_timesteps.append(self.num_timesteps)
+        self.evaluations_results.append(results.returns)
+        self.evaluations_discounted.append(results.discounted_returns)
+        self.evaluations_length.append(results.lengths)
+        if self.log_path is None:
+            return
+        np.savez(
+            os.path.join(self.log_path, "heldout_evaluations.npz"),
+            timesteps=np.asarray(self.evaluations_timesteps),
+            results=np.asarray(self.evaluations_results),
+            discounted_results=np.asarray(self.evaluations_discounted),
+            ep_lengths=np.asarray(self.evaluations_length),
+        )
+
+
+class ProgressCSVCallback(BaseCallback):
+    """
+    Add a CSV output (``progress.csv``, SB3's CSV logger format) to the model's logger for the duration of
+    training, whatever the logger was configured with (rl_zoo3 configures stdout and TensorBoard only).
+
+    :param log_dir: Folder of ``progress.csv``.
+    :param filename: File name.
+    """
+
+    def __init__(self, log_dir: str, filename: str = "progress.csv", verbose: int = 0):
+        super().__init__(verbose)
+        self.log_dir = log_dir
+        self.filename = filename
+        self._output: CSVOutputFormat | None = None
+
+    def _init_callback(self) -> None:
+        path = os.path.abspath(os.path.join(self.log_dir, self.filename))
+        for output in self.model.logger.output_formats:
+            if isinstance(output, CSVOutputFormat) and os.path.abspath(output.file.name) == path:
+                return  # the logger already writes this file
+        os.makedirs(self.log_dir, exist_ok=True)
+        self._output = CSVOutputFormat(path)
+        self.model.logger.output_formats.append(self._output)
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_training_end(self) -> None:
+        if self._output is not None:
+            self.model.logger.output_formats.remove(self._output)
+            self._output.close()
+            self._output = None

@@ -1,0 +1,353 @@
+"""rl-baselines3-zoo (rl_zoo3) front end for DBD, Dreamer and the hybrid.
+
+rl_zoo3 has no plugin mechanism: its ``--algo`` choices are the keys of ``rl_zoo3.ALGOS`` at the time its parser
+is built. This module registers the algorithms, their Optuna samplers and the ``sb3_dbd/...`` env ids, then runs
+rl_zoo3's own ``train`` / ``enjoy`` / ``record_video`` entry points unchanged, so every rl_zoo3 flag works::
+
+    python -m sb3_dbd.zoo train --algo dbd --env sb3_dbd/cartpole-swingup-video-train-v0 --conf-file zoo_configs/dbd.yml
+    python -m sb3_dbd.zoo enjoy --algo dbd --env sb3_dbd/cartpole-swingup-video-train-v0 -f logs --no-render
+    python -m sb3_dbd.zoo record --algo dbd --env sb3_dbd/cartpole-swingup-video-train-v0 -f logs -n 1000
+
+(also installed as ``dbd-train``, ``dbd-enjoy`` and ``dbd-record``). Compared with plain rl_zoo3, training
+
+- requires ``--conf-file`` and checks it exists, and rejects hyperparameters that are neither constructor arguments
+  of the algorithm nor rl_zoo3 keys, with a clear message (exit status 2);
+- writes ``progress.csv`` (SB3 CSV logger) and ``run.json`` (``algo``, ``env_id``, ``seed``, ...; extra fields from
+  the JSON object in the ``SB3_DBD_RUN_INFO`` environment variable) into the run folder, the layout read by
+  ``scripts/report.py``;
+- points :class:`~sb3_dbd.callbacks.HeldOutEvalCallback` entries of the YAML without a ``log_path`` at the run folder;
+- merges sampled or ``--trial-id`` ``policy_kwargs`` (model sizes) into the YAML's ``policy_kwargs``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import difflib
+import inspect
+import json
+import os
+import random
+import runpy
+import sys
+import time
+from collections.abc import Callable, Iterator, Sequence
+from typing import Any
+
+import gymnasium as gym
+from gymnasium.envs.registration import load_env_creator
+import rl_zoo3
+from rl_zoo3 import exp_manager as zoo_exp_manager
+from rl_zoo3 import hyperparams_opt as zoo_hyperparams_opt
+from stable_baselines3.common.base_class import BaseAlgorithm
+
+from sb3_dbd import hyperparams_opt
+from sb3_dbd.callbacks import HeldOutEvalCallback, ProgressCSVCallback
+from sb3_dbd.dbd import DBD, Dreamer
+
+__all__ = [
+    "ALGOS",
+    "RUN_INFO_ENV",
+    "ExperimentManager",
+    "ZooConfigError",
+    "check_hyperparameters",
+    "enjoy",
+    "main",
+    "record",
+    "register",
+    "train",
+]
+
+#: Algorithms added to ``rl_zoo3.ALGOS``. ``hybrid`` is Dreamer (with a decoder) whose YAML sets ``bisim_coef``.
+ALGOS: dict[str, type[BaseAlgorithm]] = {"dbd": DBD, "dreamer": Dreamer, "hybrid": Dreamer}
+
+#: Environment variable holding a JSON object merged into every ``run.json`` (used by ``scripts/run_grid.py``).
+RUN_INFO_ENV = "SB3_DBD_RUN_INFO"
+
+# Keys of a YAML block that rl_zoo3 consumes itself (the others go to the algorithm's constructor).
+ZOO_KEYS = (
+    "n_timesteps",
+    "policy",
+    "n_envs",
+    "normalize",
+    "frame_stack",
+    "env_wrapper",
+    "vec_env_wrapper",
+    "callback",
+    "env_kwargs",
+    "monitor_kwargs",
+)
+# Constructor arguments that rl_zoo3 fills from the command line.
+CLI_KEYS = {"tensorboard_log": "--tensorboard-log", "seed": "--seed", "verbose": "--verbose", "device": "--device"}
+# Keys rl_zoo3 turns into ``action_noise`` after the check.
+NOISE_KEYS = ("noise_type", "noise_std")
+
+
+class ZooConfigError(ValueError):
+    """A hyperparameter file or command line that rl_zoo3 would fail on, or silently misread."""
+
+
+def register() -> None:
+    """Add DBD, Dreamer and the hybrid to rl_zoo3 (algorithms, Optuna samplers) and register the env ids."""
+    import sb3_dbd.envs  # noqa: F401  (registers the sb3_dbd/... ids)
+
+    try:  # dm_control/... ids; record_video has no --gym-packages
+        import shimmy
+
+        gym.register_envs(shimmy)
+    except ImportError:
+        pass
+    rl_zoo3.ALGOS.update(ALGOS)
+    hyperparams_opt.register()
+
+
+def constructor_parameters(algo_class: type) -> set[str]:
+    """Keyword arguments accepted by ``algo_class(...)``, following ``**kwargs`` up the class hierarchy."""
+    names: set[str] = set()
+    for cls in algo_class.__mro__:
+        init = cls.__dict__.get("__init__")
+        if init is None:
+            continue
+        parameters = inspect.signature(init).parameters.values()
+        names.update(p.name for p in parameters if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY))
+        if not any(p.kind == p.VAR_KEYWORD for p in parameters):
+            break
+    return names - {"self", "env", "_init_setup_model"}
+
+
+def check_hyperparameters(algo_class: type, hyperparams: dict[str, Any], where: str) -> None:
+    """
+    Reject keys that would reach ``algo_class(...)`` but are not among its arguments.
+
+    :param algo_class: The algorithm class.
+    :param hyperparams: The YAML block after rl_zoo3 removed its own keys.
+    :param where: Description of the source (file and block) for the message.
+    :raises ZooConfigError: Naming the offending keys, close matches and the valid keys.
+    """
+    valid = constructor_parameters(algo_class) - set(CLI_KEYS)
+    if "action_noise" in valid:
+        valid.update(NOISE_KEYS)
+    problems = []
+    for key in sorted(set(hyperparams) - valid):
+        if key in CLI_KEYS:
+            problems.append(f"'{key}' is set by rl_zoo3 from the command line ({CLI_KEYS[key]})")
+        elif key in NOISE_KEYS:
+            problems.append(f"'{key}' is not supported by {algo_class.__name__} (use exploration_noise)")
+        else:
+            close = difflib.get_close_matches(key, [*valid, *ZOO_KEYS], n=1)
+            problems.append(f"unknown key '{key}'" + (f" (did you mean '{close[0]}'?)" if close else ""))
+    if problems:
+        raise ZooConfigError(
+            f"Invalid hyperparameters for {algo_class.__name__} in {where}: {'; '.join(problems)}.\n"
+            f"Valid keys: rl_zoo3's {', '.join(ZOO_KEYS)}, and the constructor arguments {', '.join(sorted(valid))}."
+        )
+
+
+def env_action_repeat(env_id: str, env_kwargs: dict[str, Any] | None = None) -> int | None:
+    """
+    Action repeat of a registered env: ``action_repeat`` from the kwargs, else the default of its entry point.
+
+    :return: The action repeat, or ``None`` if the env has no ``action_repeat`` argument.
+    """
+    spec = gym.spec(env_id)
+    kwargs = {**spec.kwargs, **(env_kwargs or {})}
+    if "action_repeat" in kwargs:
+        return int(kwargs["action_repeat"])
+    try:
+        creator = load_env_creator(spec.entry_point) if isinstance(spec.entry_point, str) else spec.entry_point
+        parameter = inspect.signature(creator).parameters.get("action_repeat")  # type: ignore[arg-type]
+    except (ImportError, AttributeError, TypeError, ValueError):
+        return None
+    if parameter is None or parameter.default is inspect.Parameter.empty:
+        return None
+    return int(parameter.default)
+
+
+def init_rdb_storage(url: str, attempts: int = 5) -> None:
+    """
+    Create Optuna's tables in a database before use. Workers started together on an empty database otherwise race
+    to create them, and all but one fail (``UniqueViolation`` on PostgreSQL); here a failed attempt is retried.
+
+    :param url: SQLAlchemy URL, e.g. ``postgresql+psycopg2://user:password@host:5432/db``.
+    :param attempts: Number of attempts.
+    """
+    import optuna
+    from sqlalchemy.exc import SQLAlchemyError
+
+    for attempt in range(attempts):
+        try:
+            optuna.storages.RDBStorage(url)
+            return
+        except SQLAlchemyError:
+            if attempt == attempts - 1:
+                raise
+            time.sleep(0.5 + random.random())
+
+
+def _with_base_policy_kwargs(sampler: Callable[..., dict[str, Any]], base: dict[str, Any]) -> Callable[..., dict[str, Any]]:
+    def sample(trial, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
+        sampled = sampler(trial, n_actions, n_envs, additional_args)
+        if isinstance(sampled.get("policy_kwargs"), dict):
+            sampled["policy_kwargs"] = {**base, **sampled["policy_kwargs"]}
+        return sampled
+
+    return sample
+
+
+class ExperimentManager(zoo_exp_manager.ExperimentManager):
+    """
+    rl_zoo3's ``ExperimentManager`` with the additions listed in the module docstring (hyperparameter check,
+    ``progress.csv``, ``run.json``, held-out evaluation folder, ``policy_kwargs`` merging for Optuna trials).
+    """
+
+    _trial_policy_kwargs: dict[str, Any] | None = None
+
+    def load_trial(self, storage: str, study_name: str, trial_id: int | None = None, convert: bool = True) -> dict[str, Any]:
+        params = super().load_trial(storage, study_name, trial_id, convert)
+        if convert and isinstance(params.get("policy_kwargs"), dict):
+            # The YAML's policy_kwargs are still a string here: merge after rl_zoo3 evaluated them.
+            self._trial_policy_kwargs = params.pop("policy_kwargs")
+        return params
+
+    def _preprocess_hyperparams(self, hyperparams: dict[str, Any]):
+        hyperparams, env_wrapper, callbacks, vec_env_wrapper = super()._preprocess_hyperparams(hyperparams)
+        if self._trial_policy_kwargs is not None:
+            hyperparams["policy_kwargs"] = {**(hyperparams.get("policy_kwargs") or {}), **self._trial_policy_kwargs}
+        check_hyperparameters(rl_zoo3.ALGOS[self.algo], {k: v for k, v in hyperparams.items() if k != "policy"}, self._where())
+        for callback in callbacks:
+            if isinstance(callback, HeldOutEvalCallback) and callback.log_path is None:
+                callback.log_path = self.save_path
+        return hyperparams, env_wrapper, callbacks, vec_env_wrapper
+
+    def _where(self) -> str:
+        return f"{self.config} (block '{self.env_name.gym_id}' or 'default', plus -params)"
+
+    def create_log_folder(self) -> None:
+        super().create_log_folder()
+        if not self.optimize_hyperparameters:
+            self._write_run_json()
+
+    def _write_run_json(self) -> None:
+        info: dict[str, Any] = {"algo": self.algo, "env_id": self.env_name.gym_id, "seed": self.seed}
+        action_repeat = env_action_repeat(self.env_name.gym_id, self.env_kwargs)
+        if action_repeat is not None:
+            info["action_repeat"] = action_repeat
+        info.update(n_timesteps=self.n_timesteps, conf_file=self.config)
+        extra = os.environ.get(RUN_INFO_ENV)
+        if extra:
+            try:
+                info.update(json.loads(extra))
+            except (json.JSONDecodeError, TypeError, ValueError) as error:
+                raise ZooConfigError(f"{RUN_INFO_ENV} must hold a JSON object, got {extra!r} ({error})") from error
+        with open(os.path.join(self.save_path, "run.json"), "w") as file:
+            json.dump(info, file, indent=2)
+
+    def create_callbacks(self) -> None:
+        super().create_callbacks()
+        if not self.optimize_hyperparameters:
+            self.callbacks.append(ProgressCSVCallback(self.save_path))
+
+    def hyperparameters_optimization(self) -> None:
+        if self.storage is not None and not self.storage.endswith(".log"):
+            init_rdb_storage(self.storage)
+        sampler = zoo_hyperparams_opt.HYPERPARAMS_SAMPLER[self.algo]
+        base = self._hyperparams.get("policy_kwargs")
+        if base:
+            zoo_hyperparams_opt.HYPERPARAMS_SAMPLER[self.algo] = _with_base_policy_kwargs(sampler, base)
+        try:
+            super().hyperparameters_optimization()
+        finally:
+            zoo_hyperparams_opt.HYPERPARAMS_SAMPLER[self.algo] = sampler
+
+
+@contextlib.contextmanager
+def _patched_zoo(argv: list[str]) -> Iterator[None]:
+    """Our ExperimentManager and ``argv`` for the duration of one rl_zoo3 command."""
+    original_manager, original_argv = zoo_exp_manager.ExperimentManager, sys.argv
+    zoo_exp_manager.ExperimentManager = ExperimentManager  # type: ignore[misc]
+    sys.argv = argv
+    try:
+        yield
+    finally:
+        zoo_exp_manager.ExperimentManager = original_manager  # type: ignore[misc]
+        sys.argv = original_argv
+
+
+def _fail(prog: str, message: str) -> None:
+    print(f"{prog}: error: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+def _check_train_args(args: list[str], prog: str) -> None:
+    """Fail early (exit status 2) on what rl_zoo3 would turn into a confusing error."""
+    if "-h" in args or "--help" in args:
+        return
+    parser = argparse.ArgumentParser(add_help=False)
+    parser.add_argument("-conf", "--conf-file", default=None)
+    parser.add_argument("--algo", default="ppo")
+    known, _ = parser.parse_known_args(args)
+    if known.conf_file is None:
+        example = f"zoo_configs/{known.algo}.yml" if known.algo in ALGOS else "<file>.yml"
+        _fail(
+            prog,
+            f"--conf-file is required (e.g. --conf-file {example}); without it rl_zoo3 looks for "
+            f"hyperparams/{known.algo}.yml inside its own package",
+        )
+    elif known.conf_file.endswith((".yml", ".yaml", ".py")) and not os.path.isfile(known.conf_file):
+        _fail(prog, f"--conf-file {known.conf_file!r} does not exist (working directory: {os.getcwd()})")
+
+
+def _run(module: str, args: Sequence[str] | None, prog: str) -> None:
+    args = list(sys.argv[1:] if args is None else args)
+    if module == "rl_zoo3.train":
+        _check_train_args(args, prog)
+    register()
+    with _patched_zoo([prog, *args]):
+        try:
+            runpy.run_module(module, run_name="__main__", alter_sys=True)
+        except ZooConfigError as error:
+            _fail(prog, str(error))
+
+
+def train(args: Sequence[str] | None = None) -> None:
+    """rl_zoo3's ``train`` (including ``-optimize``) with DBD registered; ``args`` default to ``sys.argv[1:]``."""
+    _run("rl_zoo3.train", args, "dbd-train")
+
+
+def enjoy(args: Sequence[str] | None = None) -> None:
+    """rl_zoo3's ``enjoy`` with DBD registered; ``args`` default to ``sys.argv[1:]``."""
+    _run("rl_zoo3.enjoy", args, "dbd-enjoy")
+
+
+def record(args: Sequence[str] | None = None) -> None:
+    """rl_zoo3's ``record_video`` with DBD registered; ``args`` default to ``sys.argv[1:]``."""
+    _run("rl_zoo3.record_video", args, "dbd-record")
+
+
+COMMANDS: dict[str, Callable[[Sequence[str] | None], None]] = {"train": train, "enjoy": enjoy, "record": record}
+
+USAGE = """usage: python -m sb3_dbd.zoo {train,enjoy,record} [rl_zoo3 arguments]
+
+  train   rl_zoo3 train (and -optimize); --conf-file is required, e.g. zoo_configs/dbd.yml
+  enjoy   rl_zoo3 enjoy
+  record  rl_zoo3 record_video
+
+Algorithms: dbd, dreamer, hybrid. `python -m sb3_dbd.zoo <command> -h` lists rl_zoo3's flags."""
+
+
+def main(args: Sequence[str] | None = None) -> None:
+    """``python -m sb3_dbd.zoo {train,enjoy,record} ...``; without a command, arguments go to ``train``."""
+    args = list(sys.argv[1:] if args is None else args)
+    if not args or args[0] in ("-h", "--help"):
+        print(USAGE)
+        return
+    if args[0] in COMMANDS:
+        COMMANDS[args[0]](args[1:])
+    elif args[0].startswith("-"):
+        train(args)
+    else:
+        _fail("python -m sb3_dbd.zoo", f"unknown command {args[0]!r}; expected one of {', '.join(COMMANDS)}")
+
+
+if __name__ == "__main__":  # required: SubprocVecEnv workers re-import the main module
+    main()

@@ -1,0 +1,95 @@
+# Small CPU configuration of the hybrid (Dreamer + bisimulation; see zoo_configs/dbd_cpu.yml for the rationale).
+#
+#   python -m sb3_dbd.zoo train --algo hybrid --env sb3_dbd/cartpole-balance-video-train-v0 --conf-file zoo_configs/hybrid_cpu.yml
+
+# Shared block (YAML anchor): every env id below merges it with `<<: *hybrid-dmc-cpu`.
+sb3_dbd/cartpole-swingup-video-train-v0: &hybrid-dmc-cpu
+  n_timesteps: !!float 2e4             # 4e4 frames (40 episodes of 500 agent steps)
+  policy: CnnPolicy
+  buffer_size: 20000                   # every transition of the run
+  learning_starts: 1000                # 2000 frames of uniform random actions (2 episodes)
+  train_freq: 100                      # every 200 frames
+  gradient_steps: 5                    # 1 update per 20 agent steps (Dreamer v1: 1 per 5)
+  batch_size: 16
+  sequence_length: 32
+  imagination_horizon: 15
+  gamma: 0.99
+  td_lambda: 0.95
+  learning_rate: !!float 6e-4
+  actor_learning_rate: !!float 8e-5
+  critic_learning_rate: !!float 8e-5
+  kl_free_nats: 3.0
+  kl_coef: 1.0
+  reward_coef: 1.0
+  reconstruction_coef: 1.0
+  bisim_coef: 0.5
+  bisim_pairing: same_action
+  exploration_noise: 0.3
+  max_grad_norm: 100.0
+  policy_kwargs: "dict(deter_size=64, stoch_size=16, rssm_hidden_size=64, hidden_size=64, cnn_depth=8, activation_fn=nn.ELU, use_continuation=False)"
+  callback:
+    - sb3_dbd.callbacks.HeldOutEvalCallback:
+        eval_freq: 5000                # agent steps
+        n_eval_episodes: 2
+        representation_metrics: true
+        max_metric_samples: 500
+
+sb3_dbd/cartpole-swingup-video-test-v0:
+  <<: *hybrid-dmc-cpu
+
+sb3_dbd/cartpole-swingup-v0:
+  <<: *hybrid-dmc-cpu
+
+sb3_dbd/cartpole-balance-video-train-v0:
+  <<: *hybrid-dmc-cpu
+
+sb3_dbd/cartpole-balance-video-test-v0:
+  <<: *hybrid-dmc-cpu
+
+sb3_dbd/cartpole-balance-v0:
+  <<: *hybrid-dmc-cpu
+
+sb3_dbd/walker-walk-video-train-v0:
+  <<: *hybrid-dmc-cpu
+
+sb3_dbd/walker-walk-video-test-v0:
+  <<: *hybrid-dmc-cpu
+
+sb3_dbd/walker-walk-v0:
+  <<: *hybrid-dmc-cpu
+
+sb3_dbd/cheetah-run-video-train-v0:
+  <<: *hybrid-dmc-cpu
+
+sb3_dbd/cheetah-run-video-test-v0:
+  <<: *hybrid-dmc-cpu
+
+sb3_dbd/cheetah-run-v0:
+  <<: *hybrid-dmc-cpu
+
+sb3_dbd/finger-spin-video-train-v0:
+  <<: *hybrid-dmc-cpu
+
+sb3_dbd/finger-spin-video-test-v0:
+  <<: *hybrid-dmc-cpu
+
+sb3_dbd/finger-spin-v0:
+  <<: *hybrid-dmc-cpu
+
+sb3_dbd/reacher-easy-video-train-v0:
+  <<: *hybrid-dmc-cpu
+
+sb3_dbd/reacher-easy-video-test-v0:
+  <<: *hybrid-dmc-cpu
+
+sb3_dbd/reacher-easy-v0:
+  <<: *hybrid-dmc-cpu
+
+sb3_dbd/cup-catch-video-train-v0:
+  <<: *hybrid-dmc-cpu
+
+sb3_dbd/cup-catch-video-test-v0:
+  <<: *hybrid-dmc-cpu
+
+sb3_dbd/cup-catch-v0:
+  <<: *hybrid-dmc-cpu
