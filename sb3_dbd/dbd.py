@@ -380,7 +380,7 @@ class DBD(OffPolicyAlgorithm):
                 "Try a lower learning rate, a smaller bisim_coef or max_grad_norm."
             )
 
-    def _gradient_step(self, batch: SequenceReplayBufferSamples) -> dict[str, float]:
+    def _gradient_step(self, batch: SequenceReplayBufferSamples) -> dict[str, th.Tensor]:
         losses, posterior = self._world_model_losses(batch)
         losses["world_model_loss"] = self._weighted_world_model_loss(losses)
         self._check_finite(losses)
@@ -401,7 +401,7 @@ class DBD(OffPolicyAlgorithm):
             critic_grad_norm=critic_grad_norm,
             latent_l1_norm=posterior.stoch.detach().abs().sum(-1).mean(),
         )
-        return {name: float(value) for name, value in metrics.items()}
+        return metrics
 
     def train(self, gradient_steps: int, batch_size: int = 50) -> None:
         """
@@ -411,17 +411,17 @@ class DBD(OffPolicyAlgorithm):
         self.policy.set_training_mode(True)
         learning_rate = self.lr_schedule(self._current_progress_remaining)
         update_learning_rate(self.world_model.optimizer, learning_rate)
-        history: dict[str, list[float]] = defaultdict(list)
+        history: dict[str, list[th.Tensor]] = defaultdict(list)
         for _ in range(gradient_steps):
             batch = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
             for name, value in self._gradient_step(batch).items():
-                history[name].append(value)
+                history[name].append(value)  # kept on the device: one transfer per train() call
             self._n_updates += 1
         self.policy.set_training_mode(False)
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("train/learning_rate", learning_rate)
         for name, values in history.items():
-            self.logger.record(f"train/{name}", float(np.mean(values)))
+            self.logger.record(f"train/{name}", th.stack(values).float().mean().item())
 
     # ------------------------------------------------------------------ acting with a recurrent latent
     def _setup_learn(

@@ -21,6 +21,7 @@ import time
 
 import gymnasium as gym
 import numpy as np
+import torch as th
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
@@ -116,7 +117,10 @@ def main() -> None:
     parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/learning"))
+    parser.add_argument("--threads", type=int, help="torch intra-op threads (use 1 when other processes share the cores)")
     args = parser.parse_args()
+    if args.threads:
+        th.set_num_threads(args.threads)
     task = TASKS[args.task]
     for algo in args.algos:
         print(f"{args.task} / {algo}", flush=True)
