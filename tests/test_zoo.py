@@ -1,0 +1,246 @@
+"""rl_zoo3 front end (train / enjoy / record), the zoo_configs files and scripts/run_grid.py."""
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pandas as pd
+import pytest
+import yaml
+
+from sb3_dbd import DBD
+from sb3_dbd.callbacks import HeldOutEvalCallback
+from sb3_dbd.envs import ENV_IDS
+from sb3_dbd.zoo import ExperimentManager, ZooConfigError, check_hyperparameters, main, register
+
+REPO = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+PIXEL_ID = "sb3_dbd/cartpole-balance-video-train-v0"
+RUN_NAME = PIXEL_ID.replace("/", "-")
+TINY_BLOCK = {
+    "n_timesteps": 200,
+    "batch_size": 4,
+    "sequence_length": 8,
+    "learning_starts": 100,
+    "train_freq": 50,
+    "gradient_steps": 2,
+    "buffer_size": 2000,
+    "imagination_horizon": 5,
+    "policy_kwargs": "dict(deter_size=16, stoch_size=4, rssm_hidden_size=16, hidden_size=16, cnn_depth=4)",
+}
+# Short episodes everywhere (training, rl_zoo3's evaluation, enjoy and record read it back from args.yml).
+SHORT_EPISODES = ["--env-kwargs", "max_episode_steps:50"]
+
+
+def write_config(path: Path, env_id: str, **extra) -> Path:
+    path.write_text(yaml.safe_dump({env_id: {**TINY_BLOCK, **extra}}))
+    return path
+
+
+def run(command: list[str], cwd: Path, timeout: int = 300) -> subprocess.CompletedProcess:
+    result = subprocess.run(command, cwd=cwd, capture_output=True, text=True, timeout=timeout)
+    assert result.returncode == 0, f"{' '.join(command)} failed:\n{result.stdout[-3000:]}\n{result.stderr[-3000:]}"
+    return result
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory) -> Path:
+    """One zoo training run on a pixel env with the held-out callback (the subprocess most tests share)."""
+    root = tmp_path_factory.mktemp("zoo")
+    callback = {"eval_freq": 100, "n_eval_episodes": 1, "eval_env_kwargs": {"max_episode_steps": 50}}
+    config = write_config(
+        root / "tiny.yml", PIXEL_ID, policy="CnnPolicy", callback=[{"sb3_dbd.callbacks.HeldOutEvalCallback": callback}]
+    )
+    command = [sys.executable, "-m", "sb3_dbd.zoo", "train", "--algo", "dbd", "--env", PIXEL_ID, "--conf-file", str(config)]
+    command += ["-f", "logs", "--seed", "3", "--eval-freq", "100", "--eval-episodes", "1", "--num-threads", "1"]
+    run(command + SHORT_EPISODES, cwd=root)
+    return root
+
+
+def test_train_writes_a_loadable_model_and_the_report_layout(trained):
+    run_dir = trained / "logs" / "dbd" / f"{RUN_NAME}_1"
+    model = DBD.load(run_dir / f"{RUN_NAME}.zip")  # no env needed
+    assert model.num_timesteps == 200 and model.policy_kwargs["deter_size"] == 16
+    obs = gym.make(PIXEL_ID).observation_space.sample().transpose(2, 0, 1)
+    action, state = model.predict(obs[None], episode_start=np.ones(1, dtype=bool), deterministic=True)
+    assert action.shape == (1, 1) and state[1].shape == (1, 4)
+
+    info = json.loads((run_dir / "run.json").read_text())
+    assert info["algo"] == "dbd" and info["env_id"] == PIXEL_ID and info["seed"] == 3 and info["action_repeat"] == 2
+    progress = pd.read_csv(run_dir / "progress.csv")
+    for column in ["time/total_timesteps", "train/world_model_loss", "eval/mean_reward", "eval/heldout/mean_reward"]:
+        assert column in progress.columns, column
+    for metric in ["mean_discounted_reward", "rank_correlation", "order_distance", "linear_probe_r2"]:
+        assert progress[f"eval/heldout/{metric}"].notna().any(), metric
+    with np.load(run_dir / "heldout_evaluations.npz") as data:
+        np.testing.assert_array_equal(data["timesteps"], [100, 200])
+        np.testing.assert_array_equal(data["ep_lengths"], [[50], [50]])
+    with np.load(run_dir / "evaluations.npz") as data:
+        assert data["results"].shape == (2, 1)
+    with np.load(run_dir / "latents.npz") as data:
+        assert data["latents"].shape == (50, 4) and data["states"].shape == (50, 4)
+
+
+def test_enjoy_runs_the_trained_model(trained):
+    command = [str(BIN / "dbd-enjoy"), "--algo", "dbd", "--env", PIXEL_ID, "-f", "logs", "--no-render", "-n", "60"]
+    result = run(command, cwd=trained)
+    assert "Episode Reward" in result.stdout  # one 50-step episode finished
+
+
+def test_record_writes_a_video(trained):
+    command = [sys.executable, "-m", "sb3_dbd.zoo", "record", "--algo", "dbd", "--env", PIXEL_ID, "-f", "logs"]
+    run([*command, "-n", "20", "-o", "videos"], cwd=trained)
+    videos = list((trained / "videos").glob("*.mp4"))
+    assert len(videos) == 1 and videos[0].stat().st_size > 0
+
+
+def test_train_requires_an_existing_conf_file(tmp_path, capsys):
+    with pytest.raises(SystemExit) as error:
+        main(["train", "--algo", "dbd", "--env", PIXEL_ID])
+    assert error.value.code == 2
+    assert "--conf-file is required (e.g. --conf-file zoo_configs/dbd.yml)" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as error:
+        main(["train", "--algo", "dreamer", "--env", PIXEL_ID, "--conf-file", str(tmp_path / "missing.yml")])
+    assert error.value.code == 2
+    assert "missing.yml' does not exist" in capsys.readouterr().err
+
+
+def test_train_rejects_unknown_hyperparameters(tmp_path, capsys):
+    config = write_config(tmp_path / "typo.yml", "Pendulum-v1", policy="MlpPolicy", bisim_coeff=0.5)
+    with pytest.raises(SystemExit) as error:
+        main(["train", "--algo", "dbd", "--env", "Pendulum-v1", "--conf-file", str(config), "-f", str(tmp_path / "logs")])
+    assert error.value.code == 2
+    message = capsys.readouterr().err
+    assert "unknown key 'bisim_coeff' (did you mean 'bisim_coef'?)" in message and "typo.yml" in message
+    assert not (tmp_path / "logs" / "dbd").exists() or not any((tmp_path / "logs" / "dbd").iterdir())
+
+
+def test_check_hyperparameters_messages():
+    from sb3_dbd import Dreamer
+
+    check_hyperparameters(Dreamer, {"bisim_coef": 0.1, "batch_size": 8, "policy_kwargs": {}}, "test")  # DBD's kwargs
+    with pytest.raises(ZooConfigError, match=r"'seed' is set by rl_zoo3 from the command line \(--seed\)"):
+        check_hyperparameters(DBD, {"seed": 1}, "test")
+    with pytest.raises(ZooConfigError, match="use exploration_noise"):
+        check_hyperparameters(DBD, {"noise_type": "normal", "noise_std": 0.1}, "test")
+
+
+def test_unknown_command(capsys):
+    with pytest.raises(SystemExit):
+        main(["fit"])
+    assert "unknown command 'fit'" in capsys.readouterr().err
+    main([])
+    assert "train" in capsys.readouterr().out
+
+
+CONFIGS = ["dbd", "dreamer", "hybrid", "dbd_cpu", "dreamer_cpu", "hybrid_cpu"]
+
+
+def zoo_hyperparameters(config: Path, algo: str, env_id: str, tmp_path: Path):
+    """The hyperparameters rl_zoo3 would pass to the constructor, through our ExperimentManager."""
+    register()
+    manager = ExperimentManager(argparse.Namespace(), algo, env_id, str(tmp_path), config=str(config))
+    hyperparams, _ = manager.read_hyperparameters()
+    return manager, manager._preprocess_hyperparams(hyperparams)
+
+
+@pytest.mark.parametrize("name", CONFIGS)
+def test_config_has_a_valid_block_per_pixel_env(name, tmp_path):
+    path = REPO / "zoo_configs" / f"{name}.yml"
+    blocks = yaml.safe_load(path.read_text())
+    assert set(ENV_IDS) <= set(blocks), sorted(set(ENV_IDS) - set(blocks))
+    algo = name.removesuffix("_cpu")
+    for env_id in ENV_IDS:
+        manager, (hyperparams, _, callbacks, _) = zoo_hyperparameters(path, algo, env_id, tmp_path)
+        assert manager.n_timesteps == (5e5 if algo == name else 2e4)
+        assert isinstance(hyperparams["policy_kwargs"], dict) and hyperparams["policy"] == "CnnPolicy"
+        assert [type(c) for c in callbacks] == [HeldOutEvalCallback]
+        assert callbacks[0].log_path == manager.save_path
+    expected_bisim = {"dbd": 0.5, "dreamer": 0.0, "hybrid": 0.5}[algo]
+    assert hyperparams["bisim_coef"] == expected_bisim
+    assert hyperparams["reconstruction_coef"] == (0.0 if algo == "dbd" else 1.0)
+    if algo == name:  # Dreamer-v1 defaults in agent steps (action repeat 2)
+        expected = dict(learning_starts=2500, train_freq=500, gradient_steps=100, batch_size=50, sequence_length=50)
+        expected.update(imagination_horizon=15, actor_learning_rate=8e-5, kl_free_nats=3.0, exploration_noise=0.3)
+        assert {key: hyperparams[key] for key in expected} == expected
+        assert hyperparams["learning_rate"](1.0) == pytest.approx(6e-4) and hyperparams["max_grad_norm"] == 100
+    else:  # the CPU block builds a model
+        import rl_zoo3
+
+        env = gym.make(PIXEL_ID)
+        model = rl_zoo3.ALGOS[algo](env=env, **hyperparams)
+        assert model.policy.deter_size == 64 and (model.world_model.decoder is None) == (algo == "dbd")
+        env.close()
+
+
+def test_hybrid_is_dreamer_with_bisimulation():
+    import rl_zoo3
+
+    from sb3_dbd import Dreamer
+
+    register()
+    assert rl_zoo3.ALGOS["dbd"] is DBD and rl_zoo3.ALGOS["dreamer"] is Dreamer and rl_zoo3.ALGOS["hybrid"] is Dreamer
+
+
+# ------------------------------------------------------------------------------------------------ run_grid
+
+
+def load_script(name: str):
+    sys.path.insert(0, str(REPO / "scripts"))
+    try:
+        return __import__(name)
+    finally:
+        sys.path.pop(0)
+
+
+def test_run_grid_runs_in_parallel_and_resumes(tmp_path):
+    config = write_config(tmp_path / "pendulum.yml", "Pendulum-v1", policy="MlpPolicy", n_timesteps=150)
+    root = tmp_path / "runs"
+    command = [sys.executable, str(REPO / "scripts" / "run_grid.py"), "--algos", "dbd", "--envs", "Pendulum-v1"]
+    command += ["--seeds", "0", "1", "--runs-root", str(root), "--jobs", "2", "--conf-file", f"dbd={config}"]
+    command += ["--scale", "tiny test", "--", "--eval-freq", "100", "--eval-episodes", "1", "--verbose", "0"]
+    result = run(command, cwd=tmp_path)
+    assert result.stdout.count("[done]") == 2
+
+    report = load_script("report")
+    for seed in (0, 1):
+        run_dir = root / f"dbd__Pendulum-v1__seed{seed}"
+        assert (run_dir / "done.json").is_file()
+        (run_json,) = run_dir.rglob("run.json")
+        notes: list[str] = []
+        loaded = report.load_run(run_json, notes)
+        assert (loaded.algo, loaded.env_id, loaded.seed) == ("dbd", "Pendulum-v1", seed)
+        assert loaded.meta["scale"] == "tiny test" and loaded.meta["grid_run"] == run_dir.name
+        assert loaded.progress is not None and loaded.evaluations is not None, notes
+
+    again = run(command, cwd=tmp_path)  # everything finished: nothing is started again
+    assert again.stdout.count("[skip]") == 2 and "[start]" not in again.stdout
+
+
+def test_run_grid_shards_and_states(tmp_path):
+    run_grid = load_script("run_grid")
+    base = ["--algos", "dbd", "dreamer", "--envs", "a-v0", "b-v0", "--seeds", "0", "1", "--runs-root", str(tmp_path)]
+    names = [run.name for run in run_grid.build_grid(run_grid.parse_args(base))]
+    assert len(names) == 8
+    shards = [[r.name for r in run_grid.build_grid(run_grid.parse_args([*base, "--shard", f"{i}/3"]))] for i in range(3)]
+    assert sorted(name for shard in shards for name in shard) == sorted(names) and all(shards)
+    with pytest.raises(SystemExit):
+        run_grid.parse_args([*base, "--shard", "3/3"])
+
+    first = run_grid.build_grid(run_grid.parse_args([*base, "--", "-n", "100"]))[0]
+    assert first.command[-2:] == ["-n", "100"] and "--num-threads" in first.command
+    assert run_grid.run_state(first) == "new"
+    first.directory.mkdir()
+    (first.directory / "stray.txt").write_text("not ours")
+    assert run_grid.run_state(first) == "foreign"
+    (first.directory / run_grid.LOCK).write_text(json.dumps({"host": os.uname().nodename, "pid": 2**22 + 1}))
+    assert run_grid.run_state(first) == "stale"  # no such process: restarted next time
+    (first.directory / run_grid.LOCK).write_text(json.dumps({"host": os.uname().nodename, "pid": os.getpid()}))
+    assert run_grid.run_state(first) == "running"
+    (first.directory / run_grid.DONE).write_text("{}")
+    assert run_grid.run_state(first) == "done"
