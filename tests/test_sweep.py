@@ -25,7 +25,7 @@ from sb3_dbd.hyperparams_opt import (
     sample_dreamer_params,
     sample_hybrid_params,
 )
-from sb3_dbd.zoo import ExperimentManager, register
+from sb3_dbd.zoo import ExperimentManager, _with_base_policy_kwargs, register
 
 POSTGRES_URL_ENV = "SB3_DBD_TEST_POSTGRES_URL"
 TINY_BLOCK = {
@@ -97,6 +97,14 @@ def test_trial_id_merges_model_size_into_yaml_policy_kwargs(tmp_path):
     assert hyperparams["bisim_coef"] == params["bisim_coef"]
     # Sizes of the trial, other policy options of the YAML.
     assert hyperparams["policy_kwargs"] == {**MODEL_SIZES[params["model_size"]], "activation_fn": nn.Tanh}
+
+
+def test_sampled_model_size_keeps_other_yaml_policy_kwargs():
+    sample = _with_base_policy_kwargs(sample_dbd_params, {"activation_fn": nn.Tanh, "use_continuation": False})
+    trial = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=1)).ask()
+    kwargs = sample(trial, 1, 1, {})
+    size = MODEL_SIZES[trial.params["model_size"]]
+    assert kwargs["policy_kwargs"] == {"activation_fn": nn.Tanh, "use_continuation": False, **size}
 
 
 @pytest.fixture
