@@ -94,6 +94,11 @@ class DBD(OffPolicyAlgorithm):
         1 for the Dreamer baseline; both non-zero gives the hybrid.
     :param bisim_pairing: ``"same_action"`` (the paper: the partner's next state is predicted under the row's own
         action) or ``"own_action"`` (DBC's released code: each state under its own stored action).
+    :param bisim_gamma: Discount ``c_T`` of the bisimulation metric, ``(1 − c_T)|Δr| + c_T·W2``; ``None`` (default) uses
+        ``gamma`` as the paper does. With ``gamma=0.99`` the reward difference weighs only 0.01 and the latents tend to
+        contract (``train/latent_l1_norm`` falls, ``train/reward_loss`` rises); a smaller value such as 0.9 weighs
+        rewards more, as the separate ``c_R``/``c_T`` weights of later bisimulation work do (Kemertas &
+        Aumentado-Armstrong 2021, "Towards Robust Bisimulation Metric Learning").
     :param exploration_noise: Std of the Gaussian noise added to actions in ``[-1, 1]`` when collecting (0.3).
     :param max_grad_norm: Global gradient-norm clip of each optimizer (100).
     :param replay_buffer_class: Replay buffer class (default :class:`SequenceReplayBuffer`).
@@ -142,6 +147,7 @@ class DBD(OffPolicyAlgorithm):
         bisim_coef: float = 0.5,
         reconstruction_coef: float = 0.0,
         bisim_pairing: str = "same_action",
+        bisim_gamma: float | None = None,
         exploration_noise: float = 0.3,
         max_grad_norm: float = 100.0,
         replay_buffer_class: type[ReplayBuffer] | None = None,
@@ -191,6 +197,7 @@ class DBD(OffPolicyAlgorithm):
         self.bisim_coef = bisim_coef
         self.reconstruction_coef = reconstruction_coef
         self.bisim_pairing = bisim_pairing
+        self.bisim_gamma = bisim_gamma
         self.exploration_noise = exploration_noise
         self.max_grad_norm = max_grad_norm
         self._last_latent: LatentState | None = None
@@ -204,6 +211,8 @@ class DBD(OffPolicyAlgorithm):
         for name in ("kl_coef", "reward_coef", "bisim_coef", "reconstruction_coef", "exploration_noise", "kl_free_nats"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.bisim_gamma is not None and not 0.0 <= self.bisim_gamma < 1.0:
+            raise ValueError(f"bisim_gamma must be in [0, 1) or None, got {self.bisim_gamma}")
         if self.imagination_horizon < 1:
             raise ValueError(f"imagination_horizon must be >= 1, got {self.imagination_horizon}")
         if not 0.0 <= self.td_lambda <= 1.0:
@@ -321,7 +330,7 @@ class DBD(OffPolicyAlgorithm):
             next_std,
             partner_next_mean,
             partner_next_std,
-            self.gamma,
+            self.gamma if self.bisim_gamma is None else self.bisim_gamma,
         )
 
     def _reconstruction_term(self, features: th.Tensor, observations: th.Tensor) -> th.Tensor:

@@ -53,10 +53,11 @@ def test_dreamer_defaults_are_the_reconstruction_baseline():
     assert dbd.reconstruction_coef == 0.0 and dbd.bisim_coef > 0
 
 
-@pytest.mark.parametrize("pairing", ["same_action", "own_action"])
-def test_bisim_pairings_and_train_freq_forms(pairing):
+@pytest.mark.parametrize("pairing, bisim_gamma", [("same_action", None), ("own_action", 0.9)])
+def test_bisim_pairings_and_train_freq_forms(pairing, bisim_gamma):
     for train_freq in [50, (50, "step"), (1, "episode")]:
-        model = DBD("MlpPolicy", "Pendulum-v1", bisim_pairing=pairing, **{**TINY_ALGO_KWARGS, "train_freq": train_freq})
+        kwargs = {**TINY_ALGO_KWARGS, "train_freq": train_freq}
+        model = DBD("MlpPolicy", "Pendulum-v1", bisim_pairing=pairing, bisim_gamma=bisim_gamma, **kwargs)
         model.learn(250)
         assert np.isfinite(logged(model, "bisim_loss"))
 
@@ -117,6 +118,7 @@ def test_unsupported_spaces_raise_clear_errors():
     [
         ({"bisim_pairing": "nearest"}, "bisim_pairing"),
         ({"bisim_coef": -1.0}, "bisim_coef"),
+        ({"bisim_gamma": 1.0}, "bisim_gamma"),
         ({"td_lambda": 1.5}, "td_lambda"),
         ({"imagination_horizon": 0}, "imagination_horizon"),
         ({"replay_buffer_kwargs": {"sequence_length": 3}}, "sequence_length"),
@@ -175,3 +177,21 @@ def test_learns_with_gymnasium_env_instance_and_progress_bar():
     model = DBD("MlpPolicy", gym.make("Pendulum-v1"), **TINY_ALGO_KWARGS)
     model.learn(150, progress_bar=True)
     assert model.num_timesteps == 150
+
+
+def test_actor_loss_trains_the_actor_through_a_frozen_world_model():
+    model = DBD("MlpPolicy", "Pendulum-v1", seed=0, **TINY_ALGO_KWARGS)
+    model.learn(120)
+    batch = model.replay_buffer.sample(4)
+    _, posterior = model._world_model_losses(batch)
+    behavior = model._behavior_losses(posterior)
+    for module in (model.world_model, model.actor, model.critic):
+        module.zero_grad(set_to_none=True)
+    behavior["actor_loss"].backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in model.actor.parameters())
+    assert all(p.grad is None for p in model.world_model.parameters())
+    assert all(p.grad is None for p in model.critic.parameters())
+    assert all(p.requires_grad for p in model.world_model.parameters())  # unfrozen again afterwards
+    behavior["value_loss"].backward()
+    assert all(p.grad is not None for p in model.critic.parameters())
+    assert all(p.grad is None for p in model.world_model.parameters())
