@@ -157,7 +157,7 @@ def test_config_has_a_valid_block_per_pixel_env(name, tmp_path):
     algo = name.removesuffix("_cpu")
     for env_id in ENV_IDS:
         manager, (hyperparams, _, callbacks, _) = zoo_hyperparameters(path, algo, env_id, tmp_path)
-        assert manager.n_timesteps == (5e5 if algo == name else 2e4)
+        assert manager.n_timesteps == (5e5 if algo == name else 2.5e4)
         assert isinstance(hyperparams["policy_kwargs"], dict) and hyperparams["policy"] == "CnnPolicy"
         assert [type(c) for c in callbacks] == [HeldOutEvalCallback]
         assert callbacks[0].log_path == manager.save_path

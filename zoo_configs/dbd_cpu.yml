@@ -1,21 +1,23 @@
-# Small CPU configuration of DBD: learns something on cartpole in minutes on 2 CPU cores (no GPU).
+# Small CPU configuration of DBD, for trying the method on 2 CPU cores (no GPU).
 #
 #   python -m sb3_dbd.zoo train --algo dbd --env sb3_dbd/cartpole-balance-video-train-v0 --conf-file zoo_configs/dbd_cpu.yml
 #
-# Same structure as zoo_configs/dbd.yml (one block per pixel env id), with small networks, 16 x 32 batches,
-# fewer gradient steps per collected step and 20k agent steps (40k frames, 40 episodes). Not a replication of the
-# paper's numbers: use zoo_configs/dbd.yml on a GPU for that.
+# Same structure as zoo_configs/dbd.yml (one block per pixel env id), with small networks, batches of 16 sequences
+# of 16 steps, Dreamer v1's ratio of 1 update per 5 agent steps, and 25k agent steps (50k frames, 50 episodes).
+# One check (seed 0, cartpole-balance with training videos, ~20 min on 2 shared cores): held-out return 628, 240,
+# 424, 228, 333 at 5k..25k steps, against ~270 for random actions: it learns something, unstably. Not a replication
+# of the paper's numbers: use zoo_configs/dbd.yml on a GPU for that.
 
 # Shared block (YAML anchor): every env id below merges it with `<<: *dbd-dmc-cpu`.
 sb3_dbd/cartpole-swingup-video-train-v0: &dbd-dmc-cpu
-  n_timesteps: !!float 2e4             # 4e4 frames (40 episodes of 500 agent steps)
+  n_timesteps: !!float 2.5e4           # 5e4 frames (50 episodes of 500 agent steps)
   policy: CnnPolicy
-  buffer_size: 20000                   # every transition of the run
+  buffer_size: 25000                   # every transition of the run
   learning_starts: 1000                # 2000 frames of uniform random actions (2 episodes)
   train_freq: 100                      # every 200 frames
-  gradient_steps: 5                    # 1 update per 20 agent steps (Dreamer v1: 1 per 5)
+  gradient_steps: 20                   # 1 update per 5 agent steps, as Dreamer v1
   batch_size: 16
-  sequence_length: 32
+  sequence_length: 16                  # 16 x 16 states per update: 0.16 s on one CPU core (16 x 32: 0.42 s)
   imagination_horizon: 15
   gamma: 0.99
   td_lambda: 0.95

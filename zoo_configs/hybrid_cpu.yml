@@ -4,14 +4,14 @@
 
 # Shared block (YAML anchor): every env id below merges it with `<<: *hybrid-dmc-cpu`.
 sb3_dbd/cartpole-swingup-video-train-v0: &hybrid-dmc-cpu
-  n_timesteps: !!float 2e4             # 4e4 frames (40 episodes of 500 agent steps)
+  n_timesteps: !!float 2.5e4           # 5e4 frames (50 episodes of 500 agent steps)
   policy: CnnPolicy
-  buffer_size: 20000                   # every transition of the run
+  buffer_size: 25000                   # every transition of the run
   learning_starts: 1000                # 2000 frames of uniform random actions (2 episodes)
   train_freq: 100                      # every 200 frames
-  gradient_steps: 5                    # 1 update per 20 agent steps (Dreamer v1: 1 per 5)
+  gradient_steps: 20                   # 1 update per 5 agent steps, as Dreamer v1
   batch_size: 16
-  sequence_length: 32
+  sequence_length: 16                  # 16 x 16 states per update: 0.16 s on one CPU core (16 x 32: 0.42 s)
   imagination_horizon: 15
   gamma: 0.99
   td_lambda: 0.95
