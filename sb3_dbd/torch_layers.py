@@ -3,7 +3,7 @@
 import gymnasium as gym
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.preprocessing import get_flattened_obs_dim, is_image_space
+from stable_baselines3.common.preprocessing import get_flattened_obs_dim
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 from torch.nn import functional as F
@@ -142,10 +142,3 @@ class MlpDecoder(nn.Module):
     def forward(self, features: th.Tensor) -> th.Tensor:
         """:param features: ``(N, feature_dim)``. :return: ``(N, *observation_shape)``."""
         return self.mlp(features).view(-1, *self.observation_shape)
-
-
-def make_encoder(observation_space: gym.Space, cnn_depth: int, hidden_size: int, activation_fn) -> BaseFeaturesExtractor:
-    """Pick the Dreamer encoder that fits the observation space (images: :class:`ConvEncoder`, else MLP)."""
-    if is_image_space(observation_space, check_channels=False):
-        return ConvEncoder(observation_space, cnn_depth=cnn_depth)
-    return MlpEncoder(observation_space, [hidden_size, hidden_size], activation_fn)
