@@ -22,7 +22,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from sb3_dbd.buffers import SequenceReplayBuffer
-from sb3_dbd.losses import bisimulation_loss, kl_loss, lambda_return
+from sb3_dbd.losses import bisimulation_loss, kl_loss, lambda_return, return_range
 from sb3_dbd.policies import Actor, CnnPolicy, DBDPolicy, MlpPolicy, MultiInputPolicy
 from sb3_dbd.type_aliases import LatentState, RSSMState, SequenceReplayBufferSamples
 from sb3_dbd.world_model import WorldModel
@@ -99,6 +99,12 @@ class DBD(OffPolicyAlgorithm):
         contract (``train/latent_l1_norm`` falls, ``train/reward_loss`` rises); a smaller value such as 0.9 weighs
         rewards more, as the separate ``c_R``/``c_T`` weights of later bisimulation work do (Kemertas &
         Aumentado-Armstrong 2021, "Towards Robust Bisimulation Metric Learning").
+    :param actor_entropy_coef: Weight ``η`` of an entropy bonus on the actor (0: Dreamer v1 has none). It keeps the
+        tanh-Gaussian from collapsing onto a saturated action; use it with ``normalize_returns`` so that ``η`` does
+        not depend on the reward scale (DreamerV3 uses ``η = 3e-4``).
+    :param normalize_returns: Divide the actor's objective by ``max(1, S)``, ``S`` a running average (decay
+        ``return_scale_decay``) of the 5th–95th percentile range of the λ-returns (DreamerV3, Hafner et al. 2023).
+    :param return_scale_decay: Decay of that running average (0.99).
     :param exploration_noise: Std of the Gaussian noise added to actions in ``[-1, 1]`` when collecting (0.3).
     :param max_grad_norm: Global gradient-norm clip of each optimizer (100).
     :param replay_buffer_class: Replay buffer class (default :class:`SequenceReplayBuffer`).
@@ -148,6 +154,9 @@ class DBD(OffPolicyAlgorithm):
         reconstruction_coef: float = 0.0,
         bisim_pairing: str = "same_action",
         bisim_gamma: float | None = None,
+        actor_entropy_coef: float = 0.0,
+        normalize_returns: bool = False,
+        return_scale_decay: float = 0.99,
         exploration_noise: float = 0.3,
         max_grad_norm: float = 100.0,
         replay_buffer_class: type[ReplayBuffer] | None = None,
@@ -198,6 +207,9 @@ class DBD(OffPolicyAlgorithm):
         self.reconstruction_coef = reconstruction_coef
         self.bisim_pairing = bisim_pairing
         self.bisim_gamma = bisim_gamma
+        self.actor_entropy_coef = actor_entropy_coef
+        self.normalize_returns = normalize_returns
+        self.return_scale_decay = return_scale_decay
         self.exploration_noise = exploration_noise
         self.max_grad_norm = max_grad_norm
         self._last_latent: LatentState | None = None
@@ -208,11 +220,21 @@ class DBD(OffPolicyAlgorithm):
     def _check_hyperparameters(self) -> None:
         if self.bisim_pairing not in BISIM_PAIRINGS:
             raise ValueError(f"bisim_pairing must be one of {BISIM_PAIRINGS}, got {self.bisim_pairing!r}")
-        for name in ("kl_coef", "reward_coef", "bisim_coef", "reconstruction_coef", "exploration_noise", "kl_free_nats"):
+        for name in (
+            "kl_coef",
+            "reward_coef",
+            "bisim_coef",
+            "reconstruction_coef",
+            "actor_entropy_coef",
+            "exploration_noise",
+            "kl_free_nats",
+        ):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.bisim_gamma is not None and not 0.0 <= self.bisim_gamma < 1.0:
             raise ValueError(f"bisim_gamma must be in [0, 1) or None, got {self.bisim_gamma}")
+        if not 0.0 <= self.return_scale_decay < 1.0:
+            raise ValueError(f"return_scale_decay must be in [0, 1), got {self.return_scale_decay}")
         if self.imagination_horizon < 1:
             raise ValueError(f"imagination_horizon must be >= 1, got {self.imagination_horizon}")
         if not 0.0 <= self.td_lambda <= 1.0:
@@ -353,11 +375,20 @@ class DBD(OffPolicyAlgorithm):
         """
         Imagine ``H`` steps from every posterior state, then the actor loss −E[λ-return] (gradients through the
         frozen world model and critic) and the value regression onto the detached λ-returns (Dreamer eq. 7–8).
+        With ``normalize_returns`` the returns are divided by ``max(1, S)`` in the actor loss, and with
+        ``actor_entropy_coef`` the actor also maximises ``η·H[π]`` (single-sample estimate ``−log π(a)``).
         """
         deter = posterior.deter.detach().flatten(0, 1)  # [N, deter]
         stoch = posterior.stoch.detach().flatten(0, 1)  # [N, stoch]
+        log_probs: list[th.Tensor] = []
+
+        def act(features: th.Tensor) -> th.Tensor:
+            action, log_prob = self.actor.sample(features)
+            log_probs.append(log_prob)
+            return action
+
         with frozen(self.world_model, self.critic):
-            features, _ = self.world_model.rssm.imagine(deter, stoch, self.actor, self.imagination_horizon)  # [H+1, N, F]
+            features, _ = self.world_model.rssm.imagine(deter, stoch, act, self.imagination_horizon)  # [H+1, N, F]
             rewards = self.world_model.reward(features[1:])  # [H, N]
             values = self.critic(features).squeeze(-1)  # [H+1, N]
             if self.world_model.continuation_head is not None:
@@ -367,10 +398,25 @@ class DBD(OffPolicyAlgorithm):
             returns = lambda_return(rewards, values, continues, self.td_lambda)  # [H, N]
             # Weight of state k: probability of still being in the episode, discounted (detached).
             weights = th.cumprod(th.cat([th.ones_like(continues[:1]), continues[:-1]]), dim=0).detach()
-            actor_loss = -(weights * returns).mean()
+            objective = returns / self._return_scale(returns) if self.normalize_returns else returns
+            entropy = -th.stack(log_probs)  # [H, N]
+            if self.actor_entropy_coef > 0:
+                objective = objective + self.actor_entropy_coef * entropy
+            actor_loss = -(weights * objective).mean()
         value_prediction = self.critic(features[:-1].detach()).squeeze(-1)  # [H, N]
         value_loss = (weights * 0.5 * (value_prediction - returns.detach()).pow(2)).mean()
-        return {"actor_loss": actor_loss, "value_loss": value_loss, "imagined_return": returns[0].mean().detach()}
+        return {
+            "actor_loss": actor_loss,
+            "value_loss": value_loss,
+            "imagined_return": returns[0].mean().detach(),
+            "actor_entropy": entropy.mean().detach(),
+        }
+
+    def _return_scale(self, returns: th.Tensor) -> th.Tensor:
+        """Update the running 5–95% return range ``S`` with this batch and return ``max(1, S)`` (no gradient)."""
+        scale = self.actor.return_scale
+        scale.mul_(self.return_scale_decay).add_((1.0 - self.return_scale_decay) * return_range(returns))
+        return scale.clamp(min=1.0)
 
     # ------------------------------------------------------------------ training loop
     def _step(self, optimizer: th.optim.Optimizer, module: nn.Module, loss: th.Tensor) -> th.Tensor:
@@ -410,6 +456,8 @@ class DBD(OffPolicyAlgorithm):
             critic_grad_norm=critic_grad_norm,
             latent_l1_norm=posterior.stoch.detach().abs().sum(-1).mean(),
         )
+        if self.normalize_returns:
+            metrics["return_scale"] = self.actor.return_scale.clone()
         return metrics
 
     def train(self, gradient_steps: int, batch_size: int = 50) -> None:

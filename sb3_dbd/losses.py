@@ -4,13 +4,18 @@ Equation numbers refer to the DBD paper ("Deep Bisimulation Dreaming: Combating 
 Abstractions"); the Dreamer-v1 terms follow Hafner et al. (2020), "Dream to Control".
 """
 
+import math
+
 import torch as th
 from torch.distributions import Normal, kl_divergence
+from torch.nn import functional as F
 
 __all__ = [
     "bisimulation_loss",
     "kl_loss",
     "lambda_return",
+    "return_range",
+    "tanh_gaussian_log_prob",
     "w2_diag_gaussian",
 ]
 
@@ -163,3 +168,32 @@ def lambda_return(
         next_return = rewards[k] + continues[k] * ((1.0 - td_lambda) * values[k + 1] + td_lambda * next_return)
         returns.append(next_return)
     return th.stack(returns[::-1])
+
+
+def tanh_gaussian_log_prob(distribution: Normal, pre_tanh: th.Tensor) -> th.Tensor:
+    """
+    Log-density of ``a = tanh(u)``, ``u ~ distribution``, summed over action dimensions:
+    ``log N(u) − Σ log(1 − tanh²(u))``, with ``log(1 − tanh²(u)) = 2·(log 2 − u − softplus(−2u))`` for stability.
+
+    :param distribution: The Gaussian over pre-tanh actions, batch shape ``(N, A)``.
+    :param pre_tanh: Pre-tanh samples ``u``, shape ``(N, A)``.
+    :return: ``log π(a)``, shape ``(N,)``.
+    """
+    log_det = 2.0 * (math.log(2.0) - pre_tanh - F.softplus(-2.0 * pre_tanh))
+    return (distribution.log_prob(pre_tanh) - log_det).sum(dim=-1)
+
+
+def return_range(returns: th.Tensor, low: float = 0.05, high: float = 0.95) -> th.Tensor:
+    """
+    Spread of the returns between two quantiles (DreamerV3's return scale, Hafner et al. 2023, eq. 7), used to
+    normalise the actor's objective so that its weight against the entropy bonus does not depend on the reward scale.
+
+    :param returns: λ-returns, any shape.
+    :param low: Lower quantile.
+    :param high: Upper quantile.
+    :return: ``quantile(high) − quantile(low)``, a scalar (no gradient).
+    """
+    if not 0.0 <= low < high <= 1.0:
+        raise ValueError(f"Need 0 <= low < high <= 1, got low={low}, high={high}")
+    flat = returns.detach().flatten().float()
+    return th.quantile(flat, high) - th.quantile(flat, low)

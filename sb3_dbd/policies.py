@@ -14,6 +14,7 @@ from torch import nn
 from torch.distributions import Normal
 from torch.nn import functional as F
 
+from sb3_dbd.losses import tanh_gaussian_log_prob
 from sb3_dbd.torch_layers import ConvDecoder, ConvEncoder, MlpDecoder, MlpEncoder, build_mlp
 from sb3_dbd.type_aliases import LatentState
 from sb3_dbd.world_model import RSSM, WorldModel
@@ -50,6 +51,8 @@ class Actor(nn.Module):
         self.raw_init_std = math.log(math.expm1(init_std))
         self.mean_scale = mean_scale
         self.min_std = min_std
+        # Running scale of the imagined returns (used when the algorithm normalises the actor's objective).
+        self.register_buffer("return_scale", th.zeros(()))
 
     def distribution(self, features: th.Tensor) -> Normal:
         """The Gaussian over pre-tanh actions, batch shape ``(N, action_dim)``."""
@@ -66,6 +69,17 @@ class Actor(nn.Module):
         """
         distribution = self.distribution(features)
         return th.tanh(distribution.mean if deterministic else distribution.rsample())
+
+    def sample(self, features: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """
+        Reparameterised sample and its log-density under the tanh-Gaussian (change of variables, as in SAC).
+
+        :param features: Model states ``[s, h]``, shape ``(N, feature_dim)``.
+        :return: ``(actions, log_prob)``: actions in ``[-1, 1]`` ``(N, action_dim)`` and ``log π(a)`` ``(N,)``.
+        """
+        distribution = self.distribution(features)
+        pre_tanh = distribution.rsample()
+        return th.tanh(pre_tanh), tanh_gaussian_log_prob(distribution, pre_tanh)
 
 
 class DBDPolicy(BasePolicy):

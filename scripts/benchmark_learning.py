@@ -15,6 +15,7 @@ Usage::
 """
 
 import argparse
+import ast
 import csv
 import pathlib
 import time
@@ -94,7 +95,7 @@ def random_policy_rows(eval_env, n_eval_episodes: int) -> list[dict]:
     return [dict(steps=0, seconds=0.0, mean=float(np.mean(returns)), std=float(np.std(returns)))]
 
 
-def run(task: dict, algo: str, steps: int, eval_freq: int, n_eval_episodes: int, seed: int) -> list[dict]:
+def run(task: dict, algo: str, steps: int, eval_freq: int, n_eval_episodes: int, seed: int, hyperparams: dict) -> list[dict]:
     rows: list[dict] = []
     if algo == "random":
         return random_policy_rows(gym.make(task["eval_env"]), n_eval_episodes)
@@ -103,7 +104,8 @@ def run(task: dict, algo: str, steps: int, eval_freq: int, n_eval_episodes: int,
     if algo == "sac":
         model = SAC(task["policy"], task["train_env"], seed=seed)
     else:
-        model = {"dbd": DBD, "dreamer": Dreamer}[algo](task["policy"], task["train_env"], seed=seed, **task["kwargs"])
+        algo_class = {"dbd": DBD, "dreamer": Dreamer}[algo]
+        model = algo_class(task["policy"], task["train_env"], seed=seed, **{**task["kwargs"], **hyperparams})
     model.learn(steps, callback=callback)
     return rows
 
@@ -117,6 +119,13 @@ def main() -> None:
     parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/learning"))
+    parser.add_argument(
+        "--hyperparams",
+        type=ast.literal_eval,
+        default={},
+        help="overrides of the task's DBD/Dreamer keyword arguments, as a Python dict literal",
+    )
+    parser.add_argument("--tag", default="", help="suffix of the output folder (<out>/<task>/<algo><tag>/)")
     parser.add_argument("--threads", type=int, help="torch intra-op threads (use 1 when other processes share the cores)")
     args = parser.parse_args()
     if args.threads:
@@ -124,8 +133,9 @@ def main() -> None:
     task = TASKS[args.task]
     for algo in args.algos:
         print(f"{args.task} / {algo}", flush=True)
-        rows = run(task, algo, args.steps or task["steps"], args.eval_freq, args.eval_episodes, args.seed)
-        folder = args.out / args.task / algo
+        steps = args.steps or task["steps"]
+        rows = run(task, algo, steps, args.eval_freq, args.eval_episodes, args.seed, args.hyperparams)
+        folder = args.out / args.task / f"{algo}{args.tag}"
         folder.mkdir(parents=True, exist_ok=True)
         with open(folder / "curve.csv", "w", newline="") as file:
             writer = csv.DictWriter(file, fieldnames=["steps", "seconds", "mean", "std"])

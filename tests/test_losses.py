@@ -1,7 +1,16 @@
 import pytest
 import torch as th
 
-from sb3_dbd.losses import bisimulation_loss, kl_loss, lambda_return, w2_diag_gaussian
+from torch.distributions import Normal, TanhTransform, TransformedDistribution
+
+from sb3_dbd.losses import (
+    bisimulation_loss,
+    kl_loss,
+    lambda_return,
+    return_range,
+    tanh_gaussian_log_prob,
+    w2_diag_gaussian,
+)
 
 
 def test_w2_matches_hand_computed_values():
@@ -142,3 +151,31 @@ def test_lambda_return_special_cases():
 def test_lambda_return_rejects_bad_value_shape():
     with pytest.raises(ValueError, match=r"\(H \+ 1, N\)"):
         lambda_return(th.zeros(3, 2), th.zeros(3, 2), th.zeros(3, 2), 0.95)
+
+
+def test_tanh_gaussian_log_prob_matches_the_change_of_variables():
+    distribution = Normal(th.tensor([[0.0, 1.0], [-2.0, 0.5]]), th.tensor([[1.0, 0.5], [2.0, 3.0]]))
+    pre_tanh = th.tensor([[0.3, -1.2], [2.5, 0.0]])
+    # log N(u) − log(1 − tanh²(u)), summed over the two action dimensions
+    expected = (distribution.log_prob(pre_tanh) - th.log(1.0 - th.tanh(pre_tanh) ** 2)).sum(-1)
+    assert th.allclose(tanh_gaussian_log_prob(distribution, pre_tanh), expected, atol=1e-5)
+    squashed = TransformedDistribution(distribution, [TanhTransform()])
+    assert th.allclose(tanh_gaussian_log_prob(distribution, pre_tanh), squashed.log_prob(th.tanh(pre_tanh)).sum(-1), atol=1e-4)
+
+
+def test_tanh_gaussian_log_prob_is_finite_where_tanh_saturates():
+    distribution = Normal(th.zeros(1, 1), th.full((1, 1), 5.0))
+    # log(1 − tanh²(30)) = 2·(log 2 − 30 − softplus(−60)) ≈ −58.6: finite, where the naive formula gives log(0)
+    value = tanh_gaussian_log_prob(distribution, th.full((1, 1), 30.0))
+    assert th.isfinite(value).all()
+    expected = Normal(0.0, 5.0).log_prob(th.tensor(30.0)) - 2.0 * (th.log(th.tensor(2.0)) - 30.0)
+    assert th.allclose(value, expected.view(1), atol=1e-4)
+
+
+def test_return_range_is_the_spread_between_quantiles():
+    returns = th.arange(101.0).view(1, 101)  # quantile q of 0..100 is 100·q
+    assert th.isclose(return_range(returns), th.tensor(90.0))
+    assert th.isclose(return_range(returns, low=0.0, high=1.0), th.tensor(100.0))
+    assert return_range(returns.requires_grad_()).requires_grad is False
+    with pytest.raises(ValueError, match="low < high"):
+        return_range(returns, low=0.9, high=0.1)

@@ -195,3 +195,26 @@ def test_actor_loss_trains_the_actor_through_a_frozen_world_model():
     behavior["value_loss"].backward()
     assert all(p.grad is not None for p in model.critic.parameters())
     assert all(p.grad is None for p in model.world_model.parameters())
+
+
+def test_return_normalisation_and_entropy_bonus_enter_the_actor_loss_exactly():
+    kwargs = {**TINY_ALGO_KWARGS, "policy_kwargs": {**TINY_POLICY_KWARGS, "use_continuation": False}}
+    model = DBD("MlpPolicy", "Pendulum-v1", seed=0, normalize_returns=True, return_scale_decay=0.5, **kwargs)
+    model.learn(120)
+    assert model.actor.return_scale.item() > 0  # Pendulum's returns spread: the running range grew from 0
+    assert logged(model, "return_scale") > 0
+    model.imagination_horizon = 1  # one imagined step: every state weighs 1 in the actor loss
+    _, posterior = model._world_model_losses(model.replay_buffer.sample(4))
+
+    def behavior(normalize, entropy_coef):
+        model.normalize_returns, model.actor_entropy_coef = normalize, entropy_coef
+        model.actor.return_scale.fill_(3.0)
+        th.manual_seed(0)
+        return model._behavior_losses(posterior)
+
+    plain, normalized, with_bonus = behavior(False, 0.0), behavior(True, 0.0), behavior(True, 0.1)
+    scale = model.actor.return_scale.clamp(min=1.0)  # S = 0.5·3 + 0.5·range(returns), the same in each call
+    assert scale > 1.0
+    assert th.allclose(normalized["actor_loss"], plain["actor_loss"] / scale, rtol=1e-5)
+    assert th.allclose(with_bonus["actor_loss"], normalized["actor_loss"] - 0.1 * normalized["actor_entropy"], rtol=1e-5)
+    assert th.allclose(with_bonus["value_loss"], plain["value_loss"])  # the critic's target is never normalised
