@@ -5,7 +5,8 @@
 - ``cartpole-balance``: a small pixel config on ``sb3_dbd/cartpole-balance-video-train-v0``, evaluated on the
   held-out ``-video-test-`` distractors, next to a uniformly random policy measured in the same run.
 
-Each run writes ``curve.csv`` (steps, wall-clock seconds, mean and std of the evaluation return) under
+Each run writes ``curve.csv`` (steps, wall-clock seconds, mean and std of the evaluation return, fraction of
+evaluation actions at a bound of the action space) under
 ``--out/<task>/<algo>/`` and prints a summary line.
 
 Usage::
@@ -66,7 +67,10 @@ TASKS = {
 
 
 class CurveCallback(BaseCallback):
-    """Evaluate every ``eval_freq`` steps and append a row to ``rows``."""
+    """
+    Evaluate every ``eval_freq`` steps and append a row to ``rows``, with the fraction of evaluation actions at the
+    bounds of the action space (``saturated``): a policy that collapsed onto one extreme action shows 1.0.
+    """
 
     def __init__(self, eval_env, eval_freq: int, n_eval_episodes: int, rows: list[dict]):
         super().__init__()
@@ -75,24 +79,41 @@ class CurveCallback(BaseCallback):
 
     def _on_step(self) -> bool:
         if self.num_timesteps % self.eval_freq == 0:
-            mean, std = evaluate_policy(self.model, self.eval_env, self.n_eval_episodes, deterministic=True)
+            at_bound: list[float] = []
+
+            def record_actions(locals_: dict, _globals: dict) -> None:
+                scaled = self.model.policy.scale_action(np.asarray(locals_["actions"]))
+                at_bound.append(float(np.mean(np.abs(scaled) > 0.99)))
+
+            mean, std = evaluate_policy(
+                self.model, self.eval_env, self.n_eval_episodes, deterministic=True, callback=record_actions
+            )
             seconds = time.perf_counter() - self.start
-            self.rows.append(dict(steps=self.num_timesteps, seconds=seconds, mean=mean, std=std))
-            print(f"  {self.num_timesteps:>7} steps  {seconds:>7.0f} s  return {mean:8.1f} ± {std:.1f}", flush=True)
+            saturated = float(np.mean(at_bound))
+            self.rows.append(dict(steps=self.num_timesteps, seconds=seconds, mean=mean, std=std, saturated=saturated))
+            print(
+                f"  {self.num_timesteps:>7} steps  {seconds:>7.0f} s  return {mean:8.1f} ± {std:.1f}"
+                f"  actions at a bound {saturated:.0%}",
+                flush=True,
+            )
         return True
 
 
 def random_policy_rows(eval_env, n_eval_episodes: int) -> list[dict]:
-    returns = []
+    returns, at_bound = [], []
+    low, high = eval_env.action_space.low, eval_env.action_space.high
     for episode in range(n_eval_episodes):
         eval_env.reset(seed=episode)
         done, total = False, 0.0
         while not done:
-            _, reward, terminated, truncated, _ = eval_env.step(eval_env.action_space.sample())
+            action = eval_env.action_space.sample()
+            at_bound.append(float(np.mean(np.abs(2.0 * (action - low) / (high - low) - 1.0) > 0.99)))
+            _, reward, terminated, truncated, _ = eval_env.step(action)
             total += float(reward)
             done = terminated or truncated
         returns.append(total)
-    return [dict(steps=0, seconds=0.0, mean=float(np.mean(returns)), std=float(np.std(returns)))]
+    mean, std = float(np.mean(returns)), float(np.std(returns))
+    return [dict(steps=0, seconds=0.0, mean=mean, std=std, saturated=float(np.mean(at_bound)))]
 
 
 def run(task: dict, algo: str, steps: int, eval_freq: int, n_eval_episodes: int, seed: int, hyperparams: dict) -> list[dict]:
@@ -138,7 +159,7 @@ def main() -> None:
         folder = args.out / args.task / f"{algo}{args.tag}"
         folder.mkdir(parents=True, exist_ok=True)
         with open(folder / "curve.csv", "w", newline="") as file:
-            writer = csv.DictWriter(file, fieldnames=["steps", "seconds", "mean", "std"])
+            writer = csv.DictWriter(file, fieldnames=["steps", "seconds", "mean", "std", "saturated"])
             writer.writeheader()
             writer.writerows(rows)
         last = rows[-1]
