@@ -3,10 +3,11 @@
 #   python -m sb3_dbd.zoo train --algo dbd --env sb3_dbd/cartpole-balance-video-train-v0 --conf-file zoo_configs/dbd_cpu.yml
 #
 # Same structure as zoo_configs/dbd.yml (one block per pixel env id), with small networks, batches of 16 sequences
-# of 16 steps, Dreamer v1's ratio of 1 update per 5 agent steps, and 25k agent steps (50k frames, 50 episodes).
-# One check (seed 0, cartpole-balance with training videos, ~20 min on 2 shared cores): held-out return 628, 240,
-# 424, 228, 333 at 5k..25k steps, against ~270 for random actions: it learns something, unstably. Not a replication
-# of the paper's numbers: use zoo_configs/dbd.yml on a GPU for that.
+# of 16 steps, 1 update per 4 agent steps, and 25k agent steps (50k frames, 50 episodes). Unlike the GPU configs the
+# actor has an entropy bonus and normalised returns, and faster actor/critic learning rates: with Dreamer v1's actor
+# the policy collapsed onto one saturated action within a few thousand updates (docs/benchmarks.md, "Learning
+# checks"). It does not yet learn cartpole reliably at this budget. Not a replication of the paper's numbers: use
+# zoo_configs/dbd.yml on a GPU for that.
 
 # Shared block (YAML anchor): every env id below merges it with `<<: *dbd-dmc-cpu`.
 sb3_dbd/cartpole-swingup-video-train-v0: &dbd-dmc-cpu
@@ -15,15 +16,17 @@ sb3_dbd/cartpole-swingup-video-train-v0: &dbd-dmc-cpu
   buffer_size: 25000                   # every transition of the run
   learning_starts: 1000                # 2000 frames of uniform random actions (2 episodes)
   train_freq: 100                      # every 200 frames
-  gradient_steps: 20                   # 1 update per 5 agent steps, as Dreamer v1
+  gradient_steps: 25                   # 1 update per 4 agent steps (Dreamer v1: 1 per 5)
   batch_size: 16
   sequence_length: 16                  # 16 x 16 states per update: 0.16 s on one CPU core (16 x 32: 0.42 s)
   imagination_horizon: 15
   gamma: 0.99
   td_lambda: 0.95
   learning_rate: !!float 6e-4
-  actor_learning_rate: !!float 8e-5
-  critic_learning_rate: !!float 8e-5
+  actor_learning_rate: !!float 2e-4    # Dreamer v1: 8e-5, too slow for 2.5e4 steps
+  critic_learning_rate: !!float 5e-4   # Dreamer v1: 8e-5
+  normalize_returns: true              # actor objective / max(1, return range), as DreamerV3
+  actor_entropy_coef: !!float 3e-2     # keeps the actor off a saturated constant action (docs/benchmarks.md)
   kl_free_nats: 3.0
   kl_coef: 1.0
   reward_coef: 1.0
