@@ -54,6 +54,15 @@ def test_round_trip_gives_identical_predictions_and_optimizers(tmp_path, algo):
     assert (loaded.bisim_coef, loaded.reconstruction_coef) == (model.bisim_coef, model.reconstruction_coef)
 
 
+def test_actor_options_and_return_scale_survive_the_round_trip(tmp_path):
+    model = trained(normalize_returns=True, actor_entropy_coef=0.01, return_scale_decay=0.5)
+    assert model.actor.return_scale.item() > 0
+    model.save(tmp_path / "model")
+    loaded = DBD.load(tmp_path / "model.zip", device="cpu")
+    assert th.equal(loaded.actor.return_scale, model.actor.return_scale)
+    assert (loaded.normalize_returns, loaded.actor_entropy_coef, loaded.return_scale_decay) == (True, 0.01, 0.5)
+
+
 def test_zip_holds_every_network_and_optimizer(tmp_path):
     trained().save(tmp_path / "model.zip")
     names = set(zipfile.ZipFile(tmp_path / "model.zip").namelist())
