@@ -398,7 +398,7 @@ class DBD(OffPolicyAlgorithm):
             returns = lambda_return(rewards, values, continues, self.td_lambda)  # [H, N]
             # Weight of state k: probability of still being in the episode, discounted (detached).
             weights = th.cumprod(th.cat([th.ones_like(continues[:1]), continues[:-1]]), dim=0).detach()
-            objective = returns / self._return_scale(returns) if self.normalize_returns else returns
+            objective = returns / self._update_return_scale(returns) if self.normalize_returns else returns
             entropy = -th.stack(log_probs)  # [H, N]
             if self.actor_entropy_coef > 0:
                 objective = objective + self.actor_entropy_coef * entropy
@@ -412,7 +412,7 @@ class DBD(OffPolicyAlgorithm):
             "actor_entropy": entropy.mean().detach(),
         }
 
-    def _return_scale(self, returns: th.Tensor) -> th.Tensor:
+    def _update_return_scale(self, returns: th.Tensor) -> th.Tensor:
         """Update the running 5–95% return range ``S`` with this batch and return ``max(1, S)`` (no gradient)."""
         scale = self.actor.return_scale
         scale.mul_(self.return_scale_decay).add_((1.0 - self.return_scale_decay) * return_range(returns))

@@ -196,4 +196,5 @@ def return_range(returns: th.Tensor, low: float = 0.05, high: float = 0.95) -> t
     if not 0.0 <= low < high <= 1.0:
         raise ValueError(f"Need 0 <= low < high <= 1, got low={low}, high={high}")
     flat = returns.detach().flatten().float()
-    return th.quantile(flat, high) - th.quantile(flat, low)
+    quantiles = th.quantile(flat, flat.new_tensor([low, high]))  # one sort for both quantiles
+    return quantiles[1] - quantiles[0]

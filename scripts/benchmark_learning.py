@@ -7,7 +7,7 @@
 
 Each run writes ``curve.csv`` (steps, wall-clock seconds, mean and std of the evaluation return, fraction of
 evaluation actions at a bound of the action space) under
-``--out/<task>/<algo>/`` and prints a summary line.
+``--out/<task>/<algo><tag>/`` and prints a summary line.
 
 Usage::
 
@@ -66,6 +66,11 @@ TASKS = {
 }
 
 
+def fraction_at_bound(scaled_actions: np.ndarray) -> float:
+    """:return: Fraction of the entries of actions scaled to ``[-1, 1]`` that lie at a bound (``|a| > 0.99``)."""
+    return float(np.mean(np.abs(scaled_actions) > 0.99))
+
+
 class CurveCallback(BaseCallback):
     """
     Evaluate every ``eval_freq`` steps and append a row to ``rows``, with the fraction of evaluation actions at the
@@ -82,8 +87,7 @@ class CurveCallback(BaseCallback):
             at_bound: list[float] = []
 
             def record_actions(locals_: dict, _globals: dict) -> None:
-                scaled = self.model.policy.scale_action(np.asarray(locals_["actions"]))
-                at_bound.append(float(np.mean(np.abs(scaled) > 0.99)))
+                at_bound.append(fraction_at_bound(self.model.policy.scale_action(np.asarray(locals_["actions"]))))
 
             mean, std = evaluate_policy(
                 self.model, self.eval_env, self.n_eval_episodes, deterministic=True, callback=record_actions
@@ -107,7 +111,7 @@ def random_policy_rows(eval_env, n_eval_episodes: int) -> list[dict]:
         done, total = False, 0.0
         while not done:
             action = eval_env.action_space.sample()
-            at_bound.append(float(np.mean(np.abs(2.0 * (action - low) / (high - low) - 1.0) > 0.99)))
+            at_bound.append(fraction_at_bound(2.0 * (action - low) / (high - low) - 1.0))
             _, reward, terminated, truncated, _ = eval_env.step(action)
             total += float(reward)
             done = terminated or truncated
