@@ -4,6 +4,7 @@ import io
 import os
 import pathlib
 import pickle
+import warnings
 import zipfile
 from collections import defaultdict
 from collections.abc import Iterator
@@ -17,12 +18,12 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
-from stable_baselines3.common.utils import update_learning_rate
+from stable_baselines3.common.utils import polyak_update, update_learning_rate
 from torch import nn
 from torch.nn import functional as F
 
 from sb3_dbd.buffers import SequenceReplayBuffer
-from sb3_dbd.losses import bisimulation_loss, kl_loss, lambda_return, return_range
+from sb3_dbd.losses import bisimulation_loss, kl_loss, lambda_return, return_range, symexp, symlog
 from sb3_dbd.policies import Actor, CnnPolicy, DBDPolicy, MlpPolicy, MultiInputPolicy
 from sb3_dbd.type_aliases import LatentState, RSSMState, SequenceReplayBufferSamples
 from sb3_dbd.world_model import WorldModel
@@ -105,6 +106,17 @@ class DBD(OffPolicyAlgorithm):
     :param normalize_returns: Divide the actor's objective by ``max(1, S)``, ``S`` a running average (decay
         ``return_scale_decay``) of the 5th–95th percentile range of the λ-returns (DreamerV3, Hafner et al. 2023).
     :param return_scale_decay: Decay of that running average (0.99).
+    :param tau: Polyak coefficient of the target critic that bootstraps the λ-returns, updated every
+        ``target_update_interval`` gradient steps: ``θ' ← τ·θ + (1 − τ)·θ'``. The default ``tau=1,
+        target_update_interval=1`` is Dreamer v1 (the critic bootstraps itself, no target network is evaluated);
+        DreamerV2 copies every 100 steps (``tau=1, target_update_interval=100``), SAC-style averaging is
+        ``tau=0.01, target_update_interval=1``.
+    :param target_update_interval: Gradient steps between target-critic updates (1).
+    :param symlog_values: The critic predicts ``symlog(V)`` and regresses onto ``symlog`` of the λ-returns (DreamerV3's
+        symlog prediction, Hafner et al. 2023). Without it (Dreamer v1) a freshly initialised critic needs many updates to
+        reach returns of a few hundred (Pendulum's are about −500), and the bootstrap is wrong until it does. Use it with
+        a target critic (``tau < 1``): bootstrapping through ``symexp`` of the critic being trained diverged on Pendulum
+        within 60 updates (docs/benchmarks.md), so that combination warns.
     :param exploration_noise: Std of the Gaussian noise added to actions in ``[-1, 1]`` when collecting (0.3).
     :param max_grad_norm: Global gradient-norm clip of each optimizer (100).
     :param replay_buffer_class: Replay buffer class (default :class:`SequenceReplayBuffer`).
@@ -157,6 +169,9 @@ class DBD(OffPolicyAlgorithm):
         actor_entropy_coef: float = 0.0,
         normalize_returns: bool = False,
         return_scale_decay: float = 0.99,
+        tau: float = 1.0,
+        target_update_interval: int = 1,
+        symlog_values: bool = False,
         exploration_noise: float = 0.3,
         max_grad_norm: float = 100.0,
         replay_buffer_class: type[ReplayBuffer] | None = None,
@@ -187,6 +202,7 @@ class DBD(OffPolicyAlgorithm):
             verbose=verbose,
             device=device,
             seed=seed,
+            tau=tau,
             sde_support=False,
             support_multi_env=True,
         )
@@ -210,6 +226,8 @@ class DBD(OffPolicyAlgorithm):
         self.actor_entropy_coef = actor_entropy_coef
         self.normalize_returns = normalize_returns
         self.return_scale_decay = return_scale_decay
+        self.target_update_interval = target_update_interval
+        self.symlog_values = symlog_values
         self.exploration_noise = exploration_noise
         self.max_grad_norm = max_grad_norm
         self._last_latent: LatentState | None = None
@@ -233,6 +251,16 @@ class DBD(OffPolicyAlgorithm):
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.bisim_gamma is not None and not 0.0 <= self.bisim_gamma < 1.0:
             raise ValueError(f"bisim_gamma must be in [0, 1) or None, got {self.bisim_gamma}")
+        if not 0.0 < self.tau <= 1.0:
+            raise ValueError(f"tau must be in (0, 1], got {self.tau}")
+        if self.target_update_interval < 1:
+            raise ValueError(f"target_update_interval must be >= 1, got {self.target_update_interval}")
+        if self.symlog_values and not self.uses_target_critic:
+            warnings.warn(
+                "symlog_values=True without a target critic can diverge (the critic bootstraps through its own symexp); "
+                "set tau < 1 (e.g. tau=0.02) or target_update_interval > 1",
+                stacklevel=3,
+            )
         if not 0.0 <= self.return_scale_decay < 1.0:
             raise ValueError(f"return_scale_decay must be in [0, 1), got {self.return_scale_decay}")
         if self.imagination_horizon < 1:
@@ -289,6 +317,12 @@ class DBD(OffPolicyAlgorithm):
         self.world_model = self.policy.world_model
         self.actor = self.policy.actor
         self.critic = self.policy.critic
+        self.critic_target = self.policy.critic_target
+
+    @property
+    def uses_target_critic(self) -> bool:
+        """Whether the λ-returns bootstrap from the target critic (``tau < 1`` or ``target_update_interval > 1``)."""
+        return self.tau < 1.0 or self.target_update_interval > 1
 
     # ------------------------------------------------------------------ world model
     def _world_model_losses(self, batch: SequenceReplayBufferSamples) -> tuple[dict[str, th.Tensor], RSSMState]:
@@ -377,6 +411,7 @@ class DBD(OffPolicyAlgorithm):
         frozen world model and critic) and the value regression onto the detached λ-returns (Dreamer eq. 7–8).
         With ``normalize_returns`` the returns are divided by ``max(1, S)`` in the actor loss, and with
         ``actor_entropy_coef`` the actor also maximises ``η·H[π]`` (single-sample estimate ``−log π(a)``).
+        The λ-returns bootstrap from the target critic when :attr:`uses_target_critic`, else from the critic.
         """
         deter = posterior.deter.detach().flatten(0, 1)  # [N, deter]
         stoch = posterior.stoch.detach().flatten(0, 1)  # [N, stoch]
@@ -390,7 +425,7 @@ class DBD(OffPolicyAlgorithm):
         with frozen(self.world_model, self.critic):
             features, _ = self.world_model.rssm.imagine(deter, stoch, act, self.imagination_horizon)  # [H+1, N, F]
             rewards = self.world_model.reward(features[1:])  # [H, N]
-            values = self.critic(features).squeeze(-1)  # [H+1, N]
+            values = self._value(self.critic_target if self.uses_target_critic else self.critic, features)  # [H+1, N]
             if self.world_model.continuation_head is not None:
                 continues = self.gamma * th.sigmoid(self.world_model.continuation_logits(features[1:]))
             else:
@@ -403,14 +438,20 @@ class DBD(OffPolicyAlgorithm):
             if self.actor_entropy_coef > 0:
                 objective = objective + self.actor_entropy_coef * entropy
             actor_loss = -(weights * objective).mean()
-        value_prediction = self.critic(features[:-1].detach()).squeeze(-1)  # [H, N]
-        value_loss = (weights * 0.5 * (value_prediction - returns.detach()).pow(2)).mean()
+        prediction = self.critic(features[:-1].detach()).squeeze(-1)  # [H, N], in symlog space with symlog_values
+        target = symlog(returns.detach()) if self.symlog_values else returns.detach()
+        value_loss = (weights * 0.5 * (prediction - target).pow(2)).mean()
         return {
             "actor_loss": actor_loss,
             "value_loss": value_loss,
             "imagined_return": returns[0].mean().detach(),
             "actor_entropy": entropy.mean().detach(),
         }
+
+    def _value(self, critic: nn.Module, features: th.Tensor) -> th.Tensor:
+        """:return: ``V(features)`` of ``critic`` (symexp of its output with ``symlog_values``), ``features.shape[:-1]``"""
+        output = critic(features).squeeze(-1)
+        return symexp(output) if self.symlog_values else output
 
     def _update_return_scale(self, returns: th.Tensor) -> th.Tensor:
         """Update the running 5–95% return range ``S`` with this batch and return ``max(1, S)`` (no gradient)."""
@@ -448,6 +489,8 @@ class DBD(OffPolicyAlgorithm):
         self.actor.optimizer.step()
         critic_grad_norm = self._step(self.critic.optimizer, self.critic, behavior["value_loss"])
         self.critic.optimizer.step()
+        if self.uses_target_critic and (self._n_updates + 1) % self.target_update_interval == 0:
+            polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
 
         metrics = {name: loss.detach() for name, loss in {**losses, **behavior}.items() if name != "kl_loss_clamped"}
         metrics.update(
@@ -537,7 +580,7 @@ class DBD(OffPolicyAlgorithm):
 
     # ------------------------------------------------------------------ persistence
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "world_model", "actor", "critic", "_last_latent"]
+        return [*super()._excluded_save_params(), "world_model", "actor", "critic", "critic_target", "_last_latent"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "world_model.optimizer", "actor.optimizer", "critic.optimizer"], []

@@ -57,6 +57,8 @@ def _sample_common(trial: optuna.Trial) -> None:
     trial.suggest_float("critic_learning_rate", 2e-5, 1e-3, log=True)
     trial.suggest_categorical("normalize_returns", [False, True])
     trial.suggest_categorical("actor_entropy_coef", [0.0, 3e-4, 3e-3, 3e-2])
+    trial.suggest_categorical("symlog_values", [False, True])
+    trial.suggest_categorical("tau", [1.0, 0.02])
     trial.suggest_float("reward_coef", 0.1, 1000.0, log=True)
     trial.suggest_categorical("kl_free_nats", [0.0, 1.0, 3.0, 5.0])
     trial.suggest_categorical("sequence_length", [16, 32, 50, 64])
@@ -67,7 +69,8 @@ def _sample_common(trial: optuna.Trial) -> None:
 def sample_dbd_params(trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
     """
     Search space of DBD: learning rates, ``bisim_coef``, ``reward_coef``, ``kl_free_nats``, ``sequence_length``,
-    ``imagination_horizon``, ``model_size``, and the actor's ``normalize_returns`` and ``actor_entropy_coef``.
+    ``imagination_horizon``, ``model_size``, the actor's ``normalize_returns`` and ``actor_entropy_coef``, and the
+    critic's ``symlog_values`` and ``tau`` (1: no target critic, 0.02: a slow one).
 
     :param trial: The Optuna trial.
     :param n_actions: Action dimension (unused).

@@ -15,6 +15,8 @@ __all__ = [
     "kl_loss",
     "lambda_return",
     "return_range",
+    "symexp",
+    "symlog",
     "tanh_gaussian_log_prob",
     "w2_diag_gaussian",
 ]
@@ -198,3 +200,24 @@ def return_range(returns: th.Tensor, low: float = 0.05, high: float = 0.95) -> t
     flat = returns.detach().flatten().float()
     quantiles = th.quantile(flat, flat.new_tensor([low, high]))  # one sort for both quantiles
     return quantiles[1] - quantiles[0]
+
+
+def symlog(x: th.Tensor) -> th.Tensor:
+    """
+    ``sign(x)·log(1 + |x|)`` (DreamerV3, Hafner et al. 2023, eq. 9): compresses large magnitudes so that a network
+    can regress onto returns of any scale; the inverse of :func:`symexp`.
+
+    :param x: Any shape.
+    :return: Same shape.
+    """
+    return th.sign(x) * th.log1p(x.abs())
+
+
+def symexp(x: th.Tensor) -> th.Tensor:
+    """
+    ``sign(x)·(exp(|x|) − 1)``, the inverse of :func:`symlog`.
+
+    :param x: Any shape.
+    :return: Same shape.
+    """
+    return th.sign(x) * th.expm1(x.abs())

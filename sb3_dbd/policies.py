@@ -86,8 +86,10 @@ class DBDPolicy(BasePolicy):
     """
     World-model policy of DBD and Dreamer. It owns the :class:`~sb3_dbd.world_model.WorldModel`, the
     actor and the critic (value network), each with its own Adam optimizer (``world_model.optimizer``,
-    ``actor.optimizer``, ``critic.optimizer``), and acts by filtering the RSSM posterior: the recurrent latent
-    ``(h, s, a_prev)`` is passed in and returned by :meth:`predict`, never kept on the policy.
+    ``actor.optimizer``, ``critic.optimizer``), plus ``critic_target``, a slowly updated copy of the critic that the
+    algorithm uses for the λ-return bootstrap when ``tau < 1`` or ``target_update_interval > 1``. It acts by
+    filtering the RSSM posterior: the recurrent latent ``(h, s, a_prev)`` is passed in and returned by
+    :meth:`predict`, never kept on the policy.
 
     Defaults are Dreamer v1's (Hafner et al. 2020, ``danijar/dreamer`` ``define_config``).
 
@@ -117,6 +119,7 @@ class DBDPolicy(BasePolicy):
     world_model: WorldModel
     actor: Actor
     critic: nn.Module
+    critic_target: nn.Module
 
     def __init__(
         self,
@@ -226,6 +229,9 @@ class DBDPolicy(BasePolicy):
         )
         self.actor = Actor(feature_dim, action_dim, sizes["actor"], self.activation_fn)
         self.critic = build_mlp(feature_dim, sizes["critic"], 1, self.activation_fn)
+        self.critic_target = build_mlp(feature_dim, sizes["critic"], 1, self.activation_fn)
+        self.critic_target.load_state_dict(self.critic.state_dict())
+        self.critic_target.requires_grad_(False)
         # Parameter lists are built in module order, so optimizer states map back exactly on load.
         self.world_model.optimizer = self.optimizer_class(  # type: ignore[assignment]
             self.world_model.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs

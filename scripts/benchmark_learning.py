@@ -5,9 +5,10 @@
 - ``cartpole-balance``: a small pixel config on ``sb3_dbd/cartpole-balance-video-train-v0``, evaluated on the
   held-out ``-video-test-`` distractors, next to a uniformly random policy measured in the same run.
 
-Each run writes ``curve.csv`` (steps, wall-clock seconds, mean and std of the evaluation return, fraction of
-evaluation actions at a bound of the action space) under
-``--out/<task>/<algo><tag>/`` and prints a summary line.
+Each run writes ``curve.csv`` under ``--out/<task>/<algo><tag>/`` and prints a summary line. Columns: steps,
+wall-clock seconds (not counting the evaluation of the sampling policy), mean and std of the return of the
+deterministic policy, the fraction of its actions at a bound of the action space, and mean and std of the return of
+the sampling policy (the one the actor is trained as).
 
 Usage::
 
@@ -94,10 +95,23 @@ class CurveCallback(BaseCallback):
             )
             seconds = time.perf_counter() - self.start
             saturated = float(np.mean(at_bound))
-            self.rows.append(dict(steps=self.num_timesteps, seconds=seconds, mean=mean, std=std, saturated=saturated))
+            # The sampling policy too (the one the actor is trained as), kept out of the wall-clock column.
+            stochastic_mean, stochastic_std = evaluate_policy(self.model, self.eval_env, self.n_eval_episodes)
+            self.start += time.perf_counter() - self.start - seconds
+            self.rows.append(
+                dict(
+                    steps=self.num_timesteps,
+                    seconds=seconds,
+                    mean=mean,
+                    std=std,
+                    saturated=saturated,
+                    stochastic_mean=stochastic_mean,
+                    stochastic_std=stochastic_std,
+                )
+            )
             print(
                 f"  {self.num_timesteps:>7} steps  {seconds:>7.0f} s  return {mean:8.1f} ± {std:.1f}"
-                f"  actions at a bound {saturated:.0%}",
+                f"  actions at a bound {saturated:.0%}  stochastic {stochastic_mean:8.1f} ± {stochastic_std:.1f}",
                 flush=True,
             )
         return True
@@ -117,7 +131,8 @@ def random_policy_rows(eval_env, n_eval_episodes: int) -> list[dict]:
             done = terminated or truncated
         returns.append(total)
     mean, std = float(np.mean(returns)), float(np.std(returns))
-    return [dict(steps=0, seconds=0.0, mean=mean, std=std, saturated=float(np.mean(at_bound)))]
+    saturated = float(np.mean(at_bound))
+    return [dict(steps=0, seconds=0.0, mean=mean, std=std, saturated=saturated, stochastic_mean=mean, stochastic_std=std)]
 
 
 def run(task: dict, algo: str, steps: int, eval_freq: int, n_eval_episodes: int, seed: int, hyperparams: dict) -> list[dict]:
@@ -163,7 +178,7 @@ def main() -> None:
         folder = args.out / args.task / f"{algo}{args.tag}"
         folder.mkdir(parents=True, exist_ok=True)
         with open(folder / "curve.csv", "w", newline="") as file:
-            writer = csv.DictWriter(file, fieldnames=["steps", "seconds", "mean", "std", "saturated"])
+            writer = csv.DictWriter(file, fieldnames=list(rows[0]))
             writer.writeheader()
             writer.writerows(rows)
         last = rows[-1]

@@ -1,3 +1,5 @@
+import math
+
 import pytest
 import torch as th
 
@@ -8,6 +10,8 @@ from sb3_dbd.losses import (
     kl_loss,
     lambda_return,
     return_range,
+    symexp,
+    symlog,
     tanh_gaussian_log_prob,
     w2_diag_gaussian,
 )
@@ -179,3 +183,11 @@ def test_return_range_is_the_spread_between_quantiles():
     assert return_range(returns.requires_grad_()).requires_grad is False
     with pytest.raises(ValueError, match="low < high"):
         return_range(returns, low=0.9, high=0.1)
+
+
+def test_symlog_values_and_inverse():
+    x = th.tensor([-(math.e**2 - 1), -1.0, 0.0, math.e - 1, 1e6])
+    expected = th.tensor([-2.0, -math.log(2.0), 0.0, 1.0, math.log1p(1e6)])
+    th.testing.assert_close(symlog(x), expected)
+    th.testing.assert_close(symexp(symlog(x)), x)
+    th.testing.assert_close(symexp(th.tensor([0.0, 1.0, -2.0])), th.tensor([0.0, math.e - 1, -(math.e**2 - 1)]))

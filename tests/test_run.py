@@ -9,6 +9,7 @@ from stable_baselines3.common.envs import FakeImageEnv, IdentityEnv, SimpleMulti
 from conftest import TINY_ALGO_KWARGS, TINY_POLICY_KWARGS
 from sb3_dbd import DBD, Dreamer
 from sb3_dbd.buffers import SequenceReplayBuffer
+from sb3_dbd.losses import symexp, symlog
 
 LOSS_KEYS = ["world_model_loss", "reward_loss", "kl_loss", "actor_loss", "value_loss", "imagined_return"]
 
@@ -122,6 +123,8 @@ def test_unsupported_spaces_raise_clear_errors():
         ({"td_lambda": 1.5}, "td_lambda"),
         ({"imagination_horizon": 0}, "imagination_horizon"),
         ({"replay_buffer_kwargs": {"sequence_length": 3}}, "sequence_length"),
+        ({"tau": 0.0}, "tau"),
+        ({"target_update_interval": 0}, "target_update_interval"),
     ],
 )
 def test_bad_hyperparameters_raise(kwargs, match):
@@ -218,3 +221,69 @@ def test_return_normalisation_and_entropy_bonus_enter_the_actor_loss_exactly():
     assert th.allclose(normalized["actor_loss"], plain["actor_loss"] / scale, rtol=1e-5)
     assert th.allclose(with_bonus["actor_loss"], normalized["actor_loss"] - 0.1 * normalized["actor_entropy"], rtol=1e-5)
     assert th.allclose(with_bonus["value_loss"], plain["value_loss"])  # the critic's target is never normalised
+
+
+def parameters(module):
+    return [p.detach().clone() for p in module.parameters()]
+
+
+def test_default_has_no_target_critic_dreamer_v1():
+    model = DBD("MlpPolicy", "Pendulum-v1", seed=0, **TINY_ALGO_KWARGS)
+    initial = parameters(model.critic_target)
+    model.learn(200)
+    assert not model.uses_target_critic
+    assert all(th.equal(a, b) for a, b in zip(parameters(model.critic_target), initial, strict=True))
+    assert not any(th.equal(a, b) for a, b in zip(parameters(model.critic), initial, strict=True))
+
+
+def test_polyak_target_critic_follows_the_critic_exactly():
+    model = DBD("MlpPolicy", "Pendulum-v1", seed=0, tau=0.25, **TINY_ALGO_KWARGS)
+    model.learn(120)
+    assert model.uses_target_critic
+    assert all(not p.requires_grad for p in model.critic_target.parameters())
+    target_before = parameters(model.critic_target)
+    model.train(gradient_steps=1, batch_size=4)
+    for target, critic, before in zip(parameters(model.critic_target), parameters(model.critic), target_before, strict=True):
+        th.testing.assert_close(target, 0.25 * critic + 0.75 * before)
+
+
+def test_hard_target_update_every_interval_and_bootstrap_uses_the_target():
+    model = DBD("MlpPolicy", "Pendulum-v1", seed=0, target_update_interval=2, **TINY_ALGO_KWARGS)
+    model.learn(110)  # one train() call: 2 gradient steps, so the target was copied once
+    assert model._n_updates == 2
+    assert all(th.equal(a, b) for a, b in zip(parameters(model.critic_target), parameters(model.critic), strict=True))
+    model.train(gradient_steps=1, batch_size=4)  # update 3: no copy
+    assert not any(th.equal(a, b) for a, b in zip(parameters(model.critic_target), parameters(model.critic), strict=True))
+    _, posterior = model._world_model_losses(model.replay_buffer.sample(4))
+    th.manual_seed(0)
+    with_target = model._behavior_losses(posterior)
+    model.target_update_interval = 1  # tau=1, interval=1: the critic bootstraps itself
+    th.manual_seed(0)
+    without_target = model._behavior_losses(posterior)
+    assert not th.allclose(with_target["imagined_return"], without_target["imagined_return"])
+    model.critic_target.load_state_dict(model.critic.state_dict())
+    model.target_update_interval = 2
+    th.manual_seed(0)
+    synced = model._behavior_losses(posterior)
+    th.testing.assert_close(synced["imagined_return"], without_target["imagined_return"])
+
+
+def test_symlog_critic_bootstraps_with_symexp_and_regresses_in_symlog_space():
+    kwargs = {**TINY_ALGO_KWARGS, "policy_kwargs": {**TINY_POLICY_KWARGS, "use_continuation": False}}
+    with pytest.warns(UserWarning, match="target critic"):
+        DBD("MlpPolicy", "Pendulum-v1", symlog_values=True, **kwargs)
+    model = DBD("MlpPolicy", "Pendulum-v1", seed=0, symlog_values=True, target_update_interval=1000, **kwargs)
+    model.learn(120)
+    model.imagination_horizon = 1  # returns = r_1 + γ·V(s_1), value loss over the start states only
+    _, posterior = model._world_model_losses(model.replay_buffer.sample(4))
+    th.manual_seed(0)
+    behavior = model._behavior_losses(posterior)
+    th.manual_seed(0)
+    start = posterior.deter.detach().flatten(0, 1), posterior.stoch.detach().flatten(0, 1)
+    features, _ = model.world_model.rssm.imagine(*start, lambda f: model.actor.sample(f)[0], 1)
+    with th.no_grad():
+        bootstrap = symexp(model.critic_target(features[1]).squeeze(-1))  # the target critic, inverted
+        returns = model.world_model.reward(features[1]) + model.gamma * bootstrap
+        expected_value_loss = (0.5 * (model.critic(features[0]).squeeze(-1) - symlog(returns)).pow(2)).mean()
+    th.testing.assert_close(behavior["imagined_return"], returns.mean())
+    th.testing.assert_close(behavior["value_loss"], expected_value_loss)

@@ -55,12 +55,16 @@ def test_round_trip_gives_identical_predictions_and_optimizers(tmp_path, algo):
 
 
 def test_actor_options_and_return_scale_survive_the_round_trip(tmp_path):
-    model = trained(normalize_returns=True, actor_entropy_coef=0.01, return_scale_decay=0.5)
+    model = trained(normalize_returns=True, actor_entropy_coef=0.01, return_scale_decay=0.5, tau=0.1)
     assert model.actor.return_scale.item() > 0
     model.save(tmp_path / "model")
     loaded = DBD.load(tmp_path / "model.zip", device="cpu")
     assert th.equal(loaded.actor.return_scale, model.actor.return_scale)
     assert (loaded.normalize_returns, loaded.actor_entropy_coef, loaded.return_scale_decay) == (True, 0.01, 0.5)
+    assert (loaded.tau, loaded.target_update_interval, loaded.uses_target_critic) == (0.1, 1, True)
+    for saved, restored in zip(model.critic_target.parameters(), loaded.critic_target.parameters(), strict=True):
+        assert th.equal(saved, restored)
+        assert not restored.requires_grad
 
 
 def test_zip_holds_every_network_and_optimizer(tmp_path):

@@ -26,7 +26,9 @@ sb3_dbd/cartpole-swingup-video-train-v0: &dbd-dmc-cpu
   actor_learning_rate: !!float 2e-4    # Dreamer v1: 8e-5, too slow for 2.5e4 steps
   critic_learning_rate: !!float 5e-4   # Dreamer v1: 8e-5
   normalize_returns: true              # actor objective / max(1, return range), as DreamerV3
-  actor_entropy_coef: !!float 3e-2     # keeps the actor off a saturated constant action (docs/benchmarks.md)
+  actor_entropy_coef: !!float 3e-3     # keeps the actor off a saturated constant action (docs/benchmarks.md)
+  symlog_values: true                  # critic regresses symlog(returns) (DreamerV3)
+  tau: 0.02                            # slow target critic bootstraps the returns (needed with symlog_values)
   kl_free_nats: 3.0
   kl_coef: 1.0
   reward_coef: 1.0
@@ -38,7 +40,7 @@ sb3_dbd/cartpole-swingup-video-train-v0: &dbd-dmc-cpu
   policy_kwargs: "dict(deter_size=64, stoch_size=16, rssm_hidden_size=64, hidden_size=64, cnn_depth=8, activation_fn=nn.ELU, use_continuation=False)"
   callback:
     - sb3_dbd.callbacks.HeldOutEvalCallback:
-        eval_freq: 5000                # agent steps
+        eval_freq: 2500                # agent steps
         n_eval_episodes: 2
         representation_metrics: true
         max_metric_samples: 500
