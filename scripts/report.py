@@ -24,6 +24,7 @@ import argparse
 import json
 import re
 import sys
+import textwrap
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -340,7 +341,9 @@ def _new_figure(n_panels: int, title: str) -> tuple[Figure, list]:
     axes = figure.subplots(nrows, ncols, squeeze=False).ravel().tolist()
     for extra in axes[n_panels:]:
         extra.set_visible(False)
-    figure.suptitle(title)
+    # Wrap each line of the title to the figure's width (about 10 characters per inch at the default font size).
+    width = int(10 * 5.0 * ncols)
+    figure.suptitle("\n".join(textwrap.fill(line, width) for line in title.split("\n")))
     return figure, axes[:n_panels]
 
 

@@ -178,6 +178,19 @@ def test_config_has_a_valid_block_per_pixel_env(name, tmp_path):
         env.close()
 
 
+@pytest.mark.parametrize("algo", ["dbd", "dreamer"])
+def test_cpu_config_has_a_pendulum_block(algo, tmp_path):
+    import rl_zoo3
+
+    manager, (hyperparams, _, callbacks, _) = zoo_hyperparameters(
+        REPO / "zoo_configs" / f"{algo}_cpu.yml", algo, "Pendulum-v1", tmp_path
+    )
+    assert manager.n_timesteps == 1e4 and hyperparams["policy"] == "MlpPolicy" and callbacks == []
+    model = rl_zoo3.ALGOS[algo](env=gym.make("Pendulum-v1"), **hyperparams)
+    assert model.symlog_values and model.uses_target_critic and model.tau == 0.02
+    assert (model.world_model.decoder is None) == (algo == "dbd") and model.policy.deter_size == 64
+
+
 def test_hybrid_is_dreamer_with_bisimulation():
     import rl_zoo3
 

@@ -4,10 +4,11 @@
 #
 # Same structure as zoo_configs/dbd.yml (one block per pixel env id), with small networks, batches of 16 sequences
 # of 16 steps, 1 update per 4 agent steps, and 25k agent steps (50k frames, 50 episodes). Unlike the GPU configs the
-# actor has an entropy bonus and normalised returns, and faster actor/critic learning rates: with Dreamer v1's actor
-# the policy collapsed onto one saturated action within a few thousand updates (docs/benchmarks.md, "Learning
-# checks"). It does not yet learn cartpole reliably at this budget. Not a replication of the paper's numbers: use
-# zoo_configs/dbd.yml on a GPU for that.
+# actor has an entropy bonus and normalised returns, the critic predicts symlog values and bootstraps from a slow
+# target critic, and the actor/critic learning rates are faster: with Dreamer v1's actor the policy collapsed onto one
+# saturated action within a few thousand updates (docs/benchmarks.md, "Learning checks"). It does not learn
+# cartpole at this budget yet (docs/results/cartpole-balance-cpu). Not a replication of the paper's numbers: use
+# zoo_configs/dbd.yml on a GPU for that. The Pendulum-v1 block at the end is for vector observations.
 
 # Shared block (YAML anchor): every env id below merges it with `<<: *dbd-dmc-cpu`.
 sb3_dbd/cartpole-swingup-video-train-v0: &dbd-dmc-cpu
@@ -104,3 +105,27 @@ sb3_dbd/cup-catch-video-test-v0:
 
 sb3_dbd/cup-catch-v0:
   <<: *dbd-dmc-cpu
+
+# Vector observations: MlpPolicy on Pendulum-v1, 1e4 agent steps (about 17 minutes on one CPU core). These are the
+# settings of `scripts/benchmark_learning.py pendulum` in docs/benchmarks.md ("Learning checks"), where the Dreamer
+# baseline reached -154 after 1e4 steps and DBD did not learn the task.
+Pendulum-v1:
+  n_timesteps: !!float 1e4
+  policy: MlpPolicy
+  buffer_size: 10000
+  learning_starts: 1000
+  train_freq: 200
+  gradient_steps: 100
+  batch_size: 32
+  sequence_length: 32
+  imagination_horizon: 15
+  learning_rate: !!float 1e-3
+  actor_learning_rate: !!float 3e-4
+  critic_learning_rate: !!float 1e-3
+  normalize_returns: true
+  actor_entropy_coef: !!float 3e-3
+  symlog_values: true
+  tau: 0.02
+  bisim_coef: 0.5                      # weight of the bisimulation loss (DBC: 0.5)
+  reconstruction_coef: 0.0             # no decoder
+  policy_kwargs: "dict(deter_size=64, stoch_size=16, rssm_hidden_size=64, hidden_size=64)"

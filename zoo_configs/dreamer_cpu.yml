@@ -96,3 +96,27 @@ sb3_dbd/cup-catch-video-test-v0:
 
 sb3_dbd/cup-catch-v0:
   <<: *dreamer-dmc-cpu
+
+# Vector observations: MlpPolicy on Pendulum-v1, 1e4 agent steps (about 17 minutes on one CPU core). These are the
+# settings of `scripts/benchmark_learning.py pendulum` in docs/benchmarks.md ("Learning checks"), where the Dreamer
+# baseline reached -154 after 1e4 steps and DBD did not learn the task.
+Pendulum-v1:
+  n_timesteps: !!float 1e4
+  policy: MlpPolicy
+  buffer_size: 10000
+  learning_starts: 1000
+  train_freq: 200
+  gradient_steps: 100
+  batch_size: 32
+  sequence_length: 32
+  imagination_horizon: 15
+  learning_rate: !!float 1e-3
+  actor_learning_rate: !!float 3e-4
+  critic_learning_rate: !!float 1e-3
+  normalize_returns: true
+  actor_entropy_coef: !!float 3e-3
+  symlog_values: true
+  tau: 0.02
+  reconstruction_coef: 1.0             # vector reconstruction (Gaussian NLL, unit variance)
+  bisim_coef: 0.0
+  policy_kwargs: "dict(deter_size=64, stoch_size=16, rssm_hidden_size=64, hidden_size=64)"
