@@ -106,9 +106,9 @@ sb3_dbd/cup-catch-video-test-v0:
 sb3_dbd/cup-catch-v0:
   <<: *dbd-dmc-cpu
 
-# Vector observations: MlpPolicy on Pendulum-v1, 1e4 agent steps (about 17 minutes on one CPU core). These are the
-# settings of `scripts/benchmark_learning.py pendulum` in docs/benchmarks.md ("Learning checks"), where the Dreamer
-# baseline reached -154 after 1e4 steps and DBD did not learn the task.
+# Vector observations: MlpPolicy on Pendulum-v1, 1e4 agent steps (17 to 31 minutes on the 2-core CPU, depending on
+# load). These are the settings of `scripts/benchmark_learning.py pendulum` in docs/benchmarks.md ("Learning checks"),
+# where the Dreamer baseline reached -154 and -134 (two seeds) after 1e4 steps and DBD did not learn the task.
 Pendulum-v1:
   n_timesteps: !!float 1e4
   policy: MlpPolicy
