@@ -8,7 +8,8 @@
 Each run writes ``curve.csv`` under ``--out/<task>/<algo><tag>/`` and prints a summary line. Columns: steps,
 wall-clock seconds (not counting the evaluation of the sampling policy), mean and std of the return of the
 deterministic policy, the fraction of its actions at a bound of the action space, and mean and std of the return of
-the sampling policy (the one the actor is trained as).
+the sampling policy (the one the actor is trained as), and for DBD/Dreamer on vector observations ``probe_r2``: the
+held-out R² of a linear map from the model state ``[h, s]`` to the observation, over the deterministic evaluation.
 
 Usage::
 
@@ -32,6 +33,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 
 import sb3_dbd  # noqa: F401  (registers the pixel env ids)
 from sb3_dbd import DBD, Dreamer
+from sb3_dbd.metrics import linear_probe_r2
 
 PENDULUM_KWARGS = dict(
     learning_starts=1000,
@@ -86,15 +88,23 @@ class CurveCallback(BaseCallback):
     def _on_step(self) -> bool:
         if self.num_timesteps % self.eval_freq == 0:
             at_bound: list[float] = []
+            latents: list[np.ndarray] = []
+            observations: list[np.ndarray] = []
 
             def record_actions(locals_: dict, _globals: dict) -> None:
                 at_bound.append(fraction_at_bound(self.model.policy.scale_action(np.asarray(locals_["actions"]))))
+                if isinstance(self.model, DBD) and locals_["i"] == 0:  # once per step: the posterior after obs
+                    latents.append(np.concatenate([locals_["states"][0][0], locals_["states"][1][0]]))
+                    observations.append(np.asarray(locals_["observations"][0], dtype=np.float64).ravel())
 
             mean, std = evaluate_policy(
                 self.model, self.eval_env, self.n_eval_episodes, deterministic=True, callback=record_actions
             )
             seconds = time.perf_counter() - self.start
             saturated = float(np.mean(at_bound))
+            # How linearly the model state [h, s] encodes a vector observation (the true state of Pendulum).
+            is_vector = bool(latents) and len(observations[0]) < 64
+            probe = linear_probe_r2(np.stack(latents), np.stack(observations)) if is_vector else np.nan
             # The sampling policy too (the one the actor is trained as), kept out of the wall-clock column.
             stochastic_mean, stochastic_std = evaluate_policy(self.model, self.eval_env, self.n_eval_episodes)
             self.start += time.perf_counter() - self.start - seconds
@@ -107,11 +117,13 @@ class CurveCallback(BaseCallback):
                     saturated=saturated,
                     stochastic_mean=stochastic_mean,
                     stochastic_std=stochastic_std,
+                    probe_r2=probe,
                 )
             )
             print(
                 f"  {self.num_timesteps:>7} steps  {seconds:>7.0f} s  return {mean:8.1f} ± {std:.1f}"
-                f"  actions at a bound {saturated:.0%}  stochastic {stochastic_mean:8.1f} ± {stochastic_std:.1f}",
+                f"  actions at a bound {saturated:.0%}  stochastic {stochastic_mean:8.1f} ± {stochastic_std:.1f}"
+                f"  probe R² {probe:.3f}",
                 flush=True,
             )
         return True
@@ -132,7 +144,18 @@ def random_policy_rows(eval_env, n_eval_episodes: int) -> list[dict]:
         returns.append(total)
     mean, std = float(np.mean(returns)), float(np.std(returns))
     saturated = float(np.mean(at_bound))
-    return [dict(steps=0, seconds=0.0, mean=mean, std=std, saturated=saturated, stochastic_mean=mean, stochastic_std=std)]
+    return [
+        dict(
+            steps=0,
+            seconds=0.0,
+            mean=mean,
+            std=std,
+            saturated=saturated,
+            stochastic_mean=mean,
+            stochastic_std=std,
+            probe_r2=np.nan,
+        )
+    ]
 
 
 def run(task: dict, algo: str, steps: int, eval_freq: int, n_eval_episodes: int, seed: int, hyperparams: dict) -> list[dict]:
