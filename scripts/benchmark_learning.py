@@ -84,6 +84,11 @@ class CurveCallback(BaseCallback):
         super().__init__()
         self.eval_env, self.eval_freq, self.n_eval_episodes, self.rows = eval_env, eval_freq, n_eval_episodes, rows
         self.start = time.perf_counter()
+        self.probe_latents = False
+
+    def _init_callback(self) -> None:
+        # Probe the model state of DBD/Dreamer on vector observations only (for images there is no state to probe).
+        self.probe_latents = isinstance(self.model, DBD) and len(self.eval_env.observation_space.shape) == 1
 
     def _on_step(self) -> bool:
         if self.num_timesteps % self.eval_freq == 0:
@@ -93,21 +98,21 @@ class CurveCallback(BaseCallback):
 
             def record_actions(locals_: dict, _globals: dict) -> None:
                 at_bound.append(fraction_at_bound(self.model.policy.scale_action(np.asarray(locals_["actions"]))))
-                if isinstance(self.model, DBD) and locals_["i"] == 0:  # once per step: the posterior after obs
+                if self.probe_latents and locals_["i"] == 0:  # once per step: the posterior after obs
                     latents.append(np.concatenate([locals_["states"][0][0], locals_["states"][1][0]]))
                     observations.append(np.asarray(locals_["observations"][0], dtype=np.float64).ravel())
 
             mean, std = evaluate_policy(
                 self.model, self.eval_env, self.n_eval_episodes, deterministic=True, callback=record_actions
             )
-            seconds = time.perf_counter() - self.start
+            now = time.perf_counter()
+            seconds = now - self.start
             saturated = float(np.mean(at_bound))
             # How linearly the model state [h, s] encodes a vector observation (the true state of Pendulum).
-            is_vector = bool(latents) and len(observations[0]) < 64
-            probe = linear_probe_r2(np.stack(latents), np.stack(observations)) if is_vector else np.nan
-            # The sampling policy too (the one the actor is trained as), kept out of the wall-clock column.
+            probe = linear_probe_r2(np.stack(latents), np.stack(observations)) if self.probe_latents else np.nan
+            # The sampling policy too (the one the actor is trained as).
             stochastic_mean, stochastic_std = evaluate_policy(self.model, self.eval_env, self.n_eval_episodes)
-            self.start += time.perf_counter() - self.start - seconds
+            self.start += time.perf_counter() - now  # the probe and this evaluation are kept out of the wall-clock
             self.rows.append(
                 dict(
                     steps=self.num_timesteps,
