@@ -1,11 +1,14 @@
-"""Training callbacks: evaluation on held-out distractors, and a CSV copy of the training log.
+"""Training callbacks: evaluation on held-out distractors, the world model's open-loop error, and a CSV copy of
+the training log.
 
-Both can be listed under ``callback:`` in an rl_zoo3 YAML file::
+All can be listed under ``callback:`` in an rl_zoo3 YAML file::
 
     callback:
       - sb3_dbd.callbacks.HeldOutEvalCallback:
           eval_freq: 10000
           n_eval_episodes: 10
+      - sb3_dbd.callbacks.OpenLoopErrorCallback:
+          eval_freq: 10000
 """
 
 from __future__ import annotations
@@ -30,8 +33,9 @@ from stable_baselines3.common.vec_env import (
 )
 
 from sb3_dbd.evaluation import LATENT_FEATURES, EvaluationResults, evaluate, heldout_env_id, representation_metrics
+from sb3_dbd.open_loop import open_loop_error
 
-__all__ = ["HeldOutEvalCallback", "ProgressCSVCallback", "training_env_id"]
+__all__ = ["HeldOutEvalCallback", "OpenLoopErrorCallback", "ProgressCSVCallback", "training_env_id"]
 
 
 def training_env_id(env: VecEnv) -> str | None:
@@ -260,6 +264,50 @@ class HeldOutEvalCallback(EventCallback):
             discounted_results=np.asarray(self.evaluations_discounted),
             ep_lengths=np.asarray(self.evaluations_length),
         )
+
+
+class OpenLoopErrorCallback(BaseCallback):
+    """
+    Every ``eval_freq`` steps (once learning has started), log the world model's open-loop prediction error on
+    windows of the replay buffer (:func:`~sb3_dbd.open_loop.open_loop_error`), averaged over the horizon:
+
+    - ``model/open_loop_reward_error``: mean ``|r̂ − r|`` of the prior rolled forward under the recorded actions,
+    - ``model/filtered_reward_error``: the same for the posterior (every observation seen),
+    - ``model/reward_spread``: mean ``|r − mean(r)|``, the error of predicting the average reward everywhere,
+    - ``model/open_loop_latent_error``: distance of the prior mean from the posterior mean at the last step,
+      relative to the distance between random states (about 1 or more: imagination has lost track of the state).
+
+    :param eval_freq: Agent steps (calls of the callback) between two measurements.
+    :param n_windows: Sequences drawn from the replay buffer per measurement.
+    :param context: Observations filtered before each open-loop rollout.
+    :param horizon: Open-loop steps (default: the model's ``imagination_horizon``).
+
+    The measurement leaves the global random state as it was, so training goes on exactly as without the callback.
+    """
+
+    def __init__(
+        self, eval_freq: int = 10_000, n_windows: int = 64, context: int = 5, horizon: int | None = None, verbose: int = 0
+    ):
+        super().__init__(verbose)
+        if eval_freq < 1:
+            raise ValueError(f"eval_freq must be at least 1, got {eval_freq}")
+        self.eval_freq = eval_freq
+        self.n_windows = n_windows
+        self.context = context
+        self.horizon = horizon
+
+    def _init_callback(self) -> None:
+        if not hasattr(self.model, "world_model"):
+            raise TypeError(f"OpenLoopErrorCallback needs a DBD or Dreamer model, got {type(self.model).__name__}")
+
+    def _on_step(self) -> bool:
+        if self.n_calls % self.eval_freq == 0 and self.num_timesteps > self.model.learning_starts:
+            errors = open_loop_error(self.model, self.n_windows, self.context, self.horizon)
+            self.logger.record("model/open_loop_reward_error", float(errors.open_loop_reward.mean()))
+            self.logger.record("model/filtered_reward_error", float(errors.filtered_reward.mean()))
+            self.logger.record("model/reward_spread", float(errors.reward_spread.mean()))
+            self.logger.record("model/open_loop_latent_error", float(errors.latent[-1]))
+        return True
 
 
 class ProgressCSVCallback(BaseCallback):

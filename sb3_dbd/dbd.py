@@ -33,6 +33,8 @@ __all__ = ["DBD", "Dreamer"]
 SelfDBD = TypeVar("SelfDBD", bound="DBD")
 
 BISIM_PAIRINGS = ("same_action", "own_action")
+#: Latent the bisimulation loss regularises: the posterior sample (the paper) or the posterior mean.
+BISIM_LATENTS = ("sample", "mean")
 
 
 @contextmanager
@@ -89,6 +91,11 @@ class DBD(OffPolicyAlgorithm):
     :param gradient_steps: Gradient steps per update (100); -1 means as many as steps collected.
     :param kl_free_nats: Free nats: floor of the batch-mean KL(posterior ‖ prior) (3.0).
     :param kl_coef: Weight of the KL term (1.0).
+    :param kl_balance: KL balancing ``α`` (DreamerV2): the prior is trained toward the posterior with weight ``α``
+        and the posterior toward the prior with ``1 − α``; 0.5 (default) is Dreamer v1's plain KL. Without a decoder
+        the posterior carries few nats, the batch-mean KL stays under the free nats, and the prior, which
+        imagination rolls forward, then gets no gradient at all (docs/benchmarks.md): with ``kl_balance=0.8`` and
+        small ``kl_free_nats`` it keeps tracking the posterior.
     :param reward_coef: Weight of the reward negative log-likelihood (1.0).
     :param bisim_coef: Weight of the bisimulation loss (0.5, the weight used by DBC).
     :param reconstruction_coef: Weight of the observation reconstruction loss; 0 for DBD (no decoder is built),
@@ -100,6 +107,12 @@ class DBD(OffPolicyAlgorithm):
         contract (``train/latent_l1_norm`` falls, ``train/reward_loss`` rises); a smaller value such as 0.9 weighs
         rewards more, as the separate ``c_R``/``c_T`` weights of later bisimulation work do (Kemertas &
         Aumentado-Armstrong 2021, "Towards Robust Bisimulation Metric Learning").
+    :param bisim_latent: Which latent the bisimulation loss regularises: ``"sample"`` (default, the paper and the
+        issue's eq. 3: the reparameterised posterior sample ``s_t``) or ``"mean"`` (the posterior mean). The sample
+        carries the posterior noise, whose std is at least ``min_std`` (0.1), so ``E‖s − s'‖₁ ≥ Z·2·0.1/√π ≈ 0.113·Z``
+        even for identical states; where the metric is smaller than that (with ``c_T = 0.99`` and rewards of a few
+        units) the loss can only shrink the distances between the means, and the latents collapse
+        (docs/benchmarks.md). On the mean the loss shapes the geometry it is meant to and the KL keeps the noise small.
     :param actor_entropy_coef: Weight ``η`` of an entropy bonus on the actor (0: Dreamer v1 has none). It keeps the
         tanh-Gaussian from collapsing onto a saturated action; use it with ``normalize_returns`` so that ``η`` does
         not depend on the reward scale (DreamerV3 uses ``η = 3e-4``).
@@ -161,11 +174,13 @@ class DBD(OffPolicyAlgorithm):
         gradient_steps: int = 100,
         kl_free_nats: float = 3.0,
         kl_coef: float = 1.0,
+        kl_balance: float = 0.5,
         reward_coef: float = 1.0,
         bisim_coef: float = 0.5,
         reconstruction_coef: float = 0.0,
         bisim_pairing: str = "same_action",
         bisim_gamma: float | None = None,
+        bisim_latent: str = "sample",
         actor_entropy_coef: float = 0.0,
         normalize_returns: bool = False,
         return_scale_decay: float = 0.99,
@@ -218,11 +233,13 @@ class DBD(OffPolicyAlgorithm):
         self.td_lambda = td_lambda
         self.kl_free_nats = kl_free_nats
         self.kl_coef = kl_coef
+        self.kl_balance = kl_balance
         self.reward_coef = reward_coef
         self.bisim_coef = bisim_coef
         self.reconstruction_coef = reconstruction_coef
         self.bisim_pairing = bisim_pairing
         self.bisim_gamma = bisim_gamma
+        self.bisim_latent = bisim_latent
         self.actor_entropy_coef = actor_entropy_coef
         self.normalize_returns = normalize_returns
         self.return_scale_decay = return_scale_decay
@@ -238,6 +255,8 @@ class DBD(OffPolicyAlgorithm):
     def _check_hyperparameters(self) -> None:
         if self.bisim_pairing not in BISIM_PAIRINGS:
             raise ValueError(f"bisim_pairing must be one of {BISIM_PAIRINGS}, got {self.bisim_pairing!r}")
+        if self.bisim_latent not in BISIM_LATENTS:
+            raise ValueError(f"bisim_latent must be one of {BISIM_LATENTS}, got {self.bisim_latent!r}")
         for name in (
             "kl_coef",
             "reward_coef",
@@ -249,6 +268,8 @@ class DBD(OffPolicyAlgorithm):
         ):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not 0.0 <= self.kl_balance <= 1.0:
+            raise ValueError(f"kl_balance must be in [0, 1], got {self.kl_balance}")
         if self.bisim_gamma is not None and not 0.0 <= self.bisim_gamma < 1.0:
             raise ValueError(f"bisim_gamma must be in [0, 1) or None, got {self.bisim_gamma}")
         if not 0.0 < self.tau <= 1.0:
@@ -340,7 +361,7 @@ class DBD(OffPolicyAlgorithm):
         reward_error = 0.5 * (self.world_model.reward(features) - batch.rewards).pow(2)
         losses = {"reward_loss": (reward_error * valid).sum() / valid.sum().clamp(min=1.0)}
         losses["kl_loss_clamped"], losses["kl_loss"] = kl_loss(
-            posterior.mean, posterior.std, prior_mean, prior_std, self.kl_free_nats
+            posterior.mean, posterior.std, prior_mean, prior_std, self.kl_free_nats, self.kl_balance
         )
         if self.world_model.continuation_head is not None:
             logits = self.world_model.continuation_logits(features)
@@ -364,7 +385,8 @@ class DBD(OffPolicyAlgorithm):
         Gaussian is the prior ``p(s_{t+1} | f(h_t, s_t, a_t))``.
         """
         has_next = batch.is_first[:, 1:] == 0  # [B, T-1]
-        latent = posterior.stoch[:, :-1][has_next]  # [N, Z]
+        stoch = posterior.stoch[:, :-1][has_next]  # [N, Z]: the state the dynamics continue from
+        latent = stoch if self.bisim_latent == "sample" else posterior.mean[:, :-1][has_next]  # what is regularised
         reward = batch.rewards[:, 1:][has_next]  # [N]
         action = batch.actions[:, 1:][has_next]  # [N, A]: a_t, stored with o_{t+1}
         next_mean, next_std = prior_mean[:, 1:][has_next], prior_std[:, 1:][has_next]
@@ -373,7 +395,7 @@ class DBD(OffPolicyAlgorithm):
             with th.no_grad():
                 rssm = self.world_model.rssm
                 deter = posterior.deter[:, :-1][has_next]
-                partner_deter = rssm.transition(deter[permutation], latent[permutation], action)
+                partner_deter = rssm.transition(deter[permutation], stoch[permutation], action)
                 partner_next_mean, partner_next_std = rssm.prior(partner_deter)
         else:
             partner_next_mean, partner_next_std = next_mean[permutation], next_std[permutation]

@@ -61,6 +61,7 @@ def _sample_common(trial: optuna.Trial) -> None:
     trial.suggest_categorical("tau", [1.0, 0.02])
     trial.suggest_float("reward_coef", 0.1, 1000.0, log=True)
     trial.suggest_categorical("kl_free_nats", [0.0, 1.0, 3.0, 5.0])
+    trial.suggest_categorical("kl_balance", [0.5, 0.8])
     trial.suggest_categorical("sequence_length", [16, 32, 50, 64])
     trial.suggest_categorical("imagination_horizon", [5, 10, 15, 20])
     trial.suggest_categorical("model_size", list(MODEL_SIZES))
@@ -68,9 +69,9 @@ def _sample_common(trial: optuna.Trial) -> None:
 
 def sample_dbd_params(trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
     """
-    Search space of DBD: learning rates, ``bisim_coef``, ``reward_coef``, ``kl_free_nats``, ``sequence_length``,
-    ``imagination_horizon``, ``model_size``, the actor's ``normalize_returns`` and ``actor_entropy_coef``, and the
-    critic's ``symlog_values`` and ``tau`` (1: no target critic, 0.02: a slow one).
+    Search space of DBD: learning rates, ``bisim_coef``, ``bisim_latent``, ``reward_coef``, ``kl_free_nats``,
+    ``kl_balance``, ``sequence_length``, ``imagination_horizon``, ``model_size``, the actor's ``normalize_returns`` and
+    ``actor_entropy_coef``, and the critic's ``symlog_values`` and ``tau`` (1: no target critic, 0.02: a slow one).
 
     :param trial: The Optuna trial.
     :param n_actions: Action dimension (unused).
@@ -80,6 +81,7 @@ def sample_dbd_params(trial: optuna.Trial, n_actions: int, n_envs: int, addition
     """
     _sample_common(trial)
     trial.suggest_float("bisim_coef", 0.01, 10.0, log=True)
+    trial.suggest_categorical("bisim_latent", ["sample", "mean"])
     return convert_dbd_params(trial.params)
 
 
@@ -110,6 +112,7 @@ def sample_hybrid_params(trial: optuna.Trial, n_actions: int, n_envs: int, addit
     """
     _sample_common(trial)
     trial.suggest_float("bisim_coef", 0.01, 10.0, log=True)
+    trial.suggest_categorical("bisim_latent", ["sample", "mean"])
     trial.suggest_float("reconstruction_coef", 0.1, 10.0, log=True)
     return convert_dbd_params(trial.params)
 

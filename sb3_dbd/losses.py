@@ -120,23 +120,41 @@ def kl_loss(
     prior_mean: th.Tensor,
     prior_std: th.Tensor,
     free_nats: float,
+    balance: float = 0.5,
 ) -> tuple[th.Tensor, th.Tensor]:
     """
     KL(posterior ‖ prior) term of the ELBO (DBD eq. 1), summed over latent dimensions and averaged over
     the batch, with Dreamer-v1 free nats: the *batch mean* is clamped from below at ``free_nats``, so no
     gradient flows while the model already spends fewer nats than that.
 
+    With ``balance = α ≠ 0.5`` the term is DreamerV2's KL balancing (Hafner et al. 2021, "Mastering Atari with
+    Discrete World Models", §2.2), ``α·max(KL(sg(q) ‖ p), F) + (1 − α)·max(KL(q ‖ sg(p)), F)``: the same value,
+    but the prior is trained toward the posterior with weight ``α`` and the posterior regularised toward the prior
+    with weight ``1 − α`` (DreamerV2 uses ``α = 0.8``). ``α = 0.5`` is the plain KL (Dreamer v1).
+
     :param posterior_mean: Posterior means, shape ``(..., Z)``.
     :param posterior_std: Posterior standard deviations, shape ``(..., Z)``.
     :param prior_mean: Prior means, shape ``(..., Z)``.
     :param prior_std: Prior standard deviations, shape ``(..., Z)``.
-    :param free_nats: The floor on the batch-mean KL.
+    :param free_nats: The floor ``F`` on the batch-mean KL.
+    :param balance: Weight ``α`` of the prior's side, in ``[0, 1]`` (0.5: plain KL).
     :return: ``(loss, kl)``: the clamped loss and the unclamped batch-mean KL (for logging), both scalars.
     """
     for name, tensor in (("posterior_std", posterior_std), ("prior_mean", prior_mean), ("prior_std", prior_std)):
         _check_same_shape("posterior_mean", posterior_mean, name, tensor)
-    kl = kl_divergence(Normal(posterior_mean, posterior_std), Normal(prior_mean, prior_std)).sum(dim=-1).mean()
-    return th.clamp(kl, min=free_nats), kl
+    if not 0.0 <= balance <= 1.0:
+        raise ValueError(f"`balance` must be in [0, 1], got {balance}")
+
+    def mean_kl(post_mean, post_std, pri_mean, pri_std) -> th.Tensor:
+        return kl_divergence(Normal(post_mean, post_std), Normal(pri_mean, pri_std)).sum(dim=-1).mean()
+
+    kl = mean_kl(posterior_mean, posterior_std, prior_mean, prior_std)
+    if balance == 0.5:
+        return th.clamp(kl, min=free_nats), kl
+    prior_side = mean_kl(posterior_mean.detach(), posterior_std.detach(), prior_mean, prior_std)
+    posterior_side = mean_kl(posterior_mean, posterior_std, prior_mean.detach(), prior_std.detach())
+    loss = balance * th.clamp(prior_side, min=free_nats) + (1.0 - balance) * th.clamp(posterior_side, min=free_nats)
+    return loss, kl.detach()
 
 
 def lambda_return(

@@ -10,6 +10,10 @@ wall-clock seconds (not counting the evaluation of the sampling policy), mean an
 deterministic policy, the fraction of its actions at a bound of the action space, and mean and std of the return of
 the sampling policy (the one the actor is trained as), and for DBD/Dreamer on vector observations ``probe_r2``: the
 held-out R² of a linear map from the model state ``[h, s]`` to the observation, over the deterministic evaluation.
+For DBD/Dreamer also the world model's open-loop error on 256 replayed windows (``sb3_dbd.open_loop``), averaged
+over the imagination horizon: ``open_loop_reward_error`` (prior rolled forward under the recorded actions),
+``filtered_reward_error`` (posterior), ``reward_spread`` (error of predicting the average reward), and
+``open_loop_latent_error`` (distance of the prior from the posterior after the last step, relative to random pairs).
 
 Usage::
 
@@ -34,6 +38,9 @@ from stable_baselines3.common.evaluation import evaluate_policy
 import sb3_dbd  # noqa: F401  (registers the pixel env ids)
 from sb3_dbd import DBD, Dreamer
 from sb3_dbd.metrics import linear_probe_r2
+from sb3_dbd.open_loop import open_loop_error
+
+OPEN_LOOP_COLUMNS = ("open_loop_reward_error", "filtered_reward_error", "reward_spread", "open_loop_latent_error")
 
 PENDULUM_KWARGS = dict(
     learning_starts=1000,
@@ -112,6 +119,7 @@ class CurveCallback(BaseCallback):
             probe = linear_probe_r2(np.stack(latents), np.stack(observations)) if self.probe_latents else np.nan
             # The sampling policy too (the one the actor is trained as).
             stochastic_mean, stochastic_std = evaluate_policy(self.model, self.eval_env, self.n_eval_episodes)
+            model_errors = self._open_loop_errors()
             self.start += time.perf_counter() - now  # the probe and this evaluation are kept out of the wall-clock
             self.rows.append(
                 dict(
@@ -123,15 +131,28 @@ class CurveCallback(BaseCallback):
                     stochastic_mean=stochastic_mean,
                     stochastic_std=stochastic_std,
                     probe_r2=probe,
+                    **model_errors,
                 )
             )
             print(
                 f"  {self.num_timesteps:>7} steps  {seconds:>7.0f} s  return {mean:8.1f} ± {std:.1f}"
                 f"  actions at a bound {saturated:.0%}  stochastic {stochastic_mean:8.1f} ± {stochastic_std:.1f}"
-                f"  probe R² {probe:.3f}",
+                f"  probe R² {probe:.3f}  open-loop reward error {model_errors['open_loop_reward_error']:.2f}"
+                f" (posterior {model_errors['filtered_reward_error']:.2f}, spread {model_errors['reward_spread']:.2f})",
                 flush=True,
             )
         return True
+
+    def _open_loop_errors(self) -> dict[str, float]:
+        if not isinstance(self.model, DBD) or self.num_timesteps <= self.model.learning_starts:
+            return dict.fromkeys(OPEN_LOOP_COLUMNS, np.nan)
+        errors = open_loop_error(self.model, n_windows=256)
+        return dict(
+            open_loop_reward_error=float(errors.open_loop_reward.mean()),
+            filtered_reward_error=float(errors.filtered_reward.mean()),
+            reward_spread=float(errors.reward_spread.mean()),
+            open_loop_latent_error=float(errors.latent[-1]),
+        )
 
 
 def random_policy_rows(eval_env, n_eval_episodes: int) -> list[dict]:
@@ -159,6 +180,7 @@ def random_policy_rows(eval_env, n_eval_episodes: int) -> list[dict]:
             stochastic_mean=mean,
             stochastic_std=std,
             probe_r2=np.nan,
+            **dict.fromkeys(OPEN_LOOP_COLUMNS, np.nan),
         )
     ]
 

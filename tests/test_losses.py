@@ -124,6 +124,36 @@ def test_kl_loss_has_no_gradient_below_free_nats():
     assert th.all(mean.grad == 0)
 
 
+def _kl_gradients(balance, free_nats):
+    posterior_mean = th.zeros(4, 2, requires_grad=True)
+    prior_mean = th.full((4, 2), 3.0, requires_grad=True)
+    loss, kl = kl_loss(posterior_mean, th.ones(4, 2), prior_mean, th.ones(4, 2), free_nats=free_nats, balance=balance)
+    loss.backward()
+    return loss, kl, posterior_mean.grad, prior_mean.grad
+
+
+@pytest.mark.parametrize("balance", [0.0, 0.8, 1.0])
+def test_kl_balance_splits_the_gradient(balance):
+    # KL = 0.5·Σ(μq − μp)² = 9 per row. Plain KL: d/dμq = (μq − μp)/4 = −0.75 per entry (batch mean of 4), d/dμp = +0.75.
+    loss, kl, posterior_grad, prior_grad = _kl_gradients(balance, free_nats=1.0)
+    assert loss.item() == pytest.approx(9.0) and kl.item() == pytest.approx(9.0)
+    th.testing.assert_close(posterior_grad, th.full((4, 2), -0.75 * (1.0 - balance)))
+    th.testing.assert_close(prior_grad, th.full((4, 2), 0.75 * balance))
+    # under the free nats neither side is trained
+    loss, _, posterior_grad, prior_grad = _kl_gradients(balance, free_nats=10.0)
+    assert loss.item() == pytest.approx(10.0)
+    assert th.all(posterior_grad == 0) and th.all(prior_grad == 0)
+
+
+def test_kl_balance_one_half_is_the_plain_kl():
+    loss, _, posterior_grad, prior_grad = _kl_gradients(0.5, free_nats=1.0)
+    assert loss.item() == pytest.approx(9.0)
+    th.testing.assert_close(posterior_grad, th.full((4, 2), -0.75))
+    th.testing.assert_close(prior_grad, th.full((4, 2), 0.75))
+    with pytest.raises(ValueError, match="balance"):
+        kl_loss(th.zeros(1, 1), th.ones(1, 1), th.zeros(1, 1), th.ones(1, 1), free_nats=0.0, balance=1.5)
+
+
 def _lambda_return_loop(rewards, values, continues, lam):
     horizon = rewards.shape[0]
     returns = th.zeros_like(rewards)

@@ -9,7 +9,7 @@ from stable_baselines3.common.envs import FakeImageEnv, IdentityEnv, SimpleMulti
 from conftest import TINY_ALGO_KWARGS, TINY_POLICY_KWARGS
 from sb3_dbd import DBD, Dreamer
 from sb3_dbd.buffers import SequenceReplayBuffer
-from sb3_dbd.losses import symexp, symlog
+from sb3_dbd.losses import bisimulation_loss, symexp, symlog
 
 LOSS_KEYS = ["world_model_loss", "reward_loss", "kl_loss", "actor_loss", "value_loss", "imagined_return"]
 
@@ -61,6 +61,44 @@ def test_bisim_pairings_and_train_freq_forms(pairing, bisim_gamma):
         model = DBD("MlpPolicy", "Pendulum-v1", bisim_pairing=pairing, bisim_gamma=bisim_gamma, **kwargs)
         model.learn(250)
         assert np.isfinite(logged(model, "bisim_loss"))
+
+
+@pytest.mark.parametrize("bisim_latent", ["sample", "mean"])
+def test_bisim_latent_picks_the_regularised_latent(bisim_latent):
+    # With own-action pairing the bisimulation term depends on the posterior noise only through the regularised
+    # latent: changing the samples (same means) changes the loss for "sample" and leaves it for "mean".
+    model = DBD("MlpPolicy", "Pendulum-v1", seed=0, bisim_pairing="own_action", bisim_latent=bisim_latent, **TINY_ALGO_KWARGS)
+    model.learn(120)
+    batch = model.replay_buffer.sample(4)
+    with th.no_grad():
+        _, posterior = model._world_model_losses(batch)
+        prior_mean, prior_std = model.world_model.rssm.prior(posterior.deter)
+    resampled = posterior._replace(stoch=posterior.mean + posterior.std * th.randn_like(posterior.std))
+
+    def term(state):
+        th.manual_seed(1)
+        return model._bisimulation_term(state, prior_mean, prior_std, batch)
+
+    changed = not th.allclose(term(posterior), term(resampled))
+    assert changed == (bisim_latent == "sample")
+    has_next = batch.is_first[:, 1:] == 0
+    regularised = (posterior.stoch if bisim_latent == "sample" else posterior.mean)[:, :-1][has_next]
+    th.manual_seed(1)
+    permutation = th.randperm(regularised.shape[0])
+    reward = batch.rewards[:, 1:][has_next]
+    next_mean, next_std = prior_mean[:, 1:][has_next], prior_std[:, 1:][has_next]
+    expected = bisimulation_loss(
+        regularised,
+        regularised[permutation],
+        reward,
+        reward[permutation],
+        next_mean,
+        next_std,
+        next_mean[permutation],
+        next_std[permutation],
+        model.gamma,
+    )
+    th.testing.assert_close(term(posterior), expected)
 
 
 def test_sac_style_net_arch_and_continuation_switch():
@@ -118,6 +156,8 @@ def test_unsupported_spaces_raise_clear_errors():
     "kwargs, match",
     [
         ({"bisim_pairing": "nearest"}, "bisim_pairing"),
+        ({"bisim_latent": "mode"}, "bisim_latent"),
+        ({"kl_balance": 1.2}, "kl_balance"),
         ({"bisim_coef": -1.0}, "bisim_coef"),
         ({"bisim_gamma": 1.0}, "bisim_gamma"),
         ({"td_lambda": 1.5}, "td_lambda"),

@@ -56,10 +56,12 @@ def test_sampler_gives_valid_constructor_kwargs(sampler, algo_class, bisim):
         trial = study.ask()
         kwargs = sampler(trial, n_actions=1, n_envs=1, additional_args={})
         assert ("bisim_coef" in kwargs) == bisim
+        assert ("bisim_latent" in kwargs) == bisim
         assert kwargs["policy_kwargs"] in MODEL_SIZES.values()
         assert kwargs == convert_dbd_params(trial.params)  # what --trial-id uses
         model = algo_class("MlpPolicy", "Pendulum-v1", buffer_size=100, **kwargs)
         assert model.sequence_length == kwargs["sequence_length"]
+        assert model.kl_balance == kwargs["kl_balance"]
         assert model.policy.deter_size == kwargs["policy_kwargs"]["deter_size"]
         study.tell(trial, 0.0)
 

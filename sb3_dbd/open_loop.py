@@ -1,0 +1,117 @@
+"""Open-loop prediction error of the world model: how well imagination follows the real environment.
+
+The behaviour is learned only from imagined rollouts (Dreamer §3): the prior ``p(s_t | h_t)`` is rolled forward
+with the actor's actions, and the reward head and critic are read off those imagined states. A representation can
+hold the state (a high :func:`~sb3_dbd.metrics.linear_probe_r2`) while its prior cannot predict it, and then the
+actor learns from rewards that never happen. :func:`open_loop_error` measures this on replayed sequences: it filters
+the posterior over ``context`` real observations, then rolls the prior forward under the *recorded* actions for
+``horizon`` steps, exactly as imagination does, and compares the predicted rewards with the real ones.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, NamedTuple
+
+import numpy as np
+import torch as th
+
+from sb3_dbd.world_model import WorldModel
+
+if TYPE_CHECKING:
+    from sb3_dbd.dbd import DBD
+
+__all__ = ["OpenLoopError", "open_loop_error"]
+
+
+class OpenLoopError(NamedTuple):
+    """
+    Errors of the reward predicted ``k = 1 … H`` steps after the last filtered observation.
+
+    :param open_loop_reward: Mean ``|r̂ − r|`` of the prior rollout under the recorded actions, shape ``(H,)``.
+    :param filtered_reward: Mean ``|r̂ − r|`` of the posterior (every observation seen) at the same steps, ``(H,)``.
+    :param reward_spread: Mean ``|r − mean(r)|`` of the true rewards at those steps: the error of a model that
+        predicts the average reward everywhere, the scale the two errors above are read against.
+    :param latent: Mean L1 distance between the open-loop prior mean and the posterior mean at each step, divided by
+        the mean L1 distance between posterior means of random pairs of states, shape ``(H,)``: 0 tracks the
+        posterior exactly, about 1 is no closer than a random state.
+    :param n_windows: Number of sequences the errors average over (steps after an episode start are left out).
+    """
+
+    open_loop_reward: np.ndarray
+    filtered_reward: np.ndarray
+    reward_spread: np.ndarray
+    latent: np.ndarray
+    n_windows: int
+
+
+def open_loop_error(model: DBD, n_windows: int = 64, context: int = 5, horizon: int | None = None) -> OpenLoopError:
+    """
+    Open-loop prediction error of ``model``'s world model on windows drawn from its replay buffer.
+
+    The windows and latent samples are drawn from the current NumPy and torch random states, which are restored
+    afterwards: measuring during training (e.g. from a callback) does not change what training does next.
+
+    :param model: A trained :class:`~sb3_dbd.DBD` or :class:`~sb3_dbd.Dreamer` with a filled replay buffer.
+    :param n_windows: Number of sequences to draw.
+    :param context: Observations filtered before the open-loop rollout starts (at least 1).
+    :param horizon: Open-loop steps ``H`` (default: the model's ``imagination_horizon``).
+    :return: The errors as an :class:`OpenLoopError`.
+    :raises ValueError: If ``context`` or ``horizon`` is below 1, or the buffer holds no window of
+        ``context + horizon`` steps.
+    """
+    horizon = model.imagination_horizon if horizon is None else horizon
+    if context < 1 or horizon < 1:
+        raise ValueError(f"context and horizon must be at least 1, got context={context}, horizon={horizon}")
+    numpy_state = np.random.get_state()
+    device = model.device
+    try:
+        with th.random.fork_rng(devices=[device.index or 0] if device.type == "cuda" else []):
+            return _open_loop_error(model, n_windows, context, horizon)
+    finally:
+        np.random.set_state(numpy_state)
+
+
+@th.no_grad()
+def _open_loop_error(model: DBD, n_windows: int, context: int, horizon: int) -> OpenLoopError:
+    buffer = model.replay_buffer
+    time_indices, env_indices = buffer.window_indices(n_windows, context + horizon)
+    batch = buffer._get_samples((time_indices, env_indices), env=model._vec_normalize_env)
+    world_model, rssm = model.world_model, model.world_model.rssm
+    was_training = model.policy.training
+    model.policy.set_training_mode(False)
+    try:
+        embed = world_model.embed(model.policy.preprocess(batch.observations))
+        posterior, _, _ = rssm.observe(embed, batch.actions, batch.is_first)
+        deter, stoch = posterior.deter[:, context - 1], posterior.stoch[:, context - 1]
+        predicted_rewards, prior_means = [], []
+        for step in range(context, context + horizon):
+            deter = rssm.transition(deter, stoch, batch.actions[:, step])
+            mean, std = rssm.prior(deter)
+            stoch = mean + std * th.randn_like(std)
+            predicted_rewards.append(world_model.reward(th.cat([stoch, deter], dim=-1)))
+            prior_means.append(mean)
+    finally:
+        model.policy.set_training_mode(was_training)
+    future = slice(context, context + horizon)
+    rewards = batch.rewards[:, future]  # [B, H]: r_{t-1} stored with o_t
+    # A step counts while no episode has started since the rollout began (the rollout knows nothing of resets).
+    valid = th.cumsum(batch.is_first[:, future], dim=1) == 0  # [B, H]
+    open_loop = (th.stack(predicted_rewards, dim=1) - rewards).abs()
+    filtered = (world_model.reward(WorldModel.features(posterior))[:, future] - rewards).abs()
+    spread = (rewards - rewards[valid].mean()).abs()
+    posterior_mean = posterior.mean[:, future]  # [B, H, Z]
+    latent_distance = (th.stack(prior_means, dim=1) - posterior_mean).abs().sum(-1)  # [B, H]
+    flat = posterior.mean.flatten(0, 1)
+    random_pair_distance = (flat - flat[th.randperm(flat.shape[0], device=flat.device)]).abs().sum(-1).mean()
+
+    def masked_mean(errors: th.Tensor) -> np.ndarray:
+        count = valid.sum(dim=0).clamp(min=1)
+        return ((errors * valid).sum(dim=0) / count).cpu().numpy()
+
+    return OpenLoopError(
+        open_loop_reward=masked_mean(open_loop),
+        filtered_reward=masked_mean(filtered),
+        reward_spread=masked_mean(spread),
+        latent=masked_mean(latent_distance) / max(float(random_pair_distance), 1e-8),
+        n_windows=n_windows,
+    )

@@ -1,0 +1,123 @@
+"""Open-loop prediction error of the world model (sb3_dbd.open_loop) and the callback that logs it."""
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch as th
+from stable_baselines3 import SAC
+from stable_baselines3.common.logger import configure
+from torch import nn
+
+from conftest import TINY_ALGO_KWARGS
+from sb3_dbd import DBD
+from sb3_dbd.callbacks import OpenLoopErrorCallback
+from sb3_dbd.open_loop import open_loop_error
+
+CONTEXT, HORIZON = 3, 4
+
+
+@pytest.fixture(scope="module")
+def pendulum_model():
+    model = DBD("MlpPolicy", "Pendulum-v1", seed=0, **{**TINY_ALGO_KWARGS, "learning_starts": 10_000})
+    model.learn(450)  # two episodes and a half, no updates: the buffer holds two episode starts
+    return model
+
+
+def _constant_reward_head(model: DBD, value: float) -> None:
+    last = [module for module in model.world_model.reward_head.modules() if isinstance(module, nn.Linear)][-1]
+    with th.no_grad():
+        last.weight.zero_()
+        last.bias.fill_(value)
+
+
+def _expected_constant_error(model: DBD, value: float, n_windows: int, seed: int) -> np.ndarray:
+    """Mean |value − r| per open-loop step over the same windows, leaving out steps after an episode start."""
+    np.random.seed(seed)
+    time_indices, env_indices = model.replay_buffer.window_indices(n_windows, CONTEXT + HORIZON)
+    rewards = model.replay_buffer.rewards[time_indices, env_indices][:, CONTEXT:]
+    first = model.replay_buffer.is_first[time_indices, env_indices][:, CONTEXT:]
+    valid = np.cumsum(first, axis=1) == 0
+    return (np.abs(value - rewards) * valid).sum(axis=0) / valid.sum(axis=0)
+
+
+def test_shapes_and_ranges(pendulum_model):
+    errors = open_loop_error(pendulum_model, n_windows=32, context=CONTEXT, horizon=HORIZON)
+    for field in (errors.open_loop_reward, errors.filtered_reward, errors.reward_spread, errors.latent):
+        assert field.shape == (HORIZON,)
+        assert np.all(np.isfinite(field)) and np.all(field >= 0)
+    assert errors.n_windows == 32
+    assert open_loop_error(pendulum_model, n_windows=8, context=CONTEXT).open_loop_reward.shape == (
+        pendulum_model.imagination_horizon,
+    )
+
+
+def test_constant_reward_head_error_is_the_mean_absolute_deviation(pendulum_model):
+    # A reward head that predicts 1.5 everywhere: open-loop and filtered errors are both mean |1.5 − r| over the
+    # steps before any episode start in each window, whatever the dynamics.
+    state = {key: value.clone() for key, value in pendulum_model.world_model.reward_head.state_dict().items()}
+    try:
+        _constant_reward_head(pendulum_model, 1.5)
+        np.random.seed(3)
+        errors = open_loop_error(pendulum_model, n_windows=200, context=CONTEXT, horizon=HORIZON)
+        expected = _expected_constant_error(pendulum_model, 1.5, 200, seed=3)
+    finally:
+        pendulum_model.world_model.reward_head.load_state_dict(state)
+    np.testing.assert_allclose(errors.open_loop_reward, expected, rtol=1e-5)
+    np.testing.assert_allclose(errors.filtered_reward, expected, rtol=1e-5)
+
+
+def test_leaves_the_random_state_as_it_was(pendulum_model):
+    np.random.seed(5)
+    th.manual_seed(5)
+    first = open_loop_error(pendulum_model, n_windows=16, context=CONTEXT, horizon=HORIZON)
+    numpy_draw, torch_draw = np.random.rand(), th.rand(1)
+    np.random.seed(5)
+    th.manual_seed(5)
+    np.testing.assert_array_equal(np.random.rand(), numpy_draw)
+    th.testing.assert_close(th.rand(1), torch_draw)
+    # and the same random state gives the same measurement
+    np.random.seed(5)
+    th.manual_seed(5)
+    np.testing.assert_array_equal(open_loop_error(pendulum_model, 16, CONTEXT, HORIZON).latent, first.latent)
+
+
+def test_leaves_the_training_mode_as_it_was(pendulum_model):
+    pendulum_model.policy.set_training_mode(False)
+    open_loop_error(pendulum_model, n_windows=4, context=CONTEXT, horizon=HORIZON)
+    assert not pendulum_model.policy.training
+
+
+@pytest.mark.parametrize("context, horizon", [(0, 3), (2, 0)])
+def test_bad_context_or_horizon(pendulum_model, context, horizon):
+    with pytest.raises(ValueError, match="context and horizon must be at least 1"):
+        open_loop_error(pendulum_model, context=context, horizon=horizon)
+
+
+def test_too_long_windows(pendulum_model):
+    with pytest.raises(ValueError, match="Cannot sample sequences of length 5003"):
+        open_loop_error(pendulum_model, context=3, horizon=5000)
+
+
+def _train(tmp_path, callbacks) -> DBD:
+    model = DBD("MlpPolicy", "Pendulum-v1", seed=0, **TINY_ALGO_KWARGS)
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    model.learn(300, callback=callbacks, log_interval=1)
+    return model
+
+
+def test_callback_logs_and_leaves_training_unchanged(tmp_path):
+    with_callback = _train(tmp_path / "with", [OpenLoopErrorCallback(eval_freq=50, n_windows=8, context=2)])
+    without = _train(tmp_path / "without", [])
+    log = pd.read_csv(tmp_path / "with" / "progress.csv")
+    for key in ("open_loop_reward_error", "filtered_reward_error", "reward_spread", "open_loop_latent_error"):
+        values = log[f"model/{key}"].dropna()
+        assert len(values) > 0 and np.all(values >= 0), key
+    for (name, a), b in zip(with_callback.policy.state_dict().items(), without.policy.state_dict().values(), strict=True):
+        th.testing.assert_close(a, b, rtol=0, atol=0, msg=name)
+
+
+def test_callback_bad_arguments():
+    with pytest.raises(ValueError, match="eval_freq must be at least 1"):
+        OpenLoopErrorCallback(eval_freq=0)
+    with pytest.raises(TypeError, match="needs a DBD or Dreamer model"):
+        SAC("MlpPolicy", "Pendulum-v1", learning_starts=10).learn(20, callback=OpenLoopErrorCallback(eval_freq=5))
