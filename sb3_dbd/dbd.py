@@ -107,6 +107,10 @@ class DBD(OffPolicyAlgorithm):
         contract (``train/latent_l1_norm`` falls, ``train/reward_loss`` rises); a smaller value such as 0.9 weighs
         rewards more, as the separate ``c_R``/``c_T`` weights of later bisimulation work do (Kemertas &
         Aumentado-Armstrong 2021, "Towards Robust Bisimulation Metric Learning").
+    :param bisim_reward_scale: Factor ``k`` on the rewards in the bisimulation metric,
+        ``(1 − c_T)·k·|Δr| + c_T·W2`` (1.0: the paper). The metric's fixed point, and with it the distances between
+        latents, scales with ``k``; ``k = 1/(1 − c_T)`` (100 at ``c_T = 0.99``) gives DBC's released form
+        ``|Δr| + c_T·W2``, whose distances are large next to the posterior noise.
     :param bisim_latent: Which latent the bisimulation loss regularises: ``"sample"`` (default, the paper and the
         issue's eq. 3: the reparameterised posterior sample ``s_t``) or ``"mean"`` (the posterior mean). The sample
         carries the posterior noise, whose std is at least ``min_std`` (0.1), so ``E‖s − s'‖₁ ≥ Z·2·0.1/√π ≈ 0.113·Z``
@@ -180,6 +184,7 @@ class DBD(OffPolicyAlgorithm):
         reconstruction_coef: float = 0.0,
         bisim_pairing: str = "same_action",
         bisim_gamma: float | None = None,
+        bisim_reward_scale: float = 1.0,
         bisim_latent: str = "sample",
         actor_entropy_coef: float = 0.0,
         normalize_returns: bool = False,
@@ -239,6 +244,7 @@ class DBD(OffPolicyAlgorithm):
         self.reconstruction_coef = reconstruction_coef
         self.bisim_pairing = bisim_pairing
         self.bisim_gamma = bisim_gamma
+        self.bisim_reward_scale = bisim_reward_scale
         self.bisim_latent = bisim_latent
         self.actor_entropy_coef = actor_entropy_coef
         self.normalize_returns = normalize_returns
@@ -265,6 +271,7 @@ class DBD(OffPolicyAlgorithm):
             "actor_entropy_coef",
             "exploration_noise",
             "kl_free_nats",
+            "bisim_reward_scale",
         ):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
@@ -387,7 +394,7 @@ class DBD(OffPolicyAlgorithm):
         has_next = batch.is_first[:, 1:] == 0  # [B, T-1]
         stoch = posterior.stoch[:, :-1][has_next]  # [N, Z]: the state the dynamics continue from
         latent = stoch if self.bisim_latent == "sample" else posterior.mean[:, :-1][has_next]  # what is regularised
-        reward = batch.rewards[:, 1:][has_next]  # [N]
+        reward = self.bisim_reward_scale * batch.rewards[:, 1:][has_next]  # [N]
         action = batch.actions[:, 1:][has_next]  # [N, A]: a_t, stored with o_{t+1}
         next_mean, next_std = prior_mean[:, 1:][has_next], prior_std[:, 1:][has_next]
         permutation = th.randperm(latent.shape[0], device=latent.device)

@@ -99,6 +99,21 @@ def test_bisim_latent_picks_the_regularised_latent(bisim_latent):
         model.gamma,
     )
     th.testing.assert_close(term(posterior), expected)
+    # bisim_reward_scale multiplies the rewards of the metric
+    model.bisim_reward_scale = 3.0
+    scaled = bisimulation_loss(
+        regularised,
+        regularised[permutation],
+        3.0 * reward,
+        3.0 * reward[permutation],
+        next_mean,
+        next_std,
+        next_mean[permutation],
+        next_std[permutation],
+        model.gamma,
+    )
+    th.testing.assert_close(term(posterior), scaled)
+    assert not th.allclose(scaled, expected)
 
 
 def test_sac_style_net_arch_and_continuation_switch():
@@ -158,6 +173,7 @@ def test_unsupported_spaces_raise_clear_errors():
         ({"bisim_pairing": "nearest"}, "bisim_pairing"),
         ({"bisim_latent": "mode"}, "bisim_latent"),
         ({"kl_balance": 1.2}, "kl_balance"),
+        ({"bisim_reward_scale": -1.0}, "bisim_reward_scale"),
         ({"bisim_coef": -1.0}, "bisim_coef"),
         ({"bisim_gamma": 1.0}, "bisim_gamma"),
         ({"td_lambda": 1.5}, "td_lambda"),
