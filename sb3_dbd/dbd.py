@@ -93,9 +93,9 @@ class DBD(OffPolicyAlgorithm):
     :param kl_coef: Weight of the KL term (1.0).
     :param kl_balance: KL balancing ``α`` (DreamerV2): the prior is trained toward the posterior with weight ``α``
         and the posterior toward the prior with ``1 − α``; 0.5 (default) is Dreamer v1's plain KL. Without a decoder
-        the posterior carries few nats, the batch-mean KL stays under the free nats, and the prior, which
-        imagination rolls forward, then gets no gradient at all (docs/benchmarks.md): with ``kl_balance=0.8`` and
-        small ``kl_free_nats`` it keeps tracking the posterior.
+        the posterior carries few nats, the batch-mean KL stays under the free nats, and the prior, which imagination
+        rolls forward, then gets no gradient at all. ``kl_free_nats=0`` restores that gradient, and ``kl_balance=0.8``
+        holds the posterior less toward the prior; together they let DBD learn Pendulum (docs/benchmarks.md).
     :param reward_coef: Weight of the reward negative log-likelihood (1.0).
     :param bisim_coef: Weight of the bisimulation loss (0.5, the weight used by DBC).
     :param reconstruction_coef: Weight of the observation reconstruction loss; 0 for DBD (no decoder is built),

@@ -10,6 +10,8 @@ the posterior over ``context`` real observations, then rolls the prior forward u
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
@@ -20,7 +22,18 @@ from sb3_dbd.world_model import WorldModel
 if TYPE_CHECKING:
     from sb3_dbd.dbd import DBD
 
-__all__ = ["OpenLoopError", "open_loop_error"]
+__all__ = ["OpenLoopError", "open_loop_error", "preserved_random_state"]
+
+
+@contextmanager
+def preserved_random_state(device: th.device) -> Iterator[None]:
+    """Run a block with the global NumPy and torch random states (CPU and ``device``) restored afterwards."""
+    numpy_state = np.random.get_state()
+    try:
+        with th.random.fork_rng(devices=[device.index or 0] if device.type == "cuda" else []):
+            yield
+    finally:
+        np.random.set_state(numpy_state)
 
 
 class OpenLoopError(NamedTuple):
@@ -62,13 +75,8 @@ def open_loop_error(model: DBD, n_windows: int = 64, context: int = 5, horizon: 
     horizon = model.imagination_horizon if horizon is None else horizon
     if context < 1 or horizon < 1:
         raise ValueError(f"context and horizon must be at least 1, got context={context}, horizon={horizon}")
-    numpy_state = np.random.get_state()
-    device = model.device
-    try:
-        with th.random.fork_rng(devices=[device.index or 0] if device.type == "cuda" else []):
-            return _open_loop_error(model, n_windows, context, horizon)
-    finally:
-        np.random.set_state(numpy_state)
+    with preserved_random_state(model.device):
+        return _open_loop_error(model, n_windows, context, horizon)
 
 
 @th.no_grad()

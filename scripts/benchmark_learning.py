@@ -13,7 +13,9 @@ held-out R² of a linear map from the model state ``[h, s]`` to the observation,
 For DBD/Dreamer also the world model's open-loop error on 256 replayed windows (``sb3_dbd.open_loop``), averaged
 over the imagination horizon: ``open_loop_reward_error`` (prior rolled forward under the recorded actions),
 ``filtered_reward_error`` (posterior), ``reward_spread`` (error of predicting the average reward), and
-``open_loop_latent_error`` (distance of the prior from the posterior after the last step, relative to random pairs).
+``open_loop_latent_error`` (distance of the prior from the posterior after the last step, relative to random pairs),
+and the unweighted world-model losses on 8 fresh batches of the replay buffer (``reward_loss``, ``kl_loss``,
+``bisim_loss``).
 
 Usage::
 
@@ -38,9 +40,10 @@ from stable_baselines3.common.evaluation import evaluate_policy
 import sb3_dbd  # noqa: F401  (registers the pixel env ids)
 from sb3_dbd import DBD, Dreamer
 from sb3_dbd.metrics import linear_probe_r2
-from sb3_dbd.open_loop import open_loop_error
+from sb3_dbd.open_loop import open_loop_error, preserved_random_state
 
 OPEN_LOOP_COLUMNS = ("open_loop_reward_error", "filtered_reward_error", "reward_spread", "open_loop_latent_error")
+LOSS_COLUMNS = ("reward_loss", "kl_loss", "bisim_loss")
 
 PENDULUM_KWARGS = dict(
     learning_starts=1000,
@@ -119,7 +122,7 @@ class CurveCallback(BaseCallback):
             probe = linear_probe_r2(np.stack(latents), np.stack(observations)) if self.probe_latents else np.nan
             # The sampling policy too (the one the actor is trained as).
             stochastic_mean, stochastic_std = evaluate_policy(self.model, self.eval_env, self.n_eval_episodes)
-            model_errors = self._open_loop_errors()
+            model_errors = {**self._open_loop_errors(), **self._model_losses()}
             self.start += time.perf_counter() - now  # the probe and this evaluation are kept out of the wall-clock
             self.rows.append(
                 dict(
@@ -142,6 +145,17 @@ class CurveCallback(BaseCallback):
                 flush=True,
             )
         return True
+
+    def _model_losses(self, n_batches: int = 8) -> dict[str, float]:
+        if not isinstance(self.model, DBD) or self.num_timesteps <= self.model.learning_starts:
+            return dict.fromkeys(LOSS_COLUMNS, np.nan)
+        totals = dict.fromkeys(LOSS_COLUMNS, 0.0)
+        with preserved_random_state(self.model.device), th.no_grad():
+            for _ in range(n_batches):
+                losses, _ = self.model._world_model_losses(self.model.replay_buffer.sample(self.model.batch_size))
+                for name in LOSS_COLUMNS:
+                    totals[name] += float(losses[name]) / n_batches if name in losses else np.nan
+        return totals
 
     def _open_loop_errors(self) -> dict[str, float]:
         if not isinstance(self.model, DBD) or self.num_timesteps <= self.model.learning_starts:
@@ -180,7 +194,7 @@ def random_policy_rows(eval_env, n_eval_episodes: int) -> list[dict]:
             stochastic_mean=mean,
             stochastic_std=std,
             probe_r2=np.nan,
-            **dict.fromkeys(OPEN_LOOP_COLUMNS, np.nan),
+            **dict.fromkeys(OPEN_LOOP_COLUMNS + LOSS_COLUMNS, np.nan),
         )
     ]
 

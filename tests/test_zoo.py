@@ -189,6 +189,9 @@ def test_cpu_config_has_a_pendulum_block(algo, tmp_path):
     model = rl_zoo3.ALGOS[algo](env=gym.make("Pendulum-v1"), **hyperparams)
     assert model.symlog_values and model.uses_target_critic and model.tau == 0.02
     assert (model.world_model.decoder is None) == (algo == "dbd") and model.policy.deter_size == 64
+    if algo == "dbd":  # the measured remedies of the decoder-free model (docs/benchmarks.md)
+        assert (model.kl_free_nats, model.kl_balance, model.bisim_latent) == (0.0, 0.8, "mean")
+        assert model.bisim_coef == 0.05
 
 
 def test_hybrid_is_dreamer_with_bisimulation():

@@ -107,8 +107,10 @@ sb3_dbd/cup-catch-v0:
   <<: *dbd-dmc-cpu
 
 # Vector observations: MlpPolicy on Pendulum-v1, 1e4 agent steps (17 to 31 minutes on the 2-core CPU, depending on
-# load). These are the settings of `scripts/benchmark_learning.py pendulum` in docs/benchmarks.md ("Learning checks"),
-# where the Dreamer baseline reached -154 and -134 (two seeds) after 1e4 steps and DBD did not learn the task.
+# load). These are the settings of `scripts/benchmark_learning.py pendulum` in docs/benchmarks.md ("Learning checks",
+# 2026-12-15), where this DBD block reached -150 after 6e3 steps. Without a decoder the posterior carries few nats:
+# with Dreamer v1's 3 free nats the prior got no gradient, and the bisimulation loss at weight 0.5 on the posterior
+# sample kept the latents collapsed; the KL and bisimulation settings below are the measured remedies.
 Pendulum-v1:
   n_timesteps: !!float 1e4
   policy: MlpPolicy
@@ -126,6 +128,9 @@ Pendulum-v1:
   actor_entropy_coef: !!float 3e-3
   symlog_values: true
   tau: 0.02
-  bisim_coef: 0.5                      # weight of the bisimulation loss (DBC: 0.5)
+  kl_free_nats: 0.0                    # Dreamer v1: 3.0, under which the decoder-free KL stays (no prior gradient)
+  kl_balance: 0.8                      # DreamerV2's KL balancing: the prior learns toward the posterior
+  bisim_coef: 0.05                     # 0.5 (DBC) held the return near -1000 at 1e4 steps
+  bisim_latent: mean                   # the posterior mean: the sample's noise floor made the loss a collapse force
   reconstruction_coef: 0.0             # no decoder
   policy_kwargs: "dict(deter_size=64, stoch_size=16, rssm_hidden_size=64, hidden_size=64)"
