@@ -108,9 +108,10 @@ sb3_dbd/cup-catch-v0:
 
 # Vector observations: MlpPolicy on Pendulum-v1, 1e4 agent steps (17 to 31 minutes on the 2-core CPU, depending on
 # load). These are the settings of `scripts/benchmark_learning.py pendulum` in docs/benchmarks.md ("Learning checks",
-# 2026-12-15), where this DBD block reached -150 after 6e3 steps. Without a decoder the posterior carries few nats:
-# with Dreamer v1's 3 free nats the prior got no gradient, and the bisimulation loss at weight 0.5 on the posterior
-# sample kept the latents collapsed; the KL and bisimulation settings below are the measured remedies.
+# 2026-12-15), where this DBD block reached -145 and -133 (two seeds) after 1e4 steps. Without a decoder the
+# posterior carries few nats: with Dreamer v1's 3 free nats the prior got no gradient, and the bisimulation loss at
+# weight 0.5 on the posterior sample kept the latents collapsed; the KL and bisimulation settings below are the
+# measured remedies.
 Pendulum-v1:
   n_timesteps: !!float 1e4
   policy: MlpPolicy

@@ -99,7 +99,8 @@ sb3_dbd/cup-catch-v0:
 
 # Vector observations: MlpPolicy on Pendulum-v1, 1e4 agent steps (17 to 31 minutes on the 2-core CPU, depending on
 # load). These are the settings of `scripts/benchmark_learning.py pendulum` in docs/benchmarks.md ("Learning checks"),
-# where the Dreamer baseline reached -154 and -134 (two seeds) after 1e4 steps and DBD did not learn the task.
+# where the Dreamer baseline reached -154 and -134 (two seeds) after 1e4 steps (DBD, with the KL and bisimulation
+# settings of its own block in dbd_cpu.yml: -145 and -133).
 Pendulum-v1:
   n_timesteps: !!float 1e4
   policy: MlpPolicy
