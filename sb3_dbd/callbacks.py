@@ -303,10 +303,8 @@ class OpenLoopErrorCallback(BaseCallback):
     def _on_step(self) -> bool:
         if self.n_calls % self.eval_freq == 0 and self.num_timesteps > self.model.learning_starts:
             errors = open_loop_error(self.model, self.n_windows, self.context, self.horizon)
-            self.logger.record("model/open_loop_reward_error", float(errors.open_loop_reward.mean()))
-            self.logger.record("model/filtered_reward_error", float(errors.filtered_reward.mean()))
-            self.logger.record("model/reward_spread", float(errors.reward_spread.mean()))
-            self.logger.record("model/open_loop_latent_error", float(errors.latent[-1]))
+            for name, value in errors.summary().items():
+                self.logger.record(f"model/{name}", value)
         return True
 
 

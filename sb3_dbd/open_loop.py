@@ -56,6 +56,18 @@ class OpenLoopError(NamedTuple):
     latent: np.ndarray
     n_windows: int
 
+    def summary(self) -> dict[str, float]:
+        """
+        :return: The reward errors averaged over the horizon (``open_loop_reward_error``, ``filtered_reward_error``,
+            ``reward_spread``) and the latent error after the last step (``open_loop_latent_error``).
+        """
+        return dict(
+            open_loop_reward_error=float(self.open_loop_reward.mean()),
+            filtered_reward_error=float(self.filtered_reward.mean()),
+            reward_spread=float(self.reward_spread.mean()),
+            open_loop_latent_error=float(self.latent[-1]),
+        )
+
 
 def open_loop_error(model: DBD, n_windows: int = 64, context: int = 5, horizon: int | None = None) -> OpenLoopError:
     """

@@ -42,6 +42,7 @@ from sb3_dbd import DBD, Dreamer
 from sb3_dbd.metrics import linear_probe_r2
 from sb3_dbd.open_loop import open_loop_error, preserved_random_state
 
+# The keys of OpenLoopError.summary().
 OPEN_LOOP_COLUMNS = ("open_loop_reward_error", "filtered_reward_error", "reward_spread", "open_loop_latent_error")
 LOSS_COLUMNS = ("reward_loss", "kl_loss", "bisim_loss")
 
@@ -160,13 +161,7 @@ class CurveCallback(BaseCallback):
     def _open_loop_errors(self) -> dict[str, float]:
         if not isinstance(self.model, DBD) or self.num_timesteps <= self.model.learning_starts:
             return dict.fromkeys(OPEN_LOOP_COLUMNS, np.nan)
-        errors = open_loop_error(self.model, n_windows=256)
-        return dict(
-            open_loop_reward_error=float(errors.open_loop_reward.mean()),
-            filtered_reward_error=float(errors.filtered_reward.mean()),
-            reward_spread=float(errors.reward_spread.mean()),
-            open_loop_latent_error=float(errors.latent[-1]),
-        )
+        return open_loop_error(self.model, n_windows=256).summary()
 
 
 def random_policy_rows(eval_env, n_eval_episodes: int) -> list[dict]:

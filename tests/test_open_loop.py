@@ -121,3 +121,13 @@ def test_callback_bad_arguments():
         OpenLoopErrorCallback(eval_freq=0)
     with pytest.raises(TypeError, match="needs a DBD or Dreamer model"):
         SAC("MlpPolicy", "Pendulum-v1", learning_starts=10).learn(20, callback=OpenLoopErrorCallback(eval_freq=5))
+
+
+def test_summary_averages_the_horizon(pendulum_model):
+    errors = open_loop_error(pendulum_model, n_windows=16, context=CONTEXT, horizon=HORIZON)
+    assert errors.summary() == {
+        "open_loop_reward_error": pytest.approx(float(np.mean(errors.open_loop_reward))),
+        "filtered_reward_error": pytest.approx(float(np.mean(errors.filtered_reward))),
+        "reward_spread": pytest.approx(float(np.mean(errors.reward_spread))),
+        "open_loop_latent_error": pytest.approx(float(errors.latent[-1])),
+    }
