@@ -148,13 +148,13 @@ def kl_loss(
     def mean_kl(post_mean, post_std, pri_mean, pri_std) -> th.Tensor:
         return kl_divergence(Normal(post_mean, post_std), Normal(pri_mean, pri_std)).sum(dim=-1).mean()
 
-    kl = mean_kl(posterior_mean, posterior_std, prior_mean, prior_std)
     if balance == 0.5:
+        kl = mean_kl(posterior_mean, posterior_std, prior_mean, prior_std)
         return th.clamp(kl, min=free_nats), kl
     prior_side = mean_kl(posterior_mean.detach(), posterior_std.detach(), prior_mean, prior_std)
     posterior_side = mean_kl(posterior_mean, posterior_std, prior_mean.detach(), prior_std.detach())
     loss = balance * th.clamp(prior_side, min=free_nats) + (1.0 - balance) * th.clamp(posterior_side, min=free_nats)
-    return loss, kl.detach()
+    return loss, prior_side.detach()  # both sides have the KL's value
 
 
 def lambda_return(
