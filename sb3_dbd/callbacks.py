@@ -35,7 +35,11 @@ from stable_baselines3.common.vec_env import (
 from sb3_dbd.evaluation import LATENT_FEATURES, EvaluationResults, evaluate, heldout_env_id, representation_metrics
 from sb3_dbd.open_loop import open_loop_error
 
-__all__ = ["HeldOutEvalCallback", "OpenLoopErrorCallback", "ProgressCSVCallback", "training_env_id"]
+__all__ = ["HeldOutEvalCallback", "OpenLoopErrorCallback", "ProgressCSVCallback", "training_env_id", "training_env_kwargs"]
+
+# ``gym.make`` arguments that choose the scene or the episode stream rather than how the env is built: a held-out
+# env never inherits them from the training env.
+_NOT_INHERITED = ("domain", "task", "distractor", "split", "seed", "render_mode")
 
 
 def training_env_id(env: VecEnv) -> str | None:
@@ -45,6 +49,39 @@ def training_env_id(env: VecEnv) -> str | None:
     except (AttributeError, IndexError):
         return None
     return None if spec is None else spec.id
+
+
+def training_env_kwargs(env: VecEnv) -> dict[str, Any]:
+    """
+    The ``gym.make`` keyword arguments the (first) env inside a VecEnv was made with beyond those of its
+    registration, e.g. ``{"action_repeat": 8}``, so that an evaluation env can be built the same way. Arguments that
+    choose the distractors (``distractor``, ``split``), the task, the seed and the render mode are left out.
+
+    :param env: The training env.
+    :return: The keyword arguments (empty if the env was not made from a registered id).
+    """
+    try:
+        spec = env.get_attr("spec", indices=[0])[0]
+    except (AttributeError, IndexError):
+        return {}
+    if spec is None or spec.id not in gym.registry:
+        return {}
+    registered = gym.spec(spec.id)
+    kwargs = {
+        key: value
+        for key, value in spec.kwargs.items()
+        if key not in _NOT_INHERITED and (key not in registered.kwargs or not _equal(registered.kwargs[key], value))
+    }
+    if spec.max_episode_steps != registered.max_episode_steps:
+        kwargs["max_episode_steps"] = spec.max_episode_steps
+    return kwargs
+
+
+def _equal(a: Any, b: Any) -> bool:
+    try:
+        return bool(a == b)
+    except (TypeError, ValueError):  # e.g. arrays
+        return False
 
 
 def _mirror_wrappers(training_env: VecEnv, eval_env: VecEnv) -> VecEnv:
@@ -99,7 +136,9 @@ class HeldOutEvalCallback(EventCallback):
     :param save_latents: Write ``latents.npz`` at the end of training (requires ``log_path``).
     :param eval_at_end: Evaluate once more at the end of training if the last evaluation was earlier.
     :param n_eval_envs: Number of evaluation envs.
-    :param eval_env_kwargs: Keyword arguments of ``gym.make`` for the evaluation env.
+    :param eval_env_kwargs: Keyword arguments of ``gym.make`` for the evaluation env; ``None`` uses those the training
+        env was made with beyond its registration (:func:`training_env_kwargs`, e.g. its ``action_repeat``), as
+        rl_zoo3's evaluation env uses ``--env-kwargs`` when no ``--eval-env-kwargs`` are given.
     :param seed: Seed of the evaluation env; ``None`` uses the model's seed (+ 10 000).
     :param callback_after_eval: Callback triggered after every evaluation.
     :param verbose: 1 prints a line per evaluation.
@@ -139,7 +178,7 @@ class HeldOutEvalCallback(EventCallback):
         self.save_latents = save_latents
         self.eval_at_end = eval_at_end
         self.n_eval_envs = n_eval_envs
-        self.eval_env_kwargs = eval_env_kwargs or {}
+        self.eval_env_kwargs = eval_env_kwargs
         self.seed = seed
         self.eval_env: VecEnv | None = None
         self.last_results: EvaluationResults | None = None
@@ -164,6 +203,8 @@ class HeldOutEvalCallback(EventCallback):
         gym.spec(self.eval_env_id)  # fail early on unknown ids
         if self.seed is None and self.model.seed is not None:
             self.seed = int(self.model.seed) + 10_000
+        if self.eval_env_kwargs is None:
+            self.eval_env_kwargs = training_env_kwargs(self.training_env)
         eval_env = make_vec_env(self.eval_env_id, n_envs=self.n_eval_envs, seed=self.seed, env_kwargs=self.eval_env_kwargs)
         self.eval_env = _mirror_wrappers(self.training_env, eval_env)
         # Count agent steps, like rl_zoo3 does for its EvalCallback.

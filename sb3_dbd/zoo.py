@@ -15,6 +15,8 @@ rl_zoo3's own ``train`` / ``enjoy`` / ``record_video`` entry points unchanged, s
 - writes ``progress.csv`` (SB3 CSV logger) and ``run.json`` (``algo``, ``env_id``, ``seed``, ...; extra fields from
   the JSON object in the ``SB3_DBD_RUN_INFO`` environment variable) into the run folder, the layout read by
   ``scripts/report.py``;
+- gives each run its own numbered folder even when several start at once with the same ``-f`` (rl_zoo3 would give
+  them the same one);
 - points :class:`~sb3_dbd.callbacks.HeldOutEvalCallback` entries of the YAML without a ``log_path`` at the run folder;
 - merges sampled or ``--trial-id`` ``policy_kwargs`` (model sizes) into the YAML's ``policy_kwargs``.
 """
@@ -218,6 +220,32 @@ class ExperimentManager(zoo_exp_manager.ExperimentManager):
             if isinstance(callback, HeldOutEvalCallback) and callback.log_path is None:
                 callback.log_path = self.save_path
         return hyperparams, env_wrapper, callbacks, vec_env_wrapper
+
+    def setup_experiment(self):
+        self._claim_save_path()
+        return super().setup_experiment()
+
+    def _claim_save_path(self) -> None:
+        """
+        Create the run folder now, taking the next free number if another run has it.
+
+        rl_zoo3 numbers run folders ``<env>_<N>`` by the highest ``N`` present plus one, when the manager is built:
+        two runs started together with the same ``-f`` folder got the same ``N`` and wrote over each other's model
+        and ``progress.csv``. ``os.mkdir`` is atomic, so each run gets its own folder.
+        """
+        head, _, run_id = self.save_path.rpartition("_")
+        if not run_id.isdigit():  # --uuid names the folder uniquely
+            return
+        number = int(run_id)
+        os.makedirs(os.path.dirname(head) or ".", exist_ok=True)
+        while True:
+            try:
+                os.mkdir(f"{head}_{number}")
+                break
+            except FileExistsError:
+                number += 1
+        self.save_path = f"{head}_{number}"
+        self.params_path = f"{self.save_path}/{self.env_name}"
 
     def _where(self) -> str:
         return f"{self.config} (block '{self.env_name.gym_id}' or 'default', plus -params)"

@@ -194,17 +194,27 @@ def random_policy_rows(eval_env, n_eval_episodes: int) -> list[dict]:
     ]
 
 
-def run(task: dict, algo: str, steps: int, eval_freq: int, n_eval_episodes: int, seed: int, hyperparams: dict) -> list[dict]:
+def run(
+    task: dict,
+    algo: str,
+    steps: int,
+    eval_freq: int,
+    n_eval_episodes: int,
+    seed: int,
+    hyperparams: dict,
+    env_kwargs: dict,
+) -> list[dict]:
     rows: list[dict] = []
     if algo == "random":
-        return random_policy_rows(gym.make(task["eval_env"]), n_eval_episodes)
-    eval_env = make_vec_env(task["eval_env"], n_envs=1, seed=seed + 1000)
+        return random_policy_rows(gym.make(task["eval_env"], **env_kwargs), n_eval_episodes)
+    eval_env = make_vec_env(task["eval_env"], n_envs=1, seed=seed + 1000, env_kwargs=env_kwargs)
+    train_env = gym.make(task["train_env"], render_mode="rgb_array", **env_kwargs)  # as SB3 makes an env from its id
     callback = CurveCallback(eval_env, eval_freq, n_eval_episodes, rows)
     if algo == "sac":
-        model = SAC(task["policy"], task["train_env"], seed=seed)
+        model = SAC(task["policy"], train_env, seed=seed)
     else:
         algo_class = {"dbd": DBD, "dreamer": Dreamer}[algo]
-        model = algo_class(task["policy"], task["train_env"], seed=seed, **{**task["kwargs"], **hyperparams})
+        model = algo_class(task["policy"], train_env, seed=seed, **{**task["kwargs"], **hyperparams})
     model.learn(steps, callback=callback)
     return rows
 
@@ -224,6 +234,12 @@ def main() -> None:
         default={},
         help="overrides of the task's DBD/Dreamer keyword arguments, as a Python dict literal",
     )
+    parser.add_argument(
+        "--env-kwargs",
+        type=ast.literal_eval,
+        default={},
+        help="keyword arguments of gym.make for the training and evaluation envs, e.g. \"{'action_repeat': 8}\"",
+    )
     parser.add_argument("--tag", default="", help="suffix of the output folder (<out>/<task>/<algo><tag>/)")
     parser.add_argument("--threads", type=int, help="torch intra-op threads (use 1 when other processes share the cores)")
     args = parser.parse_args()
@@ -233,7 +249,7 @@ def main() -> None:
     for algo in args.algos:
         print(f"{args.task} / {algo}", flush=True)
         steps = args.steps or task["steps"]
-        rows = run(task, algo, steps, args.eval_freq, args.eval_episodes, args.seed, args.hyperparams)
+        rows = run(task, algo, steps, args.eval_freq, args.eval_episodes, args.seed, args.hyperparams, args.env_kwargs)
         folder = args.out / args.task / f"{algo}{args.tag}"
         folder.mkdir(parents=True, exist_ok=True)
         with open(folder / "curve.csv", "w", newline="") as file:

@@ -15,7 +15,7 @@ from stable_baselines3.common.logger import configure
 
 from conftest import TINY_ALGO_KWARGS
 from sb3_dbd import DBD
-from sb3_dbd.callbacks import HeldOutEvalCallback, ProgressCSVCallback, training_env_id
+from sb3_dbd.callbacks import HeldOutEvalCallback, ProgressCSVCallback, training_env_id, training_env_kwargs
 from sb3_dbd.evaluation import collect_latents, evaluate, evaluate_returns, heldout_env_id, representation_metrics
 
 REPO = Path(__file__).resolve().parents[1]
@@ -151,6 +151,33 @@ def test_heldout_callback_logs_and_writes(tmp_path):
     with np.load(tmp_path / "latents.npz") as data:
         assert data["latents"].shape == (2 * EPISODE_LENGTH, 4)
         assert data["states"].shape == (2 * EPISODE_LENGTH, 2)
+
+
+def test_training_env_kwargs_are_those_beyond_the_registration():
+    train_id = "sb3_dbd/cartpole-balance-video-train-v0"
+    assert training_env_kwargs(make_vec_env(train_id, n_envs=1)) == {}
+    env = make_vec_env(train_id, n_envs=1, env_kwargs={"action_repeat": 8, "size": 48, "max_episode_steps": 30})
+    assert training_env_kwargs(env) == {"action_repeat": 8, "size": 48, "max_episode_steps": 30}
+    # What chooses the distractors, and the seed, is never handed on to a held-out env.
+    env = make_vec_env(train_id, n_envs=1, env_kwargs={"split": "test", "distractor": "none", "seed": 3})
+    assert training_env_kwargs(env) == {}
+    assert training_env_kwargs(make_vec_env(CounterEnv, n_envs=1)) == {}  # not made from an id
+
+
+def test_heldout_callback_builds_the_eval_env_like_the_training_env():
+    env = make_vec_env("tests/counter-video-train-v0", n_envs=1, seed=0, env_kwargs={"length": 4})
+    model = DBD("MlpPolicy", env, seed=0, **TINY_ALGO_KWARGS)
+    model.set_logger(configure(None, [""]))
+    callback = HeldOutEvalCallback(eval_freq=40, n_eval_episodes=2, representation_metrics=False, verbose=0)
+    model.learn(40, callback=callback)
+    assert callback.eval_env_kwargs == {"length": 4}
+    np.testing.assert_array_equal(callback.evaluations_length[-1], [4, 4])  # the held-out episodes are 4 steps too
+
+    explicit = HeldOutEvalCallback(
+        eval_freq=40, n_eval_episodes=1, representation_metrics=False, eval_env_kwargs={}, verbose=0
+    )
+    model.learn(40, callback=explicit)
+    np.testing.assert_array_equal(explicit.evaluations_length[-1], [EPISODE_LENGTH])  # {} means the registered env
 
 
 def test_heldout_callback_without_metrics_or_files():

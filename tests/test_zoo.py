@@ -260,3 +260,14 @@ def test_run_grid_shards_and_states(tmp_path):
     assert run_grid.run_state(first) == "running"
     (first.directory / run_grid.DONE).write_text("{}")
     assert run_grid.run_state(first) == "done"
+
+
+def test_runs_started_together_get_their_own_folders(tmp_path):
+    # Both managers are built before either creates its folder, as when two runs start at once with one -f.
+    managers = [ExperimentManager(argparse.Namespace(), "dbd", "Pendulum-v1", str(tmp_path)) for _ in range(2)]
+    assert managers[0].save_path == managers[1].save_path  # rl_zoo3's numbering alone
+    for manager in managers:
+        manager._claim_save_path()
+    assert [Path(manager.save_path).name for manager in managers] == ["Pendulum-v1_1", "Pendulum-v1_2"]
+    assert all(Path(manager.save_path).is_dir() for manager in managers)
+    assert managers[1].params_path == f"{managers[1].save_path}/Pendulum-v1"
