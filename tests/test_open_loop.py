@@ -1,5 +1,10 @@
 """Open-loop prediction error of the world model (sb3_dbd.open_loop) and the callback that logs it."""
 
+import runpy
+import sys
+from pathlib import Path
+
+import gymnasium as gym
 import numpy as np
 import pandas as pd
 import pytest
@@ -14,6 +19,8 @@ from sb3_dbd.callbacks import OpenLoopErrorCallback
 from sb3_dbd.open_loop import open_loop_error
 
 CONTEXT, HORIZON = 3, 4
+REPO = Path(__file__).resolve().parents[1]
+PIXEL_ID = "sb3_dbd/cartpole-balance-video-train-v0"
 
 
 @pytest.fixture(scope="module")
@@ -131,3 +138,18 @@ def test_summary_averages_the_horizon(pendulum_model):
         "reward_spread": pytest.approx(float(np.mean(errors.reward_spread))),
         "open_loop_latent_error": pytest.approx(float(errors.latent[-1])),
     }
+
+
+def test_open_loop_script_prints_one_row_per_step(tmp_path, monkeypatch, capsys):
+    model = DBD("CnnPolicy", gym.make(PIXEL_ID, max_episode_steps=20), seed=0, **TINY_ALGO_KWARGS)
+    model.save(tmp_path / "model.zip")
+    argv = ["open_loop.py", str(tmp_path / "model.zip"), "--env", PIXEL_ID, "--env-kwargs", "{'max_episode_steps': 20}"]
+    argv += ["--steps", "60", "--windows", "8", "--context", "2", "--horizon", "3"]
+    monkeypatch.setattr(sys, "argv", argv)
+    runpy.run_path(str(REPO / "scripts" / "open_loop.py"), run_name="__main__")
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert "60 steps collected" in lines[0] and "8 windows" in lines[0]
+    rows = np.array([line.split() for line in lines[2:]], dtype=float)
+    assert rows.shape == (3, 5)  # k, open-loop error, posterior error, spread, latent error
+    np.testing.assert_array_equal(rows[:, 0], [1, 2, 3])
+    assert np.isfinite(rows).all() and (rows[:, 1:] >= 0).all()

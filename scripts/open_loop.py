@@ -1,0 +1,81 @@
+"""Open-loop error of a saved model, step by step over the imagination horizon.
+
+Loads a DBD / Dreamer model, fills its (empty) replay buffer with episodes of its own sampling policy on ``--env``,
+and prints :func:`sb3_dbd.open_loop.open_loop_error` at every step ``k = 1 … H`` after the last filtered
+observation: the reward error of the prior rolled forward under the recorded actions (what imagination sees), that of
+the posterior, the reward spread (the error of predicting the average reward everywhere) and the prior's distance
+from the posterior relative to random pairs of states. Where the open-loop error reaches the spread, imagination
+knows no more about the reward than a constant does.
+
+Usage::
+
+    RUN=logs/dbd/sb3_dbd-cartpole-balance-video-train-v0_1
+    python scripts/open_loop.py $RUN/sb3_dbd-cartpole-balance-video-train-v0.zip \\
+        --env sb3_dbd/cartpole-balance-video-train-v0 --steps 2000
+"""
+
+import argparse
+import ast
+import pathlib
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import VecEnv, VecTransposeImage, is_vecenv_wrapped
+from stable_baselines3.common.preprocessing import is_image_space, is_image_space_channels_first
+
+import sb3_dbd  # noqa: F401  (registers the pixel env ids)
+from sb3_dbd import DBD, Dreamer
+from sb3_dbd.open_loop import open_loop_error
+
+
+def make_env(env_id: str, env_kwargs: dict, seed: int) -> VecEnv:
+    env = make_vec_env(env_id, n_envs=1, seed=seed, env_kwargs=env_kwargs)
+    space = env.observation_space
+    if is_image_space(space) and not is_image_space_channels_first(space) and not is_vecenv_wrapped(env, VecTransposeImage):
+        env = VecTransposeImage(env)  # as SB3 wraps the training env
+    return env
+
+
+def fill_replay_buffer(model: DBD, env: VecEnv, steps: int) -> None:
+    """Store ``steps`` transitions of the model's sampling policy (the recurrent latent carried across steps)."""
+    obs = env.reset()
+    state, episode_start = None, np.ones(env.num_envs, dtype=bool)
+    for _ in range(steps):
+        action, state = model.predict(obs, state=state, episode_start=episode_start, deterministic=False)
+        next_obs, rewards, dones, infos = env.step(action)
+        model.replay_buffer.add(obs, next_obs, model.policy.scale_action(action), rewards, dones, infos)
+        obs, episode_start = next_obs, dones
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("model", type=pathlib.Path, help="saved model (.zip)")
+    parser.add_argument("--env", required=True, help="gymnasium id to collect on (the training env)")
+    parser.add_argument("--env-kwargs", type=ast.literal_eval, default={}, help="gym.make arguments, a dict literal")
+    parser.add_argument("--algo", choices=["dbd", "dreamer"], default="dbd")
+    parser.add_argument("--steps", type=int, default=2000, help="agent steps to collect")
+    parser.add_argument("--windows", type=int, default=256, help="replayed windows to average over")
+    parser.add_argument("--context", type=int, default=5, help="observations filtered before the open-loop rollout")
+    parser.add_argument("--horizon", type=int, help="open-loop steps (default: the model's imagination_horizon)")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+
+    th.manual_seed(args.seed)
+    np.random.seed(args.seed)
+    env = make_env(args.env, args.env_kwargs, args.seed)
+    algo_class = {"dbd": DBD, "dreamer": Dreamer}[args.algo]
+    model = algo_class.load(args.model, env=env, device="cpu")
+    fill_replay_buffer(model, env, args.steps)
+    errors = open_loop_error(model, n_windows=args.windows, context=args.context, horizon=args.horizon)
+    print(f"{args.model}: {args.steps} steps collected on {args.env} {args.env_kwargs or ''}, {errors.n_windows} windows")
+    print(f"{'k':>3} {'open-loop reward error':>23} {'posterior reward error':>23} {'reward spread':>14} {'latent error':>13}")
+    for k in range(len(errors.open_loop_reward)):
+        print(
+            f"{k + 1:>3} {errors.open_loop_reward[k]:>23.3f} {errors.filtered_reward[k]:>23.3f} "
+            f"{errors.reward_spread[k]:>14.3f} {errors.latent[k]:>13.3f}"
+        )
+
+
+if __name__ == "__main__":
+    main()
