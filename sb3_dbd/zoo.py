@@ -203,6 +203,7 @@ class ExperimentManager(zoo_exp_manager.ExperimentManager):
     """
 
     _trial_policy_kwargs: dict[str, Any] | None = None
+    _save_path_claimed = False
 
     def load_trial(self, storage: str, study_name: str, trial_id: int | None = None, convert: bool = True) -> dict[str, Any]:
         params = super().load_trial(storage, study_name, trial_id, convert)
@@ -216,14 +217,12 @@ class ExperimentManager(zoo_exp_manager.ExperimentManager):
         if self._trial_policy_kwargs is not None:
             hyperparams["policy_kwargs"] = {**(hyperparams.get("policy_kwargs") or {}), **self._trial_policy_kwargs}
         check_hyperparameters(rl_zoo3.ALGOS[self.algo], {k: v for k, v in hyperparams.items() if k != "policy"}, self._where())
+        if not self._save_path_claimed:  # once: Optuna trials come through here again
+            self._claim_save_path()  # after the check, so that a rejected config leaves no folder behind
         for callback in callbacks:
             if isinstance(callback, HeldOutEvalCallback) and callback.log_path is None:
                 callback.log_path = self.save_path
         return hyperparams, env_wrapper, callbacks, vec_env_wrapper
-
-    def setup_experiment(self):
-        self._claim_save_path()
-        return super().setup_experiment()
 
     def _claim_save_path(self) -> None:
         """
@@ -246,6 +245,7 @@ class ExperimentManager(zoo_exp_manager.ExperimentManager):
                 number += 1
         self.save_path = f"{head}_{number}"
         self.params_path = f"{self.save_path}/{self.env_name}"
+        self._save_path_claimed = True
 
     def _where(self) -> str:
         return f"{self.config} (block '{self.env_name.gym_id}' or 'default', plus -params)"
