@@ -42,12 +42,17 @@ __all__ = ["HeldOutEvalCallback", "OpenLoopErrorCallback", "ProgressCSVCallback"
 _NOT_INHERITED = ("domain", "task", "distractor", "split", "seed", "render_mode")
 
 
-def training_env_id(env: VecEnv) -> str | None:
-    """Gymnasium id of the (first) env inside a VecEnv, or ``None`` if it was not made from an id."""
+def _first_env_spec(env: VecEnv) -> gym.envs.registration.EnvSpec | None:
+    """The ``EnvSpec`` of the first env inside a VecEnv, ``None`` if it was not made from an id."""
     try:
-        spec = env.get_attr("spec", indices=[0])[0]
+        return env.get_attr("spec", indices=[0])[0]
     except (AttributeError, IndexError):
         return None
+
+
+def training_env_id(env: VecEnv) -> str | None:
+    """Gymnasium id of the (first) env inside a VecEnv, or ``None`` if it was not made from an id."""
+    spec = _first_env_spec(env)
     return None if spec is None else spec.id
 
 
@@ -60,10 +65,7 @@ def training_env_kwargs(env: VecEnv) -> dict[str, Any]:
     :param env: The training env.
     :return: The keyword arguments (empty if the env was not made from a registered id).
     """
-    try:
-        spec = env.get_attr("spec", indices=[0])[0]
-    except (AttributeError, IndexError):
-        return {}
+    spec = _first_env_spec(env)
     if spec is None or spec.id not in gym.registry:
         return {}
     registered = gym.spec(spec.id)

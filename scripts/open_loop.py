@@ -21,20 +21,11 @@ import pathlib
 import numpy as np
 import torch as th
 from stable_baselines3.common.env_util import make_vec_env
-from stable_baselines3.common.vec_env import VecEnv, VecTransposeImage, is_vecenv_wrapped
-from stable_baselines3.common.preprocessing import is_image_space, is_image_space_channels_first
+from stable_baselines3.common.vec_env import VecEnv
 
 import sb3_dbd  # noqa: F401  (registers the pixel env ids)
 from sb3_dbd import DBD, Dreamer
 from sb3_dbd.open_loop import open_loop_error
-
-
-def make_env(env_id: str, env_kwargs: dict, seed: int) -> VecEnv:
-    env = make_vec_env(env_id, n_envs=1, seed=seed, env_kwargs=env_kwargs)
-    space = env.observation_space
-    if is_image_space(space) and not is_image_space_channels_first(space) and not is_vecenv_wrapped(env, VecTransposeImage):
-        env = VecTransposeImage(env)  # as SB3 wraps the training env
-    return env
 
 
 def fill_replay_buffer(model: DBD, env: VecEnv, steps: int) -> None:
@@ -63,10 +54,10 @@ def main() -> None:
 
     th.manual_seed(args.seed)
     np.random.seed(args.seed)
-    env = make_env(args.env, args.env_kwargs, args.seed)
+    env = make_vec_env(args.env, n_envs=1, seed=args.seed, env_kwargs=args.env_kwargs)
     algo_class = {"dbd": DBD, "dreamer": Dreamer}[args.algo]
-    model = algo_class.load(args.model, env=env, device="cpu")
-    fill_replay_buffer(model, env, args.steps)
+    model = algo_class.load(args.model, env=env, device="cpu")  # wraps env as training did (image transposition)
+    fill_replay_buffer(model, model.get_env(), args.steps)
     errors = open_loop_error(model, n_windows=args.windows, context=args.context, horizon=args.horizon)
     print(f"{args.model}: {args.steps} steps collected on {args.env} {args.env_kwargs or ''}, {errors.n_windows} windows")
     print(f"{'k':>3} {'open-loop reward error':>23} {'posterior reward error':>23} {'reward spread':>14} {'latent error':>13}")
