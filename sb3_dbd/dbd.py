@@ -35,6 +35,8 @@ SelfDBD = TypeVar("SelfDBD", bound="DBD")
 BISIM_PAIRINGS = ("same_action", "own_action")
 #: Latent the bisimulation loss regularises: the posterior sample (the paper) or the posterior mean.
 BISIM_LATENTS = ("sample", "mean")
+#: Precisions of the training forward passes: plain float32, or bfloat16 autocast (mixed precision).
+PRECISIONS = ("float32", "bfloat16")
 
 
 @contextmanager
@@ -136,6 +138,17 @@ class DBD(OffPolicyAlgorithm):
         within 60 updates (docs/benchmarks.md), so that combination warns.
     :param exploration_noise: Std of the Gaussian noise added to actions in ``[-1, 1]`` when collecting (0.3).
     :param max_grad_norm: Global gradient-norm clip of each optimizer (100).
+    :param precision: ``"float32"`` (default) or ``"bfloat16"``: run the forward passes of :meth:`train` under
+        ``torch.autocast`` in bfloat16 (matrix products and convolutions in bfloat16; parameters, optimizer states,
+        gradients, Gaussian statistics, rewards, values and every loss in float32; no gradient scaler is needed).
+        Acting stays in float32. About 2× faster per update at Dreamer-v1 size on CPUs with AMX and on recent GPUs
+        (docs/benchmarks.md).
+    :param channels_last: Keep convolution weights and image batches in channels-last memory format (NHWC); values
+        are unchanged. It helps bfloat16 convolutions (docs/benchmarks.md); no effect without images.
+    :param torch_compile: Compile the training step's encoder, RSSM steps and decoder with ``torch.compile``
+        (:meth:`~sb3_dbd.world_model.WorldModel.compile_for_training`): graphs are built during the first updates
+        (tens of seconds on a CPU), later updates run the fused kernels. ``True`` uses the default options; a dict is
+        passed to ``torch.compile`` (e.g. ``{"mode": "max-autotune"}``).
     :param replay_buffer_class: Replay buffer class (default :class:`SequenceReplayBuffer`).
     :param replay_buffer_kwargs: Extra replay buffer keyword arguments.
     :param policy_kwargs: Architecture: ``deter_size`` (200), ``stoch_size`` (30), ``rssm_hidden_size`` (200),
@@ -194,6 +207,9 @@ class DBD(OffPolicyAlgorithm):
         symlog_values: bool = False,
         exploration_noise: float = 0.3,
         max_grad_norm: float = 100.0,
+        precision: str = "float32",
+        channels_last: bool = False,
+        torch_compile: bool | dict[str, Any] = False,
         replay_buffer_class: type[ReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -253,6 +269,9 @@ class DBD(OffPolicyAlgorithm):
         self.symlog_values = symlog_values
         self.exploration_noise = exploration_noise
         self.max_grad_norm = max_grad_norm
+        self.precision = precision
+        self.channels_last = channels_last
+        self.torch_compile = torch_compile
         self._last_latent: LatentState | None = None
         if _init_setup_model:
             self._setup_model()
@@ -263,6 +282,7 @@ class DBD(OffPolicyAlgorithm):
             raise ValueError(f"bisim_pairing must be one of {BISIM_PAIRINGS}, got {self.bisim_pairing!r}")
         if self.bisim_latent not in BISIM_LATENTS:
             raise ValueError(f"bisim_latent must be one of {BISIM_LATENTS}, got {self.bisim_latent!r}")
+        self._check_speed_options()
         for name in (
             "kl_coef",
             "reward_coef",
@@ -303,6 +323,15 @@ class DBD(OffPolicyAlgorithm):
         if "use_decoder" in self.policy_kwargs:
             raise ValueError("Set reconstruction_coef > 0 instead of policy_kwargs['use_decoder'] to build a decoder")
 
+    def _check_speed_options(self) -> None:
+        if self.precision not in PRECISIONS:
+            hint = " (float16 would need a gradient scaler: use bfloat16)" if self.precision == "float16" else ""
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}{hint}")
+        if self.precision == "bfloat16" and self.device.type == "cuda" and not th.cuda.is_bf16_supported():
+            raise ValueError(f"precision='bfloat16' needs a GPU with bfloat16 support; {self.device} has none: use float32")
+        if not isinstance(self.torch_compile, bool | dict):
+            raise ValueError(f"torch_compile must be a bool or a dict of torch.compile options, got {self.torch_compile!r}")
+
     def _make_replay_buffer(self) -> None:
         if self.replay_buffer_class is None:
             self.replay_buffer_class = SequenceReplayBuffer
@@ -338,8 +367,12 @@ class DBD(OffPolicyAlgorithm):
             **self.policy_kwargs,
         )
         self.policy = self.policy.to(self.device)
-        self._convert_train_freq()
         self._create_aliases()
+        if self.channels_last:
+            self.world_model.use_channels_last()
+        if self.torch_compile:
+            self.world_model.compile_for_training(**(self.torch_compile if isinstance(self.torch_compile, dict) else {}))
+        self._convert_train_freq()
 
     def _create_aliases(self) -> None:
         self.world_model = self.policy.world_model
@@ -424,7 +457,7 @@ class DBD(OffPolicyAlgorithm):
         target = observations.flatten(0, 1)  # [B*T, *obs_shape]
         if target.ndim == 4:
             target = target - 0.5  # images are modelled centred, as the encoder sees them
-        prediction = self.world_model.decoder(features.flatten(0, 1))
+        prediction = self.world_model.decode(features.flatten(0, 1))
         return 0.5 * (prediction - target).pow(2).flatten(1).sum(dim=1).mean()
 
     def _weighted_world_model_loss(self, losses: dict[str, th.Tensor]) -> th.Tensor:
@@ -467,7 +500,7 @@ class DBD(OffPolicyAlgorithm):
             if self.actor_entropy_coef > 0:
                 objective = objective + self.actor_entropy_coef * entropy
             actor_loss = -(weights * objective).mean()
-        prediction = self.critic(features[:-1].detach()).squeeze(-1)  # [H, N], in symlog space with symlog_values
+        prediction = self.critic(features[:-1].detach()).squeeze(-1).float()  # [H, N], in symlog space with symlog_values
         target = symlog(returns.detach()) if self.symlog_values else returns.detach()
         value_loss = (weights * 0.5 * (prediction - target).pow(2)).mean()
         return {
@@ -479,7 +512,7 @@ class DBD(OffPolicyAlgorithm):
 
     def _value(self, critic: nn.Module, features: th.Tensor) -> th.Tensor:
         """:return: ``V(features)`` of ``critic`` (symexp of its output with ``symlog_values``), ``features.shape[:-1]``"""
-        output = critic(features).squeeze(-1)
+        output = critic(features).squeeze(-1).float()
         return symexp(output) if self.symlog_values else output
 
     def _update_return_scale(self, returns: th.Tensor) -> th.Tensor:
@@ -505,14 +538,20 @@ class DBD(OffPolicyAlgorithm):
                 "Try a lower learning rate, a smaller bisim_coef or max_grad_norm."
             )
 
+    def _autocast(self) -> th.autocast:
+        """The autocast context of the training forward passes (a no-op at ``precision="float32"``)."""
+        return th.autocast(self.device.type, dtype=th.bfloat16, enabled=self.precision == "bfloat16")
+
     def _gradient_step(self, batch: SequenceReplayBufferSamples) -> dict[str, th.Tensor]:
-        losses, posterior = self._world_model_losses(batch)
-        losses["world_model_loss"] = self._weighted_world_model_loss(losses)
+        with self._autocast():
+            losses, posterior = self._world_model_losses(batch)
+            losses["world_model_loss"] = self._weighted_world_model_loss(losses)
         self._check_finite(losses)
         model_grad_norm = self._step(self.world_model.optimizer, self.world_model, losses["world_model_loss"])
         self.world_model.optimizer.step()
 
-        behavior = self._behavior_losses(posterior)
+        with self._autocast():
+            behavior = self._behavior_losses(posterior)
         self._check_finite(behavior)
         actor_grad_norm = self._step(self.actor.optimizer, self.actor, behavior["actor_loss"])
         self.actor.optimizer.step()

@@ -56,7 +56,7 @@ class Actor(nn.Module):
 
     def distribution(self, features: th.Tensor) -> Normal:
         """The Gaussian over pre-tanh actions, batch shape ``(N, action_dim)``."""
-        mean, std = self.net(features).chunk(2, dim=-1)
+        mean, std = self.net(features).float().chunk(2, dim=-1)  # float32 also under autocast
         mean = self.mean_scale * th.tanh(mean / self.mean_scale)
         std = F.softplus(std + self.raw_init_std) + self.min_std
         return Normal(mean, std)

@@ -63,7 +63,8 @@ class RSSM(nn.Module):
         return th.zeros(batch_size, self.deter_size, device=device), th.zeros(batch_size, self.stoch_size, device=device)
 
     def _gaussian(self, raw: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        mean, std = raw.chunk(2, dim=-1)
+        # In float32 also under bfloat16 autocast: the stds, KL and W2 need the precision.
+        mean, std = raw.float().chunk(2, dim=-1)
         return mean, F.softplus(std) + self.min_std
 
     def transition(self, deter: th.Tensor, stoch: th.Tensor, action: th.Tensor) -> th.Tensor:
@@ -118,12 +119,12 @@ class RSSM(nn.Module):
         keep[:, 0] = 0.0  # the state before a window is unknown: start from zeros
         keep = keep.unsqueeze(-1)  # [B, T, 1]
         deter, stoch = self.initial(batch_size, embed.device)
+        noise = th.randn(length, batch_size, self.stoch_size, device=embed.device)
         states: list[RSSMState] = []
         for t in range(length):
-            deter = self.transition(deter * keep[:, t], stoch * keep[:, t], actions[:, t] * keep[:, t])
-            mean, std = self.posterior(deter, embed_part[:, t])
-            stoch = mean + std * th.randn_like(std)
-            states.append(RSSMState(deter, stoch, mean, std))
+            state = self._observe_step(deter, stoch, actions[:, t], keep[:, t], embed_part[:, t], noise[t])
+            deter, stoch = state.deter, state.stoch
+            states.append(state)
         posterior = RSSMState(*(th.stack(field, dim=1) for field in zip(*states, strict=True)))
         prior_mean, prior_std = self.prior(posterior.deter)
         return posterior, prior_mean, prior_std
@@ -146,16 +147,49 @@ class RSSM(nn.Module):
         :return: ``(features, actions)``: model states ``[s, h]`` of shape ``(H + 1, N, feature_dim)`` (index 0
             is the start) and the actions taken, shape ``(H, N, action_dim)``.
         """
+        noise = th.randn(horizon, *stoch.shape, device=stoch.device)
         features = [th.cat([stoch, deter], dim=-1)]
         actions = []
-        for _ in range(horizon):
+        for k in range(horizon):
             action = policy(features[-1].detach())
-            deter = self.transition(deter, stoch, action)
-            mean, std = self.prior(deter)
-            stoch = mean + std * th.randn_like(std)
+            deter, stoch = self._imagine_step(deter, stoch, action, noise[k])
             features.append(th.cat([stoch, deter], dim=-1))
             actions.append(action)
         return th.stack(features), th.stack(actions)
+
+    def _observe_step(
+        self,
+        deter: th.Tensor,
+        stoch: th.Tensor,
+        action: th.Tensor,
+        keep: th.Tensor,
+        embed_part: th.Tensor,
+        noise: th.Tensor,
+    ) -> RSSMState:
+        """One step of :meth:`observe`: reset where ``keep`` is 0 ``(N, 1)``, transition, posterior sample."""
+        deter = self.transition(deter * keep, stoch * keep, action * keep)
+        mean, std = self.posterior(deter, embed_part)
+        return RSSMState(deter, mean + std * noise, mean, std)
+
+    def _imagine_step(
+        self, deter: th.Tensor, stoch: th.Tensor, action: th.Tensor, noise: th.Tensor
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """One step of :meth:`imagine`: transition, then a sample of the prior; returns ``(h, s)``."""
+        deter = self.transition(deter, stoch, action)
+        mean, std = self.prior(deter)
+        return deter, mean + std * noise
+
+    def compile_steps(self, **compile_kwargs) -> None:
+        """
+        Compile the per-step functions of :meth:`observe` and :meth:`imagine` with ``torch.compile`` (one graph per
+        step, forward and backward, instead of one per sequence: short compile times, no unrolled loop). Parameters,
+        ``state_dict`` and the random numbers drawn are unchanged, so the results equal the eager ones up to
+        floating-point reassociation.
+
+        :param compile_kwargs: Keyword arguments of ``torch.compile`` (e.g. ``mode="max-autotune"``).
+        """
+        self._observe_step = th.compile(self._observe_step, **compile_kwargs)  # type: ignore[method-assign]
+        self._imagine_step = th.compile(self._imagine_step, **compile_kwargs)  # type: ignore[method-assign]
 
 
 class WorldModel(nn.Module):
@@ -185,6 +219,8 @@ class WorldModel(nn.Module):
         self.reward_head = reward_head
         self.continuation_head = continuation_head
         self.decoder = decoder
+        #: Memory format of the image batches :meth:`embed` encodes (see :meth:`use_channels_last`).
+        self.image_memory_format = th.contiguous_format
 
     @staticmethod
     def features(state: RSSMState) -> th.Tensor:
@@ -199,13 +235,46 @@ class WorldModel(nn.Module):
         :return: Embeddings, shape ``(B, T, embed_dim)``.
         """
         batch_size, length = observations.shape[:2]
-        return self.encoder(observations.flatten(0, 1)).view(batch_size, length, -1)
+        flat = observations.flatten(0, 1)
+        if flat.ndim == 4:
+            flat = flat.contiguous(memory_format=self.image_memory_format)
+        return self.encoder(flat).view(batch_size, length, -1)
+
+    def decode(self, features: th.Tensor) -> th.Tensor:
+        """
+        Observation means from model states (float32 also under autocast).
+
+        :param features: Model states ``[s, h]``, shape ``(N, feature_dim)``.
+        :return: Observation means, shape ``(N, *obs_shape)``.
+        """
+        assert self.decoder is not None
+        return self.decoder(features).float()
+
+    def use_channels_last(self) -> None:
+        """
+        Keep the convolution weights, and the image batches that :meth:`embed` encodes, in channels-last memory
+        format (NHWC), which oneDNN and cuDNN convolutions run faster on; values are unchanged.
+        """
+        self.image_memory_format = th.channels_last
+        self.to(memory_format=th.channels_last)
+
+    def compile_for_training(self, **compile_kwargs) -> None:
+        """
+        Compile what a training step runs: :meth:`embed` (the encoder on whole batches of sequences), the RSSM
+        steps (:meth:`RSSM.compile_steps`) and :meth:`decode`. Acting keeps the eager encoder, whose batches of
+        ``n_envs`` frames would otherwise need their own graphs. ``state_dict`` is unchanged.
+
+        :param compile_kwargs: Keyword arguments of ``torch.compile``.
+        """
+        self.rssm.compile_steps(**compile_kwargs)
+        self.embed = th.compile(self.embed, **compile_kwargs)  # type: ignore[method-assign]
+        self.decode = th.compile(self.decode, **compile_kwargs)  # type: ignore[method-assign]
 
     def reward(self, features: th.Tensor) -> th.Tensor:
-        """Predicted reward mean, shape ``features.shape[:-1]``."""
-        return self.reward_head(features).squeeze(-1)
+        """Predicted reward mean (float32 also under autocast), shape ``features.shape[:-1]``."""
+        return self.reward_head(features).squeeze(-1).float()
 
     def continuation_logits(self, features: th.Tensor) -> th.Tensor:
         """Logit of the probability that the episode continues, shape ``features.shape[:-1]``."""
         assert self.continuation_head is not None
-        return self.continuation_head(features).squeeze(-1)
+        return self.continuation_head(features).squeeze(-1).float()

@@ -4,6 +4,10 @@
   SB3's SAC with default settings measured in the same run (the model-free reference).
 - ``cartpole-balance``: a small pixel config on ``sb3_dbd/cartpole-balance-video-train-v0``, evaluated on the
   held-out ``-video-test-`` distractors, next to a uniformly random policy measured in the same run.
+- ``cartpole-balance-clean``: the same on the clean scene (``sb3_dbd/cartpole-balance-v0``, no distractors).
+- ``cartpole-balance-state``: the same task and agent sizes on dm_control's state vector (cart position, pole angle
+  cosine and sine, velocities: shimmy's ``dm_control/cartpole-balance-v0``, flattened) with ``MlpPolicy``, at the
+  action repeat of ``--env-kwargs`` (default 8): whether the agent learns the control problem without pixels.
 
 Each run writes ``curve.csv`` under ``--out/<task>/<algo><tag>/`` and prints a summary line. Columns: steps,
 wall-clock seconds (not counting the evaluation of the sampling policy), mean and std of the return of the
@@ -21,6 +25,7 @@ Usage::
 
     python scripts/benchmark_learning.py pendulum --algos dbd sac
     python scripts/benchmark_learning.py cartpole-balance --algos dbd random --steps 30000
+    python scripts/benchmark_learning.py cartpole-balance-state --algos dbd random
 """
 
 import argparse
@@ -36,6 +41,8 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
+
+import shimmy  # noqa: F401  (registers the dm_control/... ids)
 
 import sb3_dbd  # noqa: F401  (registers the pixel env ids)
 from sb3_dbd import DBD, Dreamer
@@ -66,6 +73,34 @@ CARTPOLE_KWARGS = dict(
     buffer_size=100_000,
     policy_kwargs=dict(deter_size=64, stoch_size=16, rssm_hidden_size=64, hidden_size=64, cnn_depth=8),
 )
+STATE_ENV_ID = "benchmark/cartpole-balance-state-v0"
+
+
+class ActionRepeat(gym.Wrapper):
+    """Apply each action ``action_repeat`` times, summing the rewards; stops early when the episode ends."""
+
+    def __init__(self, env: gym.Env, action_repeat: int):
+        super().__init__(env)
+        self.action_repeat = action_repeat
+
+    def step(self, action):
+        total = 0.0
+        for _ in range(self.action_repeat):
+            observation, reward, terminated, truncated, info = self.env.step(action)
+            total += float(reward)
+            if terminated or truncated:
+                break
+        return observation, total, terminated, truncated, info
+
+
+def make_state_cartpole(action_repeat: int = 8, render_mode: str | None = None) -> gym.Env:
+    """dm_control cartpole-balance on its flattened state observation, with action repeat."""
+    env = gym.make("dm_control/cartpole-balance-v0", render_mode=render_mode)
+    return ActionRepeat(gym.wrappers.FlattenObservation(env), action_repeat)
+
+
+gym.register(STATE_ENV_ID, entry_point=make_state_cartpole)
+
 TASKS = {
     "pendulum": dict(
         train_env="Pendulum-v1", eval_env="Pendulum-v1", policy="MlpPolicy", steps=10_000, kwargs=PENDULUM_KWARGS
@@ -76,6 +111,16 @@ TASKS = {
         policy="CnnPolicy",
         steps=30_000,
         kwargs=CARTPOLE_KWARGS,
+    ),
+    "cartpole-balance-clean": dict(
+        train_env="sb3_dbd/cartpole-balance-v0",
+        eval_env="sb3_dbd/cartpole-balance-v0",
+        policy="CnnPolicy",
+        steps=30_000,
+        kwargs=CARTPOLE_KWARGS,
+    ),
+    "cartpole-balance-state": dict(
+        train_env=STATE_ENV_ID, eval_env=STATE_ENV_ID, policy="MlpPolicy", steps=25_000, kwargs=CARTPOLE_KWARGS
     ),
 }
 

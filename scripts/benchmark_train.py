@@ -5,12 +5,16 @@ Measures, in one run and on one device:
 - a dense fp32 matrix multiply, as the peak the training step is compared to;
 - one full gradient step (``DBD._gradient_step``: world-model losses incl. bisimulation, actor, critic, three
   optimizer steps) at Dreamer-v1 size (batch 50 × length 50, horizon 15, 64×64×3, deter 200, stoch 30) and at the
-  small CPU size of ``zoo_configs``; FLOPs of the step are counted with ``torch.utils.flop_counter``.
+  small CPU size of ``zoo_configs``; FLOPs of the step are counted with ``torch.utils.flop_counter`` (on the eager
+  float32 step; every variant does the same arithmetic);
+- each speed option (``precision``, ``channels_last``, ``torch_compile``) next to the plain float32 step of the same
+  size, as a speed-up: the variants take turns in ``--rounds`` rounds and the median is reported, so that changes in
+  the machine's load hit all of them alike. ``first s`` is the time of the first two steps, which includes compiling.
 
 Usage::
 
-    python scripts/benchmark_train.py                 # both sizes, CPU (or CUDA when available)
-    python scripts/benchmark_train.py --sizes small --steps 10
+    python scripts/benchmark_train.py                 # both sizes, all variants, CPU (or CUDA when available)
+    python scripts/benchmark_train.py --sizes small --steps 10 --rounds 5 --variants float32 bfloat16
 """
 
 import argparse
@@ -39,9 +43,9 @@ def synchronize(device: th.device) -> None:
         th.cuda.synchronize(device)
 
 
-def matmul_gflops(device: th.device, n: int = 2048, repeats: int = 10) -> float:
-    """Achieved GFLOP/s of an ``n × n`` fp32 matrix multiply (2·n³ FLOPs each)."""
-    a, b = th.randn(n, n, device=device), th.randn(n, n, device=device)
+def matmul_gflops(device: th.device, dtype: th.dtype = th.float32, n: int = 2048, repeats: int = 10) -> float:
+    """Achieved GFLOP/s of an ``n × n`` matrix multiply in ``dtype`` (2·n³ FLOPs each)."""
+    a, b = th.randn(n, n, device=device, dtype=dtype), th.randn(n, n, device=device, dtype=dtype)
     a @ b
     synchronize(device)
     start = time.perf_counter()
@@ -51,10 +55,21 @@ def matmul_gflops(device: th.device, n: int = 2048, repeats: int = 10) -> float:
     return 2 * n**3 * repeats / (time.perf_counter() - start) / 1e9
 
 
-def filled_model(algo: type[DBD], size: dict, device: str) -> DBD:
+#: Speed options compared with the plain float32 step (the first entry, the baseline).
+VARIANTS = {
+    "float32": {},
+    "channels_last": dict(channels_last=True),
+    "compile": dict(torch_compile=True),
+    "bfloat16": dict(precision="bfloat16"),
+    "bfloat16+channels_last": dict(precision="bfloat16", channels_last=True),
+    "bfloat16+channels_last+compile": dict(precision="bfloat16", channels_last=True, torch_compile=True),
+}
+
+
+def filled_model(algo: type[DBD], size: dict, device: str, **options) -> DBD:
     """A model on 64×64×3 images whose buffer holds enough random frames for ``size``'s batches."""
     env = FakeImageEnv(screen_height=64, screen_width=64, n_channels=3, discrete=False)
-    model = algo("CnnPolicy", env, buffer_size=1000, learning_starts=0, device=device, seed=0, **size)
+    model = algo("CnnPolicy", env, buffer_size=1000, learning_starts=0, device=device, seed=0, **size, **options)
     buffer = model.replay_buffer
     rng = np.random.default_rng(0)
     for step in range(600):
@@ -65,27 +80,50 @@ def filled_model(algo: type[DBD], size: dict, device: str) -> DBD:
     return model
 
 
-def measure(model: DBD, steps: int) -> tuple[float, float]:
-    """:return: (seconds per gradient step, FLOPs of one gradient step)."""
-    device = model.device
-    batch = model.replay_buffer.sample(model.batch_size)
+def step_flops(model: DBD) -> int:
+    """FLOPs of one gradient step (counted on ``model``'s eager float32 step)."""
     with FlopCounterMode(display=False) as counter:
-        model._gradient_step(batch)
-    flops = counter.get_total_flops()
-    model._gradient_step(model.replay_buffer.sample(model.batch_size))  # warm-up
-    synchronize(device)
+        model._gradient_step(model.replay_buffer.sample(model.batch_size))
+    return counter.get_total_flops()
+
+
+def warm_up(model: DBD) -> float:
+    """Run two gradient steps (compiling, when the model compiles) and return their seconds."""
+    start = time.perf_counter()
+    for _ in range(2):
+        model._gradient_step(model.replay_buffer.sample(model.batch_size))
+    synchronize(model.device)
+    return time.perf_counter() - start
+
+
+def seconds_per_step(model: DBD, steps: int) -> float:
+    synchronize(model.device)
     start = time.perf_counter()
     for _ in range(steps):
         model._gradient_step(model.replay_buffer.sample(model.batch_size))
-    synchronize(device)
-    return (time.perf_counter() - start) / steps, flops
+    synchronize(model.device)
+    return (time.perf_counter() - start) / steps
+
+
+def compare(models: dict[str, DBD], steps: int, rounds: int) -> dict[str, float]:
+    """
+    Median seconds per step of each model over ``rounds`` rounds of ``steps`` steps, the models taking turns within
+    each round, so that a change in the machine's load affects every variant alike.
+    """
+    times: dict[str, list[float]] = {name: [] for name in models}
+    for _ in range(rounds):
+        for name, model in models.items():
+            times[name].append(seconds_per_step(model, steps))
+    return {name: float(np.median(values)) for name, values in times.items()}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", nargs="+", default=list(SIZES), choices=list(SIZES))
     parser.add_argument("--algos", nargs="+", default=["dbd"], choices=["dbd", "dreamer"])
-    parser.add_argument("--steps", type=int, default=3, help="timed gradient steps per configuration")
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    parser.add_argument("--steps", type=int, default=3, help="timed gradient steps per variant and round")
+    parser.add_argument("--rounds", type=int, default=3, help="rounds in which the variants take turns (median)")
     parser.add_argument("--device", default="cuda" if th.cuda.is_available() else "cpu")
     args = parser.parse_args()
 
@@ -93,17 +131,27 @@ def main() -> None:
     name = th.cuda.get_device_name(device) if device.type == "cuda" else f"CPU, {th.get_num_threads()} threads"
     peak = matmul_gflops(device)
     print(f"device: {name}; torch {th.__version__}")
-    print(f"baseline: fp32 2048x2048 matmul = {peak:.1f} GFLOP/s")
-    print(f"{'size':<11} {'algo':<8} {'s/step':>8} {'steps/s':>8} {'GFLOP/step':>11} {'GFLOP/s':>8} {'% of matmul':>12}")
+    print(f"baseline: fp32 2048x2048 matmul = {peak:.1f} GFLOP/s (% of matmul below); each variant against float32")
+    if any(VARIANTS[v].get("precision") == "bfloat16" for v in args.variants):
+        print(f"          bf16 2048x2048 matmul = {matmul_gflops(device, th.bfloat16):.1f} GFLOP/s")
+    header = f"{'size':<11} {'algo':<8} {'variant':<31} {'first s':>8} {'s/step':>8} {'steps/s':>8} {'speed-up':>9}"
+    print(f"{header} {'GFLOP/step':>11} {'GFLOP/s':>8} {'% of matmul':>12}")
     for size_name in args.sizes:
         for algo_name in args.algos:
-            model = filled_model({"dbd": DBD, "dreamer": Dreamer}[algo_name], SIZES[size_name], args.device)
-            seconds, flops = measure(model, args.steps)
-            achieved = flops / seconds / 1e9
-            print(
-                f"{size_name:<11} {algo_name:<8} {seconds:>8.3f} {1 / seconds:>8.2f} {flops / 1e9:>11.1f} "
-                f"{achieved:>8.1f} {100 * achieved / peak:>11.1f}%"
-            )
+            algo = {"dbd": DBD, "dreamer": Dreamer}[algo_name]
+            flops = step_flops(filled_model(algo, SIZES[size_name], args.device))
+            variants = ["float32", *(v for v in args.variants if v != "float32")]
+            models = {v: filled_model(algo, SIZES[size_name], args.device, **VARIANTS[v]) for v in variants}
+            first = {v: warm_up(model) for v, model in models.items()}
+            seconds = compare(models, args.steps, args.rounds)
+            for variant in variants:
+                achieved = flops / seconds[variant] / 1e9
+                print(
+                    f"{size_name:<11} {algo_name:<8} {variant:<31} {first[variant]:>8.1f} {seconds[variant]:>8.3f} "
+                    f"{1 / seconds[variant]:>8.2f} {seconds['float32'] / seconds[variant]:>8.2f}x {flops / 1e9:>11.1f} "
+                    f"{achieved:>8.1f} {100 * achieved / peak:>11.1f}%",
+                    flush=True,
+                )
 
 
 if __name__ == "__main__":

@@ -1,0 +1,136 @@
+"""bfloat16 autocast, channels-last convolutions and torch.compile: same losses and updates as the plain float32 step."""
+
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3.common.envs import FakeImageEnv
+
+from conftest import TINY_ALGO_KWARGS
+from sb3_dbd import DBD, Dreamer
+
+LOSSES = ["reward_loss", "kl_loss", "bisim_loss", "reconstruction_loss", "world_model_loss", "actor_loss", "value_loss"]
+
+
+def image_env():
+    return FakeImageEnv(screen_height=64, screen_width=64, n_channels=3, discrete=False)
+
+
+def filled_models(algo=DBD, env_fn=image_env, policy="CnnPolicy", **options):
+    """A float32 reference model and one with ``options``, equal parameters, the same replay buffer."""
+    kwargs = dict(TINY_ALGO_KWARGS, reconstruction_coef=1.0, bisim_coef=0.5)
+    reference = algo(policy, env_fn(), seed=0, **kwargs)
+    reference.learn(120)  # fills the buffer and makes one train() call
+    other = algo(policy, env_fn(), seed=0, **kwargs, **options)
+    other.policy.load_state_dict(reference.policy.state_dict())
+    for name in ("world_model", "actor", "critic"):
+        getattr(other, name).optimizer.load_state_dict(getattr(reference, name).optimizer.state_dict())
+    other.replay_buffer = reference.replay_buffer
+    return reference, other
+
+
+def gradient_step(model, batch):
+    model.policy.set_training_mode(True)
+    th.manual_seed(3)
+    return {name: value.item() for name, value in model._gradient_step(batch).items() if name in LOSSES}
+
+
+def flat_gradient(module):
+    return th.cat([p.grad.flatten() for p in module.parameters() if p.grad is not None])
+
+
+def assert_same_step(reference, other, loss_rtol, cosine_tol, norm_rtol):
+    """Equal losses, and per network gradients of equal direction (cosine) and norm, on one batch."""
+    batch = reference.replay_buffer.sample(4)
+    expected, actual = gradient_step(reference, batch), gradient_step(other, batch)
+    assert set(actual) == set(LOSSES)
+    for name in LOSSES:
+        assert actual[name] == pytest.approx(expected[name], rel=loss_rtol), name
+    # Gradients, not the updated weights: Adam's first steps move every weight by about the learning rate whatever
+    # its gradient, so weights with near-zero gradients would differ by chance.
+    for name in ("world_model", "actor", "critic"):
+        a, b = flat_gradient(getattr(reference, name)), flat_gradient(getattr(other, name))
+        assert th.nn.functional.cosine_similarity(a, b, dim=0).item() > 1 - cosine_tol, name
+        assert b.norm().item() == pytest.approx(a.norm().item(), rel=norm_rtol), name
+
+
+def test_channels_last_gives_the_float32_step():
+    reference, fast = filled_models(channels_last=True)
+    conv = fast.world_model.encoder.cnn[0].weight
+    assert conv.is_contiguous(memory_format=th.channels_last) and not conv.is_contiguous()
+    assert_same_step(reference, fast, loss_rtol=1e-4, cosine_tol=1e-5, norm_rtol=2e-3)
+
+
+def test_bfloat16_autocast_stays_close_and_keeps_float32_state():
+    reference, fast = filled_models(precision="bfloat16")
+    # bfloat16 products have 8-bit mantissas: losses agree to about 0.3% here, not to float32 precision.
+    assert_same_step(reference, fast, loss_rtol=0.02, cosine_tol=1e-4, norm_rtol=2e-2)
+    assert all(p.dtype == th.float32 for p in fast.policy.parameters())
+    for state in fast.world_model.optimizer.state.values():
+        assert state["exp_avg"].dtype == th.float32
+    observations = fast.policy.preprocess(fast.replay_buffer.sample(4).observations)
+    with reference._autocast():
+        assert reference.world_model.embed(observations).dtype == th.float32
+    with fast._autocast():
+        assert fast.world_model.embed(observations).dtype == th.bfloat16  # the convolutions ran in bfloat16
+        losses, posterior = fast._world_model_losses(fast.replay_buffer.sample(4))
+    assert all(loss.dtype == th.float32 for loss in losses.values())
+    assert posterior.mean.dtype == posterior.std.dtype == th.float32
+
+
+def test_bfloat16_acting_is_float32():
+    reference, fast = filled_models(precision="bfloat16")
+    obs = reference.get_env().reset()
+    state = reference.policy.initial_state(1)
+    expected, _ = reference.predict(obs, state=state, episode_start=np.ones(1, bool), deterministic=True)
+    actual, _ = fast.predict(obs, state=state, episode_start=np.ones(1, bool), deterministic=True)
+    np.testing.assert_array_equal(actual, expected)
+
+
+def test_torch_compile_gives_the_eager_step_and_an_eager_state_dict(tmp_path):
+    reference, compiled = filled_models(algo=Dreamer, torch_compile=True)
+    assert_same_step(reference, compiled, loss_rtol=1e-4, cosine_tol=1e-5, norm_rtol=2e-3)
+    assert compiled.policy.state_dict().keys() == reference.policy.state_dict().keys()
+    compiled.save(tmp_path / "compiled.zip")
+    assert Dreamer.load(tmp_path / "compiled.zip", env=image_env()).torch_compile is True
+    eager = Dreamer.load(tmp_path / "compiled.zip", env=image_env(), torch_compile=False)  # e.g. where no compiler is
+    assert eager.torch_compile is False
+    for a, b in zip(eager.policy.parameters(), compiled.policy.parameters(), strict=True):
+        th.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def test_torch_compile_options_reach_torch_compile():
+    graphs = []
+
+    def counting_backend(graph_module, example_inputs):
+        graphs.append(graph_module)
+        return graph_module.forward
+
+    model = DBD("MlpPolicy", "Pendulum-v1", torch_compile={"backend": counting_backend}, **TINY_ALGO_KWARGS)
+    model.learn(110)
+    assert len(graphs) >= 3  # embed, the observe step and the imagine step each became a graph
+    acting = len(graphs)
+    model.predict(model.get_env().reset(), state=model.policy.initial_state(1), episode_start=np.ones(1, bool))
+    assert len(graphs) == acting  # acting stays eager
+
+
+def test_options_survive_save_and_load(tmp_path):
+    model = DBD("MlpPolicy", "Pendulum-v1", precision="bfloat16", channels_last=True, **TINY_ALGO_KWARGS)
+    model.learn(110)
+    model.save(tmp_path / "model.zip")
+    loaded = DBD.load(tmp_path / "model.zip", env=model.get_env())
+    assert (loaded.precision, loaded.channels_last, loaded.torch_compile) == ("bfloat16", True, False)
+    loaded.learn(60, reset_num_timesteps=False)
+    assert np.isfinite(loaded.logger.name_to_value["train/world_model_loss"])
+
+
+@pytest.mark.parametrize(
+    "options, message",
+    [
+        ({"precision": "float16"}, "gradient scaler: use bfloat16"),
+        ({"precision": "fp32"}, "precision must be one of"),
+        ({"torch_compile": "yes"}, "torch_compile must be a bool or a dict"),
+    ],
+)
+def test_bad_options_raise(options, message):
+    with pytest.raises(ValueError, match=message):
+        DBD("MlpPolicy", "Pendulum-v1", **TINY_ALGO_KWARGS, **options)
