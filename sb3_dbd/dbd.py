@@ -23,7 +23,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from sb3_dbd.buffers import SequenceReplayBuffer
-from sb3_dbd.losses import bisimulation_loss, kl_loss, lambda_return, return_range, symexp, symlog
+from sb3_dbd.losses import LATENT_DISTANCES, bisimulation_loss, kl_loss, lambda_return, return_range, symexp, symlog
 from sb3_dbd.policies import Actor, CnnPolicy, DBDPolicy, MlpPolicy, MultiInputPolicy
 from sb3_dbd.type_aliases import LatentState, RSSMState, SequenceReplayBufferSamples
 from sb3_dbd.world_model import WorldModel
@@ -113,6 +113,11 @@ class DBD(OffPolicyAlgorithm):
         ``(1 − c_T)·k·|Δr| + c_T·W2`` (1.0: the paper). The metric's fixed point, and with it the distances between
         latents, scales with ``k``; ``k = 1/(1 − c_T)`` (100 at ``c_T = 0.99``) gives DBC's released form
         ``|Δr| + c_T·W2``, whose distances are large next to the posterior noise.
+    :param bisim_latent_distance: Distance between latents in the bisimulation loss: ``"l1"`` (default, the paper's
+        ``‖s − s'‖₁``) or ``"l2"``, the norm of the W2 target (:func:`~sb3_dbd.losses.bisimulation_loss`; the choice
+        of distance of Kemertas & Aumentado-Armstrong 2021). With L1 the loss fits ``‖Δs‖₁ ≥ ‖Δs‖₂`` to a Euclidean
+        target, which contracts well-spread latents. On cartpole-balance from states neither choice let DBD learn
+        what it learns without the term (docs/benchmarks.md).
     :param bisim_latent: Which latent the bisimulation loss regularises: ``"sample"`` (default, the paper and the
         issue's eq. 3: the reparameterised posterior sample ``s_t``) or ``"mean"`` (the posterior mean). The sample
         carries the posterior noise, whose std is at least ``min_std`` (0.1), so ``E‖s − s'‖₁ ≥ Z·2·0.1/√π ≈ 0.113·Z``
@@ -141,8 +146,8 @@ class DBD(OffPolicyAlgorithm):
     :param precision: ``"float32"`` (default) or ``"bfloat16"``: run the forward passes of :meth:`train` under
         ``torch.autocast`` in bfloat16 (matrix products and convolutions in bfloat16; parameters, optimizer states,
         gradients, Gaussian statistics, rewards, values and every loss in float32; no gradient scaler is needed).
-        Acting stays in float32. About 2× faster per update at Dreamer-v1 size on CPUs with AMX and on recent GPUs
-        (docs/benchmarks.md).
+        Acting stays in float32. 2.0–2.7× faster per update at Dreamer-v1 size on a CPU with AMX (docs/benchmarks.md);
+        CPUs without bfloat16 instructions emulate it and get slower. GPUs need bfloat16 support (Ampere or newer).
     :param channels_last: Keep convolution weights and image batches in channels-last memory format (NHWC); values
         are unchanged. It helps bfloat16 convolutions (docs/benchmarks.md); no effect without images.
     :param torch_compile: Compile the training step's encoder, RSSM steps and decoder with ``torch.compile``
@@ -199,6 +204,7 @@ class DBD(OffPolicyAlgorithm):
         bisim_gamma: float | None = None,
         bisim_reward_scale: float = 1.0,
         bisim_latent: str = "sample",
+        bisim_latent_distance: str = "l1",
         actor_entropy_coef: float = 0.0,
         normalize_returns: bool = False,
         return_scale_decay: float = 0.99,
@@ -262,6 +268,7 @@ class DBD(OffPolicyAlgorithm):
         self.bisim_gamma = bisim_gamma
         self.bisim_reward_scale = bisim_reward_scale
         self.bisim_latent = bisim_latent
+        self.bisim_latent_distance = bisim_latent_distance
         self.actor_entropy_coef = actor_entropy_coef
         self.normalize_returns = normalize_returns
         self.return_scale_decay = return_scale_decay
@@ -278,10 +285,13 @@ class DBD(OffPolicyAlgorithm):
 
     # ------------------------------------------------------------------ setup
     def _check_hyperparameters(self) -> None:
-        if self.bisim_pairing not in BISIM_PAIRINGS:
-            raise ValueError(f"bisim_pairing must be one of {BISIM_PAIRINGS}, got {self.bisim_pairing!r}")
-        if self.bisim_latent not in BISIM_LATENTS:
-            raise ValueError(f"bisim_latent must be one of {BISIM_LATENTS}, got {self.bisim_latent!r}")
+        for name, choices in (
+            ("bisim_pairing", BISIM_PAIRINGS),
+            ("bisim_latent", BISIM_LATENTS),
+            ("bisim_latent_distance", LATENT_DISTANCES),
+        ):
+            if getattr(self, name) not in choices:
+                raise ValueError(f"{name} must be one of {choices}, got {getattr(self, name)!r}")
         self._check_speed_options()
         for name in (
             "kl_coef",
@@ -449,6 +459,7 @@ class DBD(OffPolicyAlgorithm):
             partner_next_mean,
             partner_next_std,
             self.gamma if self.bisim_gamma is None else self.bisim_gamma,
+            latent_distance=self.bisim_latent_distance,
         )
 
     def _reconstruction_term(self, features: th.Tensor, observations: th.Tensor) -> th.Tensor:

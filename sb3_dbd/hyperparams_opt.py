@@ -69,10 +69,10 @@ def _sample_common(trial: optuna.Trial) -> None:
 
 def sample_dbd_params(trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
     """
-    Search space of DBD: learning rates, ``bisim_coef``, ``bisim_latent``, ``bisim_reward_scale``, ``reward_coef``,
-    ``kl_free_nats``, ``kl_balance``, ``sequence_length``, ``imagination_horizon``, ``model_size``, the actor's
-    ``normalize_returns`` and ``actor_entropy_coef``, and the critic's ``symlog_values`` and ``tau`` (1: no target
-    critic, 0.02: a slow one).
+    Search space of DBD: learning rates, ``bisim_coef``, ``bisim_latent``, ``bisim_latent_distance``,
+    ``bisim_reward_scale``, ``reward_coef``, ``kl_free_nats``, ``kl_balance``, ``sequence_length``,
+    ``imagination_horizon``, ``model_size``, the actor's ``normalize_returns`` and ``actor_entropy_coef``, and the
+    critic's ``symlog_values`` and ``tau`` (1: no target critic, 0.02: a slow one).
 
     :param trial: The Optuna trial.
     :param n_actions: Action dimension (unused).
@@ -83,6 +83,7 @@ def sample_dbd_params(trial: optuna.Trial, n_actions: int, n_envs: int, addition
     _sample_common(trial)
     trial.suggest_float("bisim_coef", 0.01, 10.0, log=True)
     trial.suggest_categorical("bisim_latent", ["sample", "mean"])
+    trial.suggest_categorical("bisim_latent_distance", ["l1", "l2"])
     trial.suggest_categorical("bisim_reward_scale", [1.0, 10.0, 100.0])
     return convert_dbd_params(trial.params)
 
@@ -115,6 +116,7 @@ def sample_hybrid_params(trial: optuna.Trial, n_actions: int, n_envs: int, addit
     _sample_common(trial)
     trial.suggest_float("bisim_coef", 0.01, 10.0, log=True)
     trial.suggest_categorical("bisim_latent", ["sample", "mean"])
+    trial.suggest_categorical("bisim_latent_distance", ["l1", "l2"])
     trial.suggest_categorical("bisim_reward_scale", [1.0, 10.0, 100.0])
     trial.suggest_float("reconstruction_coef", 0.1, 10.0, log=True)
     return convert_dbd_params(trial.params)

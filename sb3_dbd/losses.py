@@ -22,6 +22,10 @@ __all__ = [
 ]
 
 
+#: Distances between latents in :func:`bisimulation_loss`.
+LATENT_DISTANCES = ("l1", "l2")
+
+
 def _check_same_shape(name_a: str, a: th.Tensor, name_b: str, b: th.Tensor) -> None:
     if a.shape != b.shape:
         raise ValueError(f"`{name_a}` and `{name_b}` must have the same shape, got {tuple(a.shape)} and {tuple(b.shape)}")
@@ -64,6 +68,8 @@ def bisimulation_loss(
     partner_next_mean: th.Tensor,
     partner_next_std: th.Tensor,
     gamma: float,
+    *,
+    latent_distance: str = "l1",
 ) -> th.Tensor:
     """
     Bisimulation regulariser of DBD, eq. (3):
@@ -84,8 +90,14 @@ def bisimulation_loss(
     :param partner_next_mean: Mean of the predicted next-state Gaussian from ``s'``, shape ``(N, Z)``.
     :param partner_next_std: Its standard deviation, shape ``(N, Z)``.
     :param gamma: Discount factor γ of the bisimulation metric, in ``[0, 1)``.
+    :param latent_distance: ``"l1"`` (the paper: ``‖s − s'‖₁``) or ``"l2"`` (``‖s − s'‖₂``). W2 is a Euclidean
+        distance, and ``‖x‖₂ ≤ ‖x‖₁ ≤ √Z·‖x‖₂``: with L1 the target ``γ·W2`` of well-spread latents is smaller than
+        the L1 distance the loss fits to it, so the metric's fixed point contracts the latents toward
+        ``(1 − γ)|Δr|``-sized distances. With L2 both sides use the same norm.
     :return: The scalar loss.
     """
+    if latent_distance not in LATENT_DISTANCES:
+        raise ValueError(f"`latent_distance` must be one of {LATENT_DISTANCES}, got {latent_distance!r}")
     _check_ndim("latent", latent, 2, "(N, Z)")
     _check_same_shape("latent", latent, "partner_latent", partner_latent)
     _check_ndim("reward", reward, 1, "(N,)")
@@ -104,14 +116,14 @@ def bisimulation_loss(
     if not 0.0 <= gamma < 1.0:
         raise ValueError(f"`gamma` must be in [0, 1), got {gamma}")
 
-    # ‖s − s'‖₁: the latent distance that is regularised (gradients flow here)
-    latent_distance = (latent - partner_latent).abs().sum(dim=-1)
+    # ‖s − s'‖₁ (or ₂): the latent distance that is regularised (gradients flow here; zero at s = s')
+    distance = th.linalg.vector_norm(latent - partner_latent, ord=1 if latent_distance == "l1" else 2, dim=-1)
     with th.no_grad():
         # (1 − γ)|r − r'| + γ·W2(next, partner_next): the bisimulation target (eq. 2 with W1 → W2)
         reward_distance = (reward - partner_reward).abs()
         transition_distance = w2_diag_gaussian(next_mean, next_std, partner_next_mean, partner_next_std)
         target = (1.0 - gamma) * reward_distance + gamma * transition_distance
-    return (latent_distance - target).pow(2).mean()
+    return (distance - target).pow(2).mean()
 
 
 def kl_loss(

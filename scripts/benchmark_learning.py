@@ -42,8 +42,6 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 
-import shimmy  # noqa: F401  (registers the dm_control/... ids)
-
 import sb3_dbd  # noqa: F401  (registers the pixel env ids)
 from sb3_dbd import DBD, Dreamer
 from sb3_dbd.metrics import linear_probe_r2
@@ -95,6 +93,8 @@ class ActionRepeat(gym.Wrapper):
 
 def make_state_cartpole(action_repeat: int = 8, render_mode: str | None = None) -> gym.Env:
     """dm_control cartpole-balance on its flattened state observation, with action repeat."""
+    import shimmy  # noqa: F401  (registers dm_control/... ids; imported after sb3_dbd has chosen MUJOCO_GL)
+
     env = gym.make("dm_control/cartpole-balance-v0", render_mode=render_mode)
     return ActionRepeat(gym.wrappers.FlattenObservation(env), action_repeat)
 

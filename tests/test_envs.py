@@ -1,4 +1,7 @@
 import hashlib
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -370,3 +373,13 @@ def test_invalid_arguments():
         make_dmc_env("cartpole", "swingup", camera_id=5)
     with pytest.raises(ValueError, match="render_mode must be None or one of"):
         make_dmc_env("cartpole", "swingup", render_mode="depth_array")
+
+
+@pytest.mark.skipif(bool(os.environ.get("DISPLAY")), reason="with a display MuJoCo's default GLFW backend may work")
+def test_mujoco_imported_before_sb3_dbd_gives_a_clear_rendering_error():
+    script = "import mujoco, gymnasium as gym, sb3_dbd; gym.make('sb3_dbd/cartpole-balance-v0').reset(seed=0)"
+    env = {name: value for name, value in os.environ.items() if name != "MUJOCO_GL"}
+    result = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=120)
+    assert result.returncode != 0
+    assert "RuntimeError: MuJoCo could not create an OpenGL context with its 'glfw' backend" in result.stderr
+    assert "Set MUJOCO_GL=egl (or osmesa) in the environment, or import sb3_dbd first" in result.stderr

@@ -96,6 +96,25 @@ def test_bisimulation_loss_rejects_bad_shapes(position, bad, match):
         bisimulation_loss(*inputs, gamma=0.5)
 
 
+def test_bisimulation_loss_with_l2_latent_distance():
+    latent = th.tensor([[3.0, 4.0], [0.0, 0.0], [1.0, 1.0]], requires_grad=True)
+    partner = th.tensor([[0.0, 0.0], [0.0, 0.0], [0.0, 0.0]], requires_grad=True)
+    reward = partner_reward = th.zeros(3)
+    next_mean, next_std = th.zeros(3, 2), th.ones(3, 2)
+    partner_next_mean = th.tensor([[0.0, 4.0], [0.0, 0.0], [0.0, 0.0]])
+    loss = bisimulation_loss(
+        latent, partner, reward, partner_reward, next_mean, next_std, partner_next_mean, next_std, 0.5, latent_distance="l2"
+    )
+    # rows: ‖Δs‖₂ = 5, 0, √2 against targets 0.5·W2 = 2, 0, 0 → mean(9, 0, 2) (L1 would give 7, 0, 2: mean(25, 0, 4))
+    assert loss.item() == pytest.approx((9.0 + 0.0 + 2.0) / 3)
+    loss.backward()
+    # d/ds of (‖Δs‖₂ − t)²/3 = 2(‖Δs‖₂ − t)·Δs/‖Δs‖₂ / 3; zero for the identical pair (no NaN at Δs = 0)
+    expected = th.tensor([[2 * 3 * 0.6 / 3, 2 * 3 * 0.8 / 3], [0.0, 0.0], [2 / 3, 2 / 3]])
+    assert th.allclose(latent.grad, expected)
+    with pytest.raises(ValueError, match="latent_distance"):
+        bisimulation_loss(*_bisim_case(), gamma=0.5, latent_distance="cosine")
+
+
 def test_bisimulation_loss_rejects_bad_gamma():
     with pytest.raises(ValueError, match=r"\[0, 1\)"):
         bisimulation_loss(*_bisim_case(), gamma=1.0)

@@ -63,11 +63,19 @@ def test_bisim_pairings_and_train_freq_forms(pairing, bisim_gamma):
         assert np.isfinite(logged(model, "bisim_loss"))
 
 
-@pytest.mark.parametrize("bisim_latent", ["sample", "mean"])
-def test_bisim_latent_picks_the_regularised_latent(bisim_latent):
+@pytest.mark.parametrize("bisim_latent, distance", [("sample", "l1"), ("mean", "l1"), ("mean", "l2")])
+def test_bisim_latent_picks_the_regularised_latent(bisim_latent, distance):
     # With own-action pairing the bisimulation term depends on the posterior noise only through the regularised
     # latent: changing the samples (same means) changes the loss for "sample" and leaves it for "mean".
-    model = DBD("MlpPolicy", "Pendulum-v1", seed=0, bisim_pairing="own_action", bisim_latent=bisim_latent, **TINY_ALGO_KWARGS)
+    model = DBD(
+        "MlpPolicy",
+        "Pendulum-v1",
+        seed=0,
+        bisim_pairing="own_action",
+        bisim_latent=bisim_latent,
+        bisim_latent_distance=distance,
+        **TINY_ALGO_KWARGS,
+    )
     model.learn(120)
     batch = model.replay_buffer.sample(4)
     with th.no_grad():
@@ -97,6 +105,7 @@ def test_bisim_latent_picks_the_regularised_latent(bisim_latent):
         next_mean[permutation],
         next_std[permutation],
         model.gamma,
+        latent_distance=distance,
     )
     th.testing.assert_close(term(posterior), expected)
     # bisim_reward_scale multiplies the rewards of the metric
@@ -111,6 +120,7 @@ def test_bisim_latent_picks_the_regularised_latent(bisim_latent):
         next_mean[permutation],
         next_std[permutation],
         model.gamma,
+        latent_distance=distance,
     )
     th.testing.assert_close(term(posterior), scaled)
     assert not th.allclose(scaled, expected)
@@ -172,6 +182,7 @@ def test_unsupported_spaces_raise_clear_errors():
     [
         ({"bisim_pairing": "nearest"}, "bisim_pairing"),
         ({"bisim_latent": "mode"}, "bisim_latent"),
+        ({"bisim_latent_distance": "cosine"}, "bisim_latent_distance must be one of"),
         ({"kl_balance": 1.2}, "kl_balance"),
         ({"bisim_reward_scale": -1.0}, "bisim_reward_scale"),
         ({"bisim_coef": -1.0}, "bisim_coef"),

@@ -56,7 +56,7 @@ def test_sampler_gives_valid_constructor_kwargs(sampler, algo_class, bisim):
         trial = study.ask()
         kwargs = sampler(trial, n_actions=1, n_envs=1, additional_args={})
         assert ("bisim_coef" in kwargs) == bisim
-        assert ("bisim_latent" in kwargs) == bisim
+        assert ("bisim_latent" in kwargs) == ("bisim_latent_distance" in kwargs) == bisim
         assert kwargs["policy_kwargs"] in MODEL_SIZES.values()
         assert kwargs == convert_dbd_params(trial.params)  # what --trial-id uses
         model = algo_class("MlpPolicy", "Pendulum-v1", buffer_size=100, **kwargs)

@@ -35,6 +35,15 @@ _OBJ_TYPES = {
 _FAST_OFF_FLAGS = (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION)
 
 
+def _gl_error_message(error: Exception) -> str:
+    backend = getattr(mujoco.GLContext, "__module__", "?").rpartition(".")[2]
+    return (
+        f"MuJoCo could not create an OpenGL context with its {backend!r} backend ({error}). MuJoCo picks the backend "
+        "from MUJOCO_GL when it is first imported; sb3_dbd sets MUJOCO_GL=egl only if mujoco, dm_control or shimmy "
+        "were not imported before it. Set MUJOCO_GL=egl (or osmesa) in the environment, or import sb3_dbd first."
+    )
+
+
 class AgentMask:
     """
     Turns a segmentation render into a boolean agent mask.
@@ -115,6 +124,8 @@ class SceneRenderer:
             visual.quality.offsamples = 0  # read once, when the GL framebuffer is created
         try:
             self._renderer = mujoco.Renderer(model, height, width, max_geom=max(1000, 4 * model.ngeom))
+        except mujoco.FatalError as error:
+            raise RuntimeError(_gl_error_message(error)) from error
         finally:
             visual.quality.offsamples = samples
         flags = self._renderer.scene.flags
