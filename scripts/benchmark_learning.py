@@ -101,23 +101,18 @@ def make_state_cartpole(action_repeat: int = 8, render_mode: str | None = None) 
 
 gym.register(STATE_ENV_ID, entry_point=make_state_cartpole)
 
+CARTPOLE_PIXELS = dict(policy="CnnPolicy", steps=30_000, kwargs=CARTPOLE_KWARGS)
 TASKS = {
     "pendulum": dict(
         train_env="Pendulum-v1", eval_env="Pendulum-v1", policy="MlpPolicy", steps=10_000, kwargs=PENDULUM_KWARGS
     ),
     "cartpole-balance": dict(
+        CARTPOLE_PIXELS,
         train_env="sb3_dbd/cartpole-balance-video-train-v0",
         eval_env="sb3_dbd/cartpole-balance-video-test-v0",
-        policy="CnnPolicy",
-        steps=30_000,
-        kwargs=CARTPOLE_KWARGS,
     ),
     "cartpole-balance-clean": dict(
-        train_env="sb3_dbd/cartpole-balance-v0",
-        eval_env="sb3_dbd/cartpole-balance-v0",
-        policy="CnnPolicy",
-        steps=30_000,
-        kwargs=CARTPOLE_KWARGS,
+        CARTPOLE_PIXELS, train_env="sb3_dbd/cartpole-balance-v0", eval_env="sb3_dbd/cartpole-balance-v0"
     ),
     "cartpole-balance-state": dict(
         train_env=STATE_ENV_ID, eval_env=STATE_ENV_ID, policy="MlpPolicy", steps=25_000, kwargs=CARTPOLE_KWARGS

@@ -81,7 +81,7 @@ def filled_model(algo: type[DBD], size: dict, device: str, **options) -> DBD:
 
 
 def step_flops(model: DBD) -> int:
-    """FLOPs of one gradient step (counted on ``model``'s eager float32 step)."""
+    """FLOPs of one gradient step of ``model`` (use the eager float32 one: every variant does the same arithmetic)."""
     with FlopCounterMode(display=False) as counter:
         model._gradient_step(model.replay_buffer.sample(model.batch_size))
     return counter.get_total_flops()
@@ -139,10 +139,10 @@ def main() -> None:
     for size_name in args.sizes:
         for algo_name in args.algos:
             algo = {"dbd": DBD, "dreamer": Dreamer}[algo_name]
-            flops = step_flops(filled_model(algo, SIZES[size_name], args.device))
             variants = ["float32", *(v for v in args.variants if v != "float32")]
             models = {v: filled_model(algo, SIZES[size_name], args.device, **VARIANTS[v]) for v in variants}
             first = {v: warm_up(model) for v, model in models.items()}
+            flops = step_flops(models["float32"])
             seconds = compare(models, args.steps, args.rounds)
             for variant in variants:
                 achieved = flops / seconds[variant] / 1e9
