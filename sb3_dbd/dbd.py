@@ -23,7 +23,17 @@ from torch import nn
 from torch.nn import functional as F
 
 from sb3_dbd.buffers import SequenceReplayBuffer
-from sb3_dbd.losses import LATENT_DISTANCES, bisimulation_loss, kl_loss, lambda_return, return_range, symexp, symlog
+from sb3_dbd.losses import (
+    LATENT_DISTANCES,
+    bisimulation_loss,
+    kl_loss,
+    lambda_return,
+    open_loop_reward_loss,
+    return_range,
+    shift_left,
+    symexp,
+    symlog,
+)
 from sb3_dbd.policies import Actor, CnnPolicy, DBDPolicy, MlpPolicy, MultiInputPolicy
 from sb3_dbd.type_aliases import LatentState, RSSMState, SequenceReplayBufferSamples
 from sb3_dbd.world_model import WorldModel
@@ -124,6 +134,14 @@ class DBD(OffPolicyAlgorithm):
         even for identical states; where the metric is smaller than that (with ``c_T = 0.99`` and rewards of a few
         units) the loss can only shrink the distances between the means, and the latents collapse
         (docs/benchmarks.md). On the mean the loss shapes the geometry it is meant to and the KL keeps the noise small.
+    :param overshooting_horizon: Open-loop steps ``K`` of the reward overshooting loss (0, the default: off). From every
+        posterior state of a window the prior is rolled ``K`` steps under the recorded actions, as imagination rolls it,
+        and the rewards it predicts are fitted to the real ones (:func:`~sb3_dbd.losses.open_loop_reward_loss`; PlaNet's
+        latent overshooting, Hafner et al. 2019, applied to rewards). Without a decoder, the one-step reward and KL terms
+        do not ask the latent for what the dynamics need (velocities, from images); this term does, and its gradient
+        reaches the transition, the prior and, through the start states, the encoder. Logged as
+        ``train/overshooting_loss``.
+    :param overshooting_coef: Weight of the reward overshooting loss (1.0).
     :param actor_entropy_coef: Weight ``η`` of an entropy bonus on the actor (0: Dreamer v1 has none). It keeps the
         tanh-Gaussian from collapsing onto a saturated action; use it with ``normalize_returns`` so that ``η`` does
         not depend on the reward scale (DreamerV3 uses ``η = 3e-4``).
@@ -205,6 +223,8 @@ class DBD(OffPolicyAlgorithm):
         bisim_reward_scale: float = 1.0,
         bisim_latent: str = "sample",
         bisim_latent_distance: str = "l1",
+        overshooting_horizon: int = 0,
+        overshooting_coef: float = 1.0,
         actor_entropy_coef: float = 0.0,
         normalize_returns: bool = False,
         return_scale_decay: float = 0.99,
@@ -269,6 +289,8 @@ class DBD(OffPolicyAlgorithm):
         self.bisim_reward_scale = bisim_reward_scale
         self.bisim_latent = bisim_latent
         self.bisim_latent_distance = bisim_latent_distance
+        self.overshooting_horizon = overshooting_horizon
+        self.overshooting_coef = overshooting_coef
         self.actor_entropy_coef = actor_entropy_coef
         self.normalize_returns = normalize_returns
         self.return_scale_decay = return_scale_decay
@@ -302,6 +324,7 @@ class DBD(OffPolicyAlgorithm):
             "exploration_noise",
             "kl_free_nats",
             "bisim_reward_scale",
+            "overshooting_coef",
         ):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
@@ -321,8 +344,7 @@ class DBD(OffPolicyAlgorithm):
             )
         if not 0.0 <= self.return_scale_decay < 1.0:
             raise ValueError(f"return_scale_decay must be in [0, 1), got {self.return_scale_decay}")
-        if self.imagination_horizon < 1:
-            raise ValueError(f"imagination_horizon must be >= 1, got {self.imagination_horizon}")
+        self._check_horizons()
         if not 0.0 <= self.td_lambda <= 1.0:
             raise ValueError(f"td_lambda must be in [0, 1], got {self.td_lambda}")
         if isinstance(self.observation_space, spaces.Dict):
@@ -332,6 +354,17 @@ class DBD(OffPolicyAlgorithm):
             )
         if "use_decoder" in self.policy_kwargs:
             raise ValueError("Set reconstruction_coef > 0 instead of policy_kwargs['use_decoder'] to build a decoder")
+
+    def _check_horizons(self) -> None:
+        if self.imagination_horizon < 1:
+            raise ValueError(f"imagination_horizon must be >= 1, got {self.imagination_horizon}")
+        if not isinstance(self.overshooting_horizon, int | np.integer) or self.overshooting_horizon < 0:
+            raise ValueError(f"overshooting_horizon must be an integer >= 0 (0: off), got {self.overshooting_horizon!r}")
+        if self.overshooting_horizon >= self.sequence_length:
+            raise ValueError(
+                f"overshooting_horizon ({self.overshooting_horizon}) must be shorter than sequence_length "
+                f"({self.sequence_length}): the predicted rewards are compared with the window's"
+            )
 
     def _check_speed_options(self) -> None:
         if self.precision not in PRECISIONS:
@@ -420,6 +453,8 @@ class DBD(OffPolicyAlgorithm):
             losses["bisim_loss"] = self._bisimulation_term(posterior, prior_mean, prior_std, batch)
         if self.world_model.decoder is not None:
             losses["reconstruction_loss"] = self._reconstruction_term(features, observations)
+        if self.overshooting_horizon > 0:
+            losses["overshooting_loss"] = self._overshooting_term(posterior, batch)
         return losses, posterior
 
     def _bisimulation_term(
@@ -462,6 +497,19 @@ class DBD(OffPolicyAlgorithm):
             latent_distance=self.bisim_latent_distance,
         )
 
+    def _overshooting_term(self, posterior: RSSMState, batch: SequenceReplayBufferSamples) -> th.Tensor:
+        """
+        Reward overshooting: roll the prior ``K`` steps from every posterior state ``(b, t)`` under the recorded actions
+        ``a_t … a_{t+K−1}`` (stored with ``o_{t+1} … o_{t+K}``) and score the predicted rewards. All ``B·T`` starts run
+        as one batch; steps past the window or into a new episode are masked in the loss.
+        """
+        batch_size, length = batch.is_first.shape
+        horizon = self.overshooting_horizon
+        actions = th.stack([shift_left(batch.actions, k).flatten(0, 1) for k in range(1, horizon + 1)])  # [K, B*T, A]
+        features = self.world_model.rssm.rollout(posterior.deter.flatten(0, 1), posterior.stoch.flatten(0, 1), actions)
+        predicted = self.world_model.reward(features).view(horizon, batch_size, length)  # [K, B, T]
+        return open_loop_reward_loss(predicted, batch.rewards, batch.is_first)
+
     def _reconstruction_term(self, features: th.Tensor, observations: th.Tensor) -> th.Tensor:
         """Unit-Gaussian negative log-likelihood of the observations (up to its constant), summed over pixels."""
         assert self.world_model.decoder is not None
@@ -475,6 +523,7 @@ class DBD(OffPolicyAlgorithm):
         total = self.reward_coef * losses["reward_loss"] + self.kl_coef * losses["kl_loss_clamped"]
         total = total + losses.get("continuation_loss", 0.0)
         total = total + self.bisim_coef * losses.get("bisim_loss", 0.0)
+        total = total + self.overshooting_coef * losses.get("overshooting_loss", 0.0)
         return total + self.reconstruction_coef * losses.get("reconstruction_loss", 0.0)
 
     # ------------------------------------------------------------------ behaviour

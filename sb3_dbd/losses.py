@@ -14,7 +14,9 @@ __all__ = [
     "bisimulation_loss",
     "kl_loss",
     "lambda_return",
+    "open_loop_reward_loss",
     "return_range",
+    "shift_left",
     "symexp",
     "symlog",
     "tanh_gaussian_log_prob",
@@ -200,6 +202,54 @@ def lambda_return(
         next_return = rewards[k] + continues[k] * ((1.0 - td_lambda) * values[k + 1] + td_lambda * next_return)
         returns.append(next_return)
     return th.stack(returns[::-1])
+
+
+def open_loop_reward_loss(predicted_rewards: th.Tensor, rewards: th.Tensor, is_first: th.Tensor) -> th.Tensor:
+    """
+    Multi-step reward prediction loss (reward overshooting, after PlaNet's latent overshooting, Hafner et al. 2019,
+    "Learning Latent Dynamics for Planning from Pixels"): the unit-Gaussian negative log-likelihood
+    ``½(r̂ − r)²`` of rewards predicted ``k`` steps open-loop from every state of a window.
+
+    Row ``k − 1`` of ``predicted_rewards`` holds, at time ``t``, the reward predicted for ``t + k`` by rolling the prior
+    ``k`` steps from the posterior at ``t`` under the recorded actions. Its target is ``rewards[:, t + k]`` (``r_{t+k−1}``,
+    stored with ``o_{t+k}``). A prediction counts only while ``t + k`` is inside the window and no episode has started
+    in ``(t, t + k]``: the rollout knows nothing of resets.
+
+    :param predicted_rewards: Open-loop reward predictions, shape ``(K, B, T)``.
+    :param rewards: Rewards as stored with each observation, shape ``(B, T)``.
+    :param is_first: 1.0 where a new episode starts, shape ``(B, T)``.
+    :return: The mean over all counted predictions (0 when none counts).
+    """
+    _check_ndim("predicted_rewards", predicted_rewards, 3, "(K, B, T)")
+    _check_ndim("rewards", rewards, 2, "(B, T)")
+    _check_same_shape("rewards", rewards, "is_first", is_first)
+    if predicted_rewards.shape[1:] != rewards.shape:
+        raise ValueError(
+            f"`predicted_rewards` must have shape (K, B, T) with (B, T) = {tuple(rewards.shape)}, "
+            f"got {tuple(predicted_rewards.shape)}"
+        )
+    total = predicted_rewards.new_zeros(())
+    count = predicted_rewards.new_zeros(())
+    valid = th.ones_like(rewards)
+    for k in range(1, predicted_rewards.shape[0] + 1):
+        valid = valid * shift_left(1.0 - is_first, k)  # [B, T]: t + k in the window, same episode as t
+        error = 0.5 * (predicted_rewards[k - 1] - shift_left(rewards, k)).pow(2)
+        total = total + (error * valid).sum()
+        count = count + valid.sum()
+    return total / count.clamp(min=1.0)
+
+
+def shift_left(sequence: th.Tensor, steps: int) -> th.Tensor:
+    """
+    :param sequence: A batch of sequences, shape ``(B, T, ...)``.
+    :param steps: Shift ``k >= 0``.
+    :return: ``sequence[:, t + k]`` at ``t``, zero where ``t + k >= T``; same shape.
+    """
+    if steps == 0:
+        return sequence
+    shifted = sequence[:, steps:]
+    padding = sequence.new_zeros((sequence.shape[0], min(steps, sequence.shape[1]), *sequence.shape[2:]))
+    return th.cat([shifted, padding], dim=1)
 
 
 def tanh_gaussian_log_prob(distribution: Normal, pre_tanh: th.Tensor) -> th.Tensor:

@@ -157,6 +157,22 @@ class RSSM(nn.Module):
             actions.append(action)
         return th.stack(features), th.stack(actions)
 
+    def rollout(self, deter: th.Tensor, stoch: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        """
+        Roll the prior forward open-loop under given actions (as :meth:`imagine`, with the actions fixed).
+
+        :param deter: Start ``h``, shape ``(N, deter_size)``.
+        :param stoch: Start ``s``, shape ``(N, stoch_size)``.
+        :param actions: Actions of the ``K`` steps, shape ``(K, N, action_dim)``.
+        :return: Model states ``[s, h]`` after each step, shape ``(K, N, feature_dim)`` (the start is not included).
+        """
+        noise = th.randn(actions.shape[0], *stoch.shape, device=stoch.device)
+        features = []
+        for k in range(actions.shape[0]):
+            deter, stoch = self._imagine_step(deter, stoch, actions[k], noise[k])
+            features.append(th.cat([stoch, deter], dim=-1))
+        return th.stack(features)
+
     def _observe_step(
         self,
         deter: th.Tensor,

@@ -9,7 +9,9 @@ from sb3_dbd.losses import (
     bisimulation_loss,
     kl_loss,
     lambda_return,
+    open_loop_reward_loss,
     return_range,
+    shift_left,
     symexp,
     symlog,
     tanh_gaussian_log_prob,
@@ -240,3 +242,50 @@ def test_symlog_values_and_inverse():
     th.testing.assert_close(symlog(x), expected)
     th.testing.assert_close(symexp(symlog(x)), x)
     th.testing.assert_close(symexp(th.tensor([0.0, 1.0, -2.0])), th.tensor([0.0, math.e - 1, -(math.e**2 - 1)]))
+
+
+def test_shift_left_pads_with_zeros():
+    sequence = th.tensor([[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]])
+    assert th.equal(shift_left(sequence, 0), sequence)
+    assert th.equal(shift_left(sequence, 1), th.tensor([[2.0, 3.0, 0.0], [5.0, 6.0, 0.0]]))
+    assert th.equal(shift_left(sequence, 5), th.zeros(2, 3))
+    assert shift_left(th.ones(2, 3, 4), 2).shape == (2, 3, 4)
+
+
+def test_open_loop_reward_loss_matches_hand_computed_value():
+    # One window of 4 steps, an episode starts at t = 2; K = 2.
+    rewards = th.tensor([[0.0, 1.0, 0.0, 3.0]])  # stored with o_t: r_{t-1}
+    is_first = th.tensor([[1.0, 0.0, 1.0, 0.0]])
+    predicted = th.tensor([[[2.0, 9.0, 5.0, 9.0]], [[9.0, 9.0, 9.0, 9.0]]])  # [K=2, B=1, T=4]
+    # k = 1 counts t = 0 (target rewards[1] = 1) and t = 2 (target rewards[3] = 3); t = 1 runs into the episode
+    # starting at t = 2 and t = 3 past the window. k = 2 counts nothing: t = 0 and t = 1 cross the start at t = 2,
+    # t = 2 and t = 3 end past the window.
+    expected = (0.5 * (2.0 - 1.0) ** 2 + 0.5 * (5.0 - 3.0) ** 2) / 2
+    assert open_loop_reward_loss(predicted, rewards, is_first).item() == pytest.approx(expected)
+    # With no episode start inside, k = 2 counts t = 0 and t = 1.
+    is_first = th.zeros(1, 4)
+    predicted = th.tensor([[[1.0, 0.0, 3.0, 0.0]], [[0.0, 1.0, 0.0, 0.0]]])  # k = 1 exact at t = 0, 1, 2
+    expected = (0.5 * (0.0 - 0.0) ** 2 + 0.5 * (1.0 - 3.0) ** 2) / 5  # k = 2: t = 0 → r[2] = 0, t = 1 → r[3] = 3
+    assert open_loop_reward_loss(predicted, rewards, is_first).item() == pytest.approx(expected)
+
+
+def test_open_loop_reward_loss_ignores_masked_predictions():
+    th.manual_seed(0)
+    rewards, is_first = th.rand(3, 6), (th.rand(3, 6) < 0.3).float()
+    predicted = th.randn(4, 3, 6, requires_grad=True)
+    open_loop_reward_loss(predicted, rewards, is_first).backward()
+    for k in range(1, 5):
+        for b in range(3):
+            for t in range(6):
+                counts = t + k < 6 and bool((is_first[b, t + 1 : t + k + 1] == 0).all())
+                assert bool(predicted.grad[k - 1, b, t] != 0) == counts, (k, b, t)
+
+
+def test_open_loop_reward_loss_is_zero_when_nothing_counts_and_rejects_bad_shapes():
+    assert open_loop_reward_loss(th.ones(2, 1, 3), th.zeros(1, 3), th.ones(1, 3)).item() == 0.0
+    with pytest.raises(ValueError, match="predicted_rewards"):
+        open_loop_reward_loss(th.ones(2, 3), th.zeros(1, 3), th.zeros(1, 3))
+    with pytest.raises(ValueError, match=r"\(K, B, T\) with \(B, T\) = \(1, 3\)"):
+        open_loop_reward_loss(th.ones(2, 1, 4), th.zeros(1, 3), th.zeros(1, 3))
+    with pytest.raises(ValueError, match="is_first"):
+        open_loop_reward_loss(th.ones(2, 1, 3), th.zeros(1, 3), th.zeros(1, 4))

@@ -9,7 +9,7 @@ from stable_baselines3.common.envs import FakeImageEnv, IdentityEnv, SimpleMulti
 from conftest import TINY_ALGO_KWARGS, TINY_POLICY_KWARGS
 from sb3_dbd import DBD, Dreamer
 from sb3_dbd.buffers import SequenceReplayBuffer
-from sb3_dbd.losses import bisimulation_loss, symexp, symlog
+from sb3_dbd.losses import bisimulation_loss, open_loop_reward_loss, shift_left, symexp, symlog
 
 LOSS_KEYS = ["world_model_loss", "reward_loss", "kl_loss", "actor_loss", "value_loss", "imagined_return"]
 
@@ -189,6 +189,10 @@ def test_unsupported_spaces_raise_clear_errors():
         ({"bisim_gamma": 1.0}, "bisim_gamma"),
         ({"td_lambda": 1.5}, "td_lambda"),
         ({"imagination_horizon": 0}, "imagination_horizon"),
+        ({"overshooting_horizon": -1}, "overshooting_horizon must be an integer >= 0"),
+        ({"overshooting_horizon": 2.5}, "overshooting_horizon must be an integer >= 0"),
+        ({"overshooting_horizon": 8}, r"overshooting_horizon \(8\) must be shorter than sequence_length \(8\)"),
+        ({"overshooting_coef": -0.5}, "overshooting_coef"),
         ({"replay_buffer_kwargs": {"sequence_length": 3}}, "sequence_length"),
         ({"tau": 0.0}, "tau"),
         ({"target_update_interval": 0}, "target_update_interval"),
@@ -354,3 +358,51 @@ def test_symlog_critic_bootstraps_with_symexp_and_regresses_in_symlog_space():
         expected_value_loss = (0.5 * (model.critic(features[0]).squeeze(-1) - symlog(returns)).pow(2)).mean()
     th.testing.assert_close(behavior["imagined_return"], returns.mean())
     th.testing.assert_close(behavior["value_loss"], expected_value_loss)
+
+
+def test_reward_overshooting_scores_open_loop_rewards_and_trains_the_dynamics_and_encoder():
+    model = DBD("CnnPolicy", image_env(), seed=0, overshooting_horizon=3, overshooting_coef=0.5, **TINY_ALGO_KWARGS)
+    model.learn(120)
+    assert np.isfinite(logged(model, "overshooting_loss"))
+    batch = model.replay_buffer.sample(4)
+    th.manual_seed(0)
+    losses, posterior = model._world_model_losses(batch)
+    # The term: the prior rolled 3 steps under the recorded actions a_t, a_{t+1}, a_{t+2}, scored against the window.
+    state = posterior.deter.flatten(0, 1), posterior.stoch.flatten(0, 1)
+    actions = th.stack([shift_left(batch.actions, k).flatten(0, 1) for k in (1, 2, 3)])
+    th.manual_seed(5)
+    features = model.world_model.rssm.rollout(*state, actions)
+    predicted = model.world_model.reward(features).view(3, *batch.rewards.shape)
+    expected = open_loop_reward_loss(predicted, batch.rewards, batch.is_first)
+    th.manual_seed(5)
+    th.testing.assert_close(model._overshooting_term(posterior, batch), expected)
+    weighted = model._weighted_world_model_loss(losses)
+    model.overshooting_coef = 0.0
+    th.testing.assert_close(weighted - model._weighted_world_model_loss(losses), 0.5 * losses["overshooting_loss"])
+    # Its gradient reaches the transition, the prior, the reward head and, through the start states, the encoder.
+    model.world_model.zero_grad(set_to_none=True)
+    losses["overshooting_loss"].backward()
+    rssm = model.world_model.rssm
+    for name, module in [("encoder", model.world_model.encoder), ("reward", model.world_model.reward_head), ("rssm", rssm)]:
+        assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in module.parameters()), name
+
+
+def test_no_overshooting_by_default():
+    model = DBD("MlpPolicy", "Pendulum-v1", seed=0, **TINY_ALGO_KWARGS)
+    model.learn(120)
+    assert model.overshooting_horizon == 0
+    assert "train/overshooting_loss" not in model.logger.name_to_value
+
+
+def test_rollout_is_imagination_with_the_actions_fixed():
+    model = DBD("MlpPolicy", "Pendulum-v1", seed=0, **TINY_ALGO_KWARGS)
+    rssm = model.world_model.rssm
+    deter, stoch = th.randn(6, rssm.deter_size), th.randn(6, rssm.stoch_size)
+    actions = th.rand(4, 6, 1) * 2 - 1
+    step = iter(actions)
+    th.manual_seed(3)
+    imagined, _ = rssm.imagine(deter, stoch, lambda features: next(step), 4)
+    th.manual_seed(3)
+    rolled = rssm.rollout(deter, stoch, actions)
+    assert rolled.shape == (4, 6, model.world_model.rssm.feature_dim)
+    th.testing.assert_close(rolled, imagined[1:])
