@@ -64,6 +64,7 @@ def _sample_common(trial: optuna.Trial) -> None:
     trial.suggest_categorical("kl_balance", [0.5, 0.8])
     trial.suggest_categorical("sequence_length", [16, 32, 50, 64])
     trial.suggest_categorical("imagination_horizon", [5, 10, 15, 20])
+    trial.suggest_categorical("overshooting_horizon", [0, 5, 10])  # below every sequence_length above
     trial.suggest_categorical("model_size", list(MODEL_SIZES))
 
 

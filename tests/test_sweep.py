@@ -62,6 +62,7 @@ def test_sampler_gives_valid_constructor_kwargs(sampler, algo_class, bisim):
         model = algo_class("MlpPolicy", "Pendulum-v1", buffer_size=100, **kwargs)
         assert model.sequence_length == kwargs["sequence_length"]
         assert model.kl_balance == kwargs["kl_balance"]
+        assert model.overshooting_horizon == kwargs["overshooting_horizon"] < model.sequence_length
         assert model.policy.deter_size == kwargs["policy_kwargs"]["deter_size"]
         study.tell(trial, 0.0)
 
