@@ -3,7 +3,9 @@
 - ``pendulum``: ``MlpPolicy`` on ``Pendulum-v1`` for 10k steps, evaluated on 10 episodes every 2k steps, next to
   SB3's SAC with default settings measured in the same run (the model-free reference).
 - ``cartpole-balance``: a small pixel config on ``sb3_dbd/cartpole-balance-video-train-v0``, evaluated on the
-  held-out ``-video-test-`` distractors, next to a uniformly random policy measured in the same run.
+  held-out ``-video-test-`` distractors, next to a uniformly random policy measured in the same run (``--algos
+  random``; ``--algos zero`` is the policy that always takes the centre action: on cartpole-balance the pole starts
+  upright, and a cart that does not move keeps it up longer than random pushes do).
 - ``cartpole-balance-clean``: the same on the clean scene (``sb3_dbd/cartpole-balance-v0``, no distractors).
 - ``cartpole-balance-state``: the same task and agent sizes on dm_control's state vector (cart position, pole angle
   cosine and sine, velocities: shimmy's ``dm_control/cartpole-balance-v0``, flattened) with ``MlpPolicy``, at the
@@ -12,14 +14,17 @@
 Each run writes ``curve.csv`` under ``--out/<task>/<algo><tag>/`` and prints a summary line. Columns: steps,
 wall-clock seconds (not counting the evaluation of the sampling policy), mean and std of the return of the
 deterministic policy, the fraction of its actions at a bound of the action space, and mean and std of the return of
-the sampling policy (the one the actor is trained as), and for DBD/Dreamer on vector observations ``probe_r2``: the
-held-out R² of a linear map from the model state ``[h, s]`` to the observation, over the deterministic evaluation.
+the sampling policy (the one the actor is trained as), and for DBD/Dreamer ``probe_r2``: the held-out R² of a linear
+map from the model state ``[h, s]`` to the true state over the deterministic evaluation (the observation itself for
+vector observations; for the pixel tasks the physical state ``[qpos, qvel]`` the env reports in ``info["state"]``),
+with ``probe_r2_per_dim``, the R² of each state dimension (``;``-separated; for the pixel cartpole tasks: cart
+position, pole angle, cart velocity, pole angular velocity).
 For DBD/Dreamer also the world model's open-loop error on 256 replayed windows (``sb3_dbd.open_loop``), averaged
 over the imagination horizon: ``open_loop_reward_error`` (prior rolled forward under the recorded actions),
 ``filtered_reward_error`` (posterior), ``reward_spread`` (error of predicting the average reward), and
 ``open_loop_latent_error`` (distance of the prior from the posterior after the last step, relative to random pairs),
 and the unweighted world-model losses on 8 fresh batches of the replay buffer (``reward_loss``, ``kl_loss``,
-``bisim_loss``).
+``bisim_loss``, ``overshooting_loss``). The trained DBD/Dreamer model is saved next to the curve (``model.zip``).
 
 Usage::
 
@@ -41,6 +46,8 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv, VecFrameStack
 
 import sb3_dbd  # noqa: F401  (registers the pixel env ids)
 from sb3_dbd import DBD, Dreamer
@@ -49,7 +56,8 @@ from sb3_dbd.open_loop import open_loop_error, preserved_random_state
 
 # The keys of OpenLoopError.summary().
 OPEN_LOOP_COLUMNS = ("open_loop_reward_error", "filtered_reward_error", "reward_spread", "open_loop_latent_error")
-LOSS_COLUMNS = ("reward_loss", "kl_loss", "bisim_loss")
+BASELINE_POLICIES = ("random", "zero")
+LOSS_COLUMNS = ("reward_loss", "kl_loss", "bisim_loss", "overshooting_loss")
 
 PENDULUM_KWARGS = dict(
     learning_starts=1000,
@@ -125,6 +133,15 @@ def fraction_at_bound(scaled_actions: np.ndarray) -> float:
     return float(np.mean(np.abs(scaled_actions) > 0.99))
 
 
+def probe_scores(latents: list[np.ndarray], states: list[np.ndarray]) -> tuple[float, list[float]]:
+    """:return: the linear probe's held-out R² over all state dimensions and for each one (NaN without samples)."""
+    if len(latents) < 3:
+        return np.nan, []
+    latent_array, state_array = np.stack(latents), np.stack(states)
+    per_dim = [linear_probe_r2(latent_array, state_array[:, [d]]) for d in range(state_array.shape[1])]
+    return linear_probe_r2(latent_array, state_array), per_dim
+
+
 class CurveCallback(BaseCallback):
     """
     Evaluate every ``eval_freq`` steps and append a row to ``rows``, with the fraction of evaluation actions at the
@@ -136,22 +153,37 @@ class CurveCallback(BaseCallback):
         self.eval_env, self.eval_freq, self.n_eval_episodes, self.rows = eval_env, eval_freq, n_eval_episodes, rows
         self.start = time.perf_counter()
         self.probe_latents = False
+        self.probe_observations = False
 
     def _init_callback(self) -> None:
-        # Probe the model state of DBD/Dreamer on vector observations only (for images there is no state to probe).
-        self.probe_latents = isinstance(self.model, DBD) and len(self.eval_env.observation_space.shape) == 1
+        # Probe the model state of DBD/Dreamer: against the observation where it is a vector, else against the
+        # physical state the pixel envs report in info["state"].
+        self.probe_latents = isinstance(self.model, DBD)
+        self.probe_observations = len(self.eval_env.observation_space.shape) == 1
 
     def _on_step(self) -> bool:
         if self.num_timesteps % self.eval_freq == 0:
             at_bound: list[float] = []
             latents: list[np.ndarray] = []
-            observations: list[np.ndarray] = []
+            states: list[np.ndarray] = []
+            # info["state"] belongs to the observation after the step; the posterior in `states` to the one before.
+            state_before: list[np.ndarray | None] = [None]
 
             def record_actions(locals_: dict, _globals: dict) -> None:
                 at_bound.append(fraction_at_bound(self.model.policy.scale_action(np.asarray(locals_["actions"]))))
-                if self.probe_latents and locals_["i"] == 0:  # once per step: the posterior after obs
-                    latents.append(np.concatenate([locals_["states"][0][0], locals_["states"][1][0]]))
-                    observations.append(np.asarray(locals_["observations"][0], dtype=np.float64).ravel())
+                if not (self.probe_latents and locals_["i"] == 0):  # once per step: the posterior after obs
+                    return
+                latent = np.concatenate([locals_["states"][0][0], locals_["states"][1][0]])
+                if self.probe_observations:
+                    latents.append(latent)
+                    states.append(np.asarray(locals_["observations"][0], dtype=np.float64).ravel())
+                    return
+                if state_before[0] is not None:
+                    latents.append(latent)
+                    states.append(state_before[0])
+                info = locals_["infos"][0]
+                # After a reset the new observation's state is not reported: skip that step.
+                state_before[0] = None if locals_["dones"][0] or "state" not in info else np.asarray(info["state"])
 
             mean, std = evaluate_policy(
                 self.model, self.eval_env, self.n_eval_episodes, deterministic=True, callback=record_actions
@@ -159,8 +191,8 @@ class CurveCallback(BaseCallback):
             now = time.perf_counter()
             seconds = now - self.start
             saturated = float(np.mean(at_bound))
-            # How linearly the model state [h, s] encodes a vector observation (the true state of Pendulum).
-            probe = linear_probe_r2(np.stack(latents), np.stack(observations)) if self.probe_latents else np.nan
+            # How linearly the model state [h, s] encodes the true state, overall and per state dimension.
+            probe, per_dim = probe_scores(latents, states)
             # The sampling policy too (the one the actor is trained as).
             stochastic_mean, stochastic_std = evaluate_policy(self.model, self.eval_env, self.n_eval_episodes)
             model_errors = {**self._open_loop_errors(), **self._model_losses()}
@@ -175,13 +207,15 @@ class CurveCallback(BaseCallback):
                     stochastic_mean=stochastic_mean,
                     stochastic_std=stochastic_std,
                     probe_r2=probe,
+                    probe_r2_per_dim=";".join(f"{r2:.3f}" for r2 in per_dim),
                     **model_errors,
                 )
             )
             print(
                 f"  {self.num_timesteps:>7} steps  {seconds:>7.0f} s  return {mean:8.1f} ± {std:.1f}"
                 f"  actions at a bound {saturated:.0%}  stochastic {stochastic_mean:8.1f} ± {stochastic_std:.1f}"
-                f"  probe R² {probe:.3f}  open-loop reward error {model_errors['open_loop_reward_error']:.2f}"
+                f"  probe R² {probe:.3f} ({' '.join(f'{r2:.2f}' for r2 in per_dim)})"
+                f"  open-loop reward error {model_errors['open_loop_reward_error']:.2f}"
                 f" (posterior {model_errors['filtered_reward_error']:.2f}, spread {model_errors['reward_spread']:.2f})",
                 flush=True,
             )
@@ -204,14 +238,19 @@ class CurveCallback(BaseCallback):
         return open_loop_error(self.model, n_windows=256).summary()
 
 
-def random_policy_rows(eval_env, n_eval_episodes: int) -> list[dict]:
+def baseline_policy_rows(eval_env, n_eval_episodes: int, policy: str) -> list[dict]:
+    """
+    Returns of a policy that does not learn: ``"random"`` (uniform actions) or ``"zero"`` (the centre of the action
+    space at every step: on cartpole-balance, a cart that does not push the pole).
+    """
     returns, at_bound = [], []
     low, high = eval_env.action_space.low, eval_env.action_space.high
+    eval_env.action_space.seed(0)
     for episode in range(n_eval_episodes):
         eval_env.reset(seed=episode)
         done, total = False, 0.0
         while not done:
-            action = eval_env.action_space.sample()
+            action = eval_env.action_space.sample() if policy == "random" else ((low + high) / 2).astype(low.dtype)
             at_bound.append(fraction_at_bound(2.0 * (action - low) / (high - low) - 1.0))
             _, reward, terminated, truncated, _ = eval_env.step(action)
             total += float(reward)
@@ -229,6 +268,7 @@ def random_policy_rows(eval_env, n_eval_episodes: int) -> list[dict]:
             stochastic_mean=mean,
             stochastic_std=std,
             probe_r2=np.nan,
+            probe_r2_per_dim="",
             **dict.fromkeys(OPEN_LOOP_COLUMNS + LOSS_COLUMNS, np.nan),
         )
     ]
@@ -243,12 +283,17 @@ def run(
     seed: int,
     hyperparams: dict,
     env_kwargs: dict,
+    save_path: pathlib.Path | None = None,
+    frame_stack: int = 1,
 ) -> list[dict]:
     rows: list[dict] = []
-    if algo == "random":
-        return random_policy_rows(gym.make(task["eval_env"], **env_kwargs), n_eval_episodes)
+    if algo in BASELINE_POLICIES:
+        return baseline_policy_rows(gym.make(task["eval_env"], **env_kwargs), n_eval_episodes, algo)
     eval_env = make_vec_env(task["eval_env"], n_envs=1, seed=seed + 1000, env_kwargs=env_kwargs)
     train_env = gym.make(task["train_env"], render_mode="rgb_array", **env_kwargs)  # as SB3 makes an env from its id
+    if frame_stack > 1:  # the last frames stacked on the channel axis, as rl_zoo3's frame_stack does
+        eval_env = VecFrameStack(eval_env, frame_stack)
+        train_env = VecFrameStack(DummyVecEnv([lambda: Monitor(train_env)]), frame_stack)
     callback = CurveCallback(eval_env, eval_freq, n_eval_episodes, rows)
     if algo == "sac":
         model = SAC(task["policy"], train_env, seed=seed)
@@ -256,13 +301,15 @@ def run(
         algo_class = {"dbd": DBD, "dreamer": Dreamer}[algo]
         model = algo_class(task["policy"], train_env, seed=seed, **{**task["kwargs"], **hyperparams})
     model.learn(steps, callback=callback)
+    if save_path is not None and algo != "sac":
+        model.save(save_path)
     return rows
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("task", choices=list(TASKS))
-    parser.add_argument("--algos", nargs="+", default=["dbd", "sac"], choices=["dbd", "dreamer", "sac", "random"])
+    parser.add_argument("--algos", nargs="+", default=["dbd", "sac"], choices=["dbd", "dreamer", "sac", *BASELINE_POLICIES])
     parser.add_argument("--steps", type=int, help="agent steps (default: 10k for pendulum, 30k for cartpole-balance)")
     parser.add_argument("--eval-freq", type=int, default=2000)
     parser.add_argument("--eval-episodes", type=int, default=10)
@@ -280,6 +327,9 @@ def main() -> None:
         default={},
         help="keyword arguments of gym.make for the training and evaluation envs, e.g. \"{'action_repeat': 8}\"",
     )
+    parser.add_argument(
+        "--frame-stack", type=int, default=1, help="stack the last N observations on the channel axis (SB3's VecFrameStack)"
+    )
     parser.add_argument("--tag", default="", help="suffix of the output folder (<out>/<task>/<algo><tag>/)")
     parser.add_argument("--threads", type=int, help="torch intra-op threads (use 1 when other processes share the cores)")
     args = parser.parse_args()
@@ -289,9 +339,20 @@ def main() -> None:
     for algo in args.algos:
         print(f"{args.task} / {algo}", flush=True)
         steps = args.steps or task["steps"]
-        rows = run(task, algo, steps, args.eval_freq, args.eval_episodes, args.seed, args.hyperparams, args.env_kwargs)
         folder = args.out / args.task / f"{algo}{args.tag}"
         folder.mkdir(parents=True, exist_ok=True)
+        rows = run(
+            task,
+            algo,
+            steps,
+            args.eval_freq,
+            args.eval_episodes,
+            args.seed,
+            args.hyperparams,
+            args.env_kwargs,
+            save_path=folder / "model.zip",
+            frame_stack=args.frame_stack,
+        )
         with open(folder / "curve.csv", "w", newline="") as file:
             writer = csv.DictWriter(file, fieldnames=list(rows[0]))
             writer.writeheader()

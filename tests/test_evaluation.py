@@ -12,10 +12,11 @@ import pytest
 from gymnasium import spaces
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import configure
+from stable_baselines3.common.vec_env import VecFrameStack
 
 from conftest import TINY_ALGO_KWARGS
 from sb3_dbd import DBD
-from sb3_dbd.callbacks import HeldOutEvalCallback, ProgressCSVCallback, training_env_id, training_env_kwargs
+from sb3_dbd.callbacks import HeldOutEvalCallback, _mirror_wrappers, ProgressCSVCallback, training_env_id, training_env_kwargs
 from sb3_dbd.evaluation import collect_latents, evaluate, evaluate_returns, heldout_env_id, representation_metrics
 
 REPO = Path(__file__).resolve().parents[1]
@@ -178,6 +179,13 @@ def test_heldout_callback_builds_the_eval_env_like_the_training_env():
     )
     model.learn(40, callback=explicit)
     np.testing.assert_array_equal(explicit.evaluations_length[-1], [EPISODE_LENGTH])  # {} means the registered env
+
+
+def test_heldout_eval_env_stacks_frames_like_the_training_env():
+    training_env = VecFrameStack(make_vec_env(CounterEnv, n_envs=1), 2)
+    eval_env = _mirror_wrappers(training_env, make_vec_env(CounterEnv, n_envs=1))
+    assert isinstance(eval_env, VecFrameStack) and eval_env.stacked_obs.n_stack == 2
+    assert eval_env.observation_space == training_env.observation_space
 
 
 def test_heldout_callback_without_metrics_or_files():

@@ -5,6 +5,8 @@ import torch as th
 from stable_baselines3.common.callbacks import EvalCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.envs import FakeImageEnv, IdentityEnv, SimpleMultiObsEnv
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.vec_env import VecFrameStack
 
 from conftest import TINY_ALGO_KWARGS, TINY_POLICY_KWARGS
 from sb3_dbd import DBD, Dreamer
@@ -45,6 +47,20 @@ def test_cnn_policy_on_images(algo, extra, n_envs):
     assert ("train/reconstruction_loss" in keys) == has_decoder
     assert ("train/bisim_loss" in keys) == (model.bisim_coef > 0)
     assert (model.world_model.decoder is not None) == has_decoder
+
+
+def test_cnn_policy_on_stacked_frames():
+    # SB3's VecFrameStack (rl_zoo3's frame_stack) stacks frames on the channel axis: the encoder sees 3 × 3 channels.
+    env = VecFrameStack(make_vec_env(image_env, n_envs=1), 3)
+    model = DBD("CnnPolicy", env, seed=0, **TINY_ALGO_KWARGS)
+    model.learn(150)
+    assert model.observation_space.shape == (9, 64, 64)
+    assert model.world_model.encoder.cnn[0].in_channels == 9
+    assert model.replay_buffer.observations.shape[2:] == (9, 64, 64)
+    action, state = model.predict(env.reset(), deterministic=True)
+    assert action.shape == (1, *env.action_space.shape) and state is not None
+    mean, _ = evaluate_policy(model, env, n_eval_episodes=1)
+    assert np.isfinite(mean)
 
 
 def test_dreamer_defaults_are_the_reconstruction_baseline():
