@@ -126,8 +126,8 @@ class DBD(OffPolicyAlgorithm):
     :param bisim_latent_distance: Distance between latents in the bisimulation loss: ``"l1"`` (default, the paper's
         ``‖s − s'‖₁``) or ``"l2"``, the norm of the W2 target (:func:`~sb3_dbd.losses.bisimulation_loss`; the choice
         of distance of Kemertas & Aumentado-Armstrong 2021). With L1 the loss fits ``‖Δs‖₁ ≥ ‖Δs‖₂`` to a Euclidean
-        target, which contracts well-spread latents. On cartpole-balance from states neither choice let DBD learn
-        what it learns without the term (docs/benchmarks.md).
+        target, which contracts well-spread latents. On cartpole-balance from states DBD learned the task with
+        neither choice (docs/benchmarks.md).
     :param bisim_latent: Which latent the bisimulation loss regularises: ``"sample"`` (default, the paper and the
         issue's eq. 3: the reparameterised posterior sample ``s_t``) or ``"mean"`` (the posterior mean). The sample
         carries the posterior noise, whose std is at least ``min_std`` (0.1), so ``E‖s − s'‖₁ ≥ Z·2·0.1/√π ≈ 0.113·Z``
