@@ -22,6 +22,7 @@ from stable_baselines3.common.utils import polyak_update, update_learning_rate
 from torch import nn
 from torch.nn import functional as F
 
+from sb3_dbd.augmentation import random_shift
 from sb3_dbd.buffers import SequenceReplayBuffer
 from sb3_dbd.losses import (
     LATENT_DISTANCES,
@@ -142,6 +143,10 @@ class DBD(OffPolicyAlgorithm):
         reaches the transition, the prior and, through the start states, the encoder. Logged as
         ``train/overshooting_loss``.
     :param overshooting_coef: Weight of the reward overshooting loss (1.0).
+    :param image_shift: Random-shift augmentation of the training images by up to this many pixels (0, the default:
+        off; DrQ uses 4 at 84×84): each replayed window is padded and cropped back at a random offset, the same for all
+        its frames (:func:`~sb3_dbd.augmentation.random_shift`). Only :meth:`train` sees shifted images; acting does not.
+        Image observations only.
     :param actor_entropy_coef: Weight ``η`` of an entropy bonus on the actor (0: Dreamer v1 has none). It keeps the
         tanh-Gaussian from collapsing onto a saturated action; use it with ``normalize_returns`` so that ``η`` does
         not depend on the reward scale (DreamerV3 uses ``η = 3e-4``).
@@ -225,6 +230,7 @@ class DBD(OffPolicyAlgorithm):
         bisim_latent_distance: str = "l1",
         overshooting_horizon: int = 0,
         overshooting_coef: float = 1.0,
+        image_shift: int = 0,
         actor_entropy_coef: float = 0.0,
         normalize_returns: bool = False,
         return_scale_decay: float = 0.99,
@@ -291,6 +297,7 @@ class DBD(OffPolicyAlgorithm):
         self.bisim_latent_distance = bisim_latent_distance
         self.overshooting_horizon = overshooting_horizon
         self.overshooting_coef = overshooting_coef
+        self.image_shift = image_shift
         self.actor_entropy_coef = actor_entropy_coef
         self.normalize_returns = normalize_returns
         self.return_scale_decay = return_scale_decay
@@ -347,13 +354,22 @@ class DBD(OffPolicyAlgorithm):
         self._check_horizons()
         if not 0.0 <= self.td_lambda <= 1.0:
             raise ValueError(f"td_lambda must be in [0, 1], got {self.td_lambda}")
+        self._check_observations()
+        if "use_decoder" in self.policy_kwargs:
+            raise ValueError("Set reconstruction_coef > 0 instead of policy_kwargs['use_decoder'] to build a decoder")
+
+    def _check_observations(self) -> None:
         if isinstance(self.observation_space, spaces.Dict):
             raise ValueError(
                 f"{type(self).__name__} does not support Dict observations yet: wrap the env in gymnasium's "
                 "FlattenObservation and use MlpPolicy, or keep a single image observation and use CnnPolicy"
             )
-        if "use_decoder" in self.policy_kwargs:
-            raise ValueError("Set reconstruction_coef > 0 instead of policy_kwargs['use_decoder'] to build a decoder")
+        if not isinstance(self.image_shift, int | np.integer) or self.image_shift < 0:
+            raise ValueError(f"image_shift must be an integer >= 0 (0: off), got {self.image_shift!r}")
+        if self.image_shift and len(self.observation_space.shape or ()) != 3:
+            raise ValueError(
+                f"image_shift shifts images, but the observations have shape {self.observation_space.shape}: use image_shift=0"
+            )
 
     def _check_horizons(self) -> None:
         if self.imagination_horizon < 1:
@@ -436,6 +452,8 @@ class DBD(OffPolicyAlgorithm):
         :return: ``(losses, posterior)``: unweighted scalar losses by name and the posterior states ``(B, T, ·)``.
         """
         observations = self.policy.preprocess(batch.observations)  # [B, T, *obs_shape]
+        if self.image_shift:
+            observations = random_shift(observations, self.image_shift)
         embed = self.world_model.embed(observations)  # [B, T, embed_dim]
         posterior, prior_mean, prior_std = self.world_model.rssm.observe(embed, batch.actions, batch.is_first)
         features = WorldModel.features(posterior)  # [B, T, feature_dim]
