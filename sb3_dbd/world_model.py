@@ -166,12 +166,9 @@ class RSSM(nn.Module):
         :param actions: Actions of the ``K`` steps, shape ``(K, N, action_dim)``.
         :return: Model states ``[s, h]`` after each step, shape ``(K, N, feature_dim)`` (the start is not included).
         """
-        noise = th.randn(actions.shape[0], *stoch.shape, device=stoch.device)
-        features = []
-        for k in range(actions.shape[0]):
-            deter, stoch = self._imagine_step(deter, stoch, actions[k], noise[k])
-            features.append(th.cat([stoch, deter], dim=-1))
-        return th.stack(features)
+        steps = iter(actions)
+        features, _ = self.imagine(deter, stoch, lambda _features: next(steps), actions.shape[0])
+        return features[1:]
 
     def _observe_step(
         self,
