@@ -167,9 +167,10 @@ class CurveCallback(BaseCallback):
             latents: list[np.ndarray] = []
             states: list[np.ndarray] = []
             # info["state"] belongs to the observation after the step; the posterior in `states` to the one before.
-            state_before: list[np.ndarray | None] = [None]
+            state_before: np.ndarray | None = None
 
             def record_actions(locals_: dict, _globals: dict) -> None:
+                nonlocal state_before
                 at_bound.append(fraction_at_bound(self.model.policy.scale_action(np.asarray(locals_["actions"]))))
                 if not (self.probe_latents and locals_["i"] == 0):  # once per step: the posterior after obs
                     return
@@ -178,12 +179,12 @@ class CurveCallback(BaseCallback):
                     latents.append(latent)
                     states.append(np.asarray(locals_["observations"][0], dtype=np.float64).ravel())
                     return
-                if state_before[0] is not None:
+                if state_before is not None:
                     latents.append(latent)
-                    states.append(state_before[0])
+                    states.append(state_before)
                 info = locals_["infos"][0]
                 # After a reset the new observation's state is not reported: skip that step.
-                state_before[0] = None if locals_["dones"][0] or "state" not in info else np.asarray(info["state"])
+                state_before = None if locals_["dones"][0] or "state" not in info else np.asarray(info["state"])
 
             mean, std = evaluate_policy(
                 self.model, self.eval_env, self.n_eval_episodes, deterministic=True, callback=record_actions
@@ -245,12 +246,13 @@ def baseline_policy_rows(eval_env, n_eval_episodes: int, policy: str) -> list[di
     """
     returns, at_bound = [], []
     low, high = eval_env.action_space.low, eval_env.action_space.high
+    centre = ((low + high) / 2).astype(low.dtype)
     eval_env.action_space.seed(0)
     for episode in range(n_eval_episodes):
         eval_env.reset(seed=episode)
         done, total = False, 0.0
         while not done:
-            action = eval_env.action_space.sample() if policy == "random" else ((low + high) / 2).astype(low.dtype)
+            action = eval_env.action_space.sample() if policy == "random" else centre
             at_bound.append(fraction_at_bound(2.0 * (action - low) / (high - low) - 1.0))
             _, reward, terminated, truncated, _ = eval_env.step(action)
             total += float(reward)
@@ -293,7 +295,8 @@ def run(
     train_env = gym.make(task["train_env"], render_mode="rgb_array", **env_kwargs)  # as SB3 makes an env from its id
     if frame_stack > 1:  # the last frames stacked on the channel axis, as rl_zoo3's frame_stack does
         eval_env = VecFrameStack(eval_env, frame_stack)
-        train_env = VecFrameStack(DummyVecEnv([lambda: Monitor(train_env)]), frame_stack)
+        monitored = Monitor(train_env)
+        train_env = VecFrameStack(DummyVecEnv([lambda: monitored]), frame_stack)
     callback = CurveCallback(eval_env, eval_freq, n_eval_episodes, rows)
     if algo == "sac":
         model = SAC(task["policy"], train_env, seed=seed)
