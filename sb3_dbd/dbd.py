@@ -27,6 +27,7 @@ from sb3_dbd.buffers import SequenceReplayBuffer
 from sb3_dbd.losses import (
     LATENT_DISTANCES,
     bisimulation_loss,
+    inverse_dynamics_loss,
     kl_loss,
     lambda_return,
     open_loop_reward_loss,
@@ -143,6 +144,13 @@ class DBD(OffPolicyAlgorithm):
         reaches the transition, the prior and, through the start states, the encoder. Logged as
         ``train/overshooting_loss``.
     :param overshooting_coef: Weight of the reward overshooting loss (1.0).
+    :param inverse_dynamics_coef: Weight of an inverse-dynamics loss on the encoder (0, the default: off; Kemertas &
+        Aumentado-Armstrong 2021 use 10 next to their bisimulation loss): a head predicts each action ``a_t`` from the
+        embeddings of ``o_t`` and ``o_{t+1}`` and the mean absolute error is minimised
+        (:func:`~sb3_dbd.losses.inverse_dynamics_loss`). It asks the encoder to keep what the actions move (the cart and,
+        through it, the pole) and not what they leave alone (a background video), a dense signal next to the rewards.
+        The embeddings, not the RSSM states, are used: the posterior at ``t + 1`` sees ``a_t`` through ``h_{t+1}`` and
+        could copy it. Pairs that cross an episode start are left out. Logged as ``train/inverse_dynamics_loss``.
     :param image_shift: Random-shift augmentation of the training images by up to this many pixels (0, the default:
         off; DrQ uses 4 at 84×84): each replayed window is padded and cropped back at a random offset, the same for all
         its frames (:func:`~sb3_dbd.augmentation.random_shift`). Only :meth:`train` sees shifted images; acting does not.
@@ -230,6 +238,7 @@ class DBD(OffPolicyAlgorithm):
         bisim_latent_distance: str = "l1",
         overshooting_horizon: int = 0,
         overshooting_coef: float = 1.0,
+        inverse_dynamics_coef: float = 0.0,
         image_shift: int = 0,
         actor_entropy_coef: float = 0.0,
         normalize_returns: bool = False,
@@ -297,6 +306,7 @@ class DBD(OffPolicyAlgorithm):
         self.bisim_latent_distance = bisim_latent_distance
         self.overshooting_horizon = overshooting_horizon
         self.overshooting_coef = overshooting_coef
+        self.inverse_dynamics_coef = inverse_dynamics_coef
         self.image_shift = image_shift
         self.actor_entropy_coef = actor_entropy_coef
         self.normalize_returns = normalize_returns
@@ -332,6 +342,7 @@ class DBD(OffPolicyAlgorithm):
             "kl_free_nats",
             "bisim_reward_scale",
             "overshooting_coef",
+            "inverse_dynamics_coef",
         ):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
@@ -355,8 +366,9 @@ class DBD(OffPolicyAlgorithm):
         if not 0.0 <= self.td_lambda <= 1.0:
             raise ValueError(f"td_lambda must be in [0, 1], got {self.td_lambda}")
         self._check_observations()
-        if "use_decoder" in self.policy_kwargs:
-            raise ValueError("Set reconstruction_coef > 0 instead of policy_kwargs['use_decoder'] to build a decoder")
+        for key, coef in (("use_decoder", "reconstruction_coef"), ("use_inverse_dynamics", "inverse_dynamics_coef")):
+            if key in self.policy_kwargs:
+                raise ValueError(f"Set {coef} > 0 instead of policy_kwargs['{key}'] to build that head")
 
     def _check_observations(self) -> None:
         if isinstance(self.observation_space, spaces.Dict):
@@ -421,6 +433,7 @@ class DBD(OffPolicyAlgorithm):
             self.action_space,
             self.lr_schedule,
             use_decoder=self.reconstruction_coef > 0,
+            use_inverse_dynamics=self.inverse_dynamics_coef > 0,
             actor_learning_rate=self.actor_learning_rate,
             critic_learning_rate=self.critic_learning_rate,
             **self.policy_kwargs,
@@ -473,6 +486,8 @@ class DBD(OffPolicyAlgorithm):
             losses["reconstruction_loss"] = self._reconstruction_term(features, observations)
         if self.overshooting_horizon > 0:
             losses["overshooting_loss"] = self._overshooting_term(posterior, batch)
+        if self.world_model.inverse_dynamics_head is not None:
+            losses["inverse_dynamics_loss"] = self._inverse_dynamics_term(embed, batch)
         return losses, posterior
 
     def _bisimulation_term(
@@ -528,6 +543,15 @@ class DBD(OffPolicyAlgorithm):
         predicted = self.world_model.reward(features).view(horizon, batch_size, length)  # [K, B, T]
         return open_loop_reward_loss(predicted, batch.rewards, batch.is_first)
 
+    def _inverse_dynamics_term(self, embed: th.Tensor, batch: SequenceReplayBufferSamples) -> th.Tensor:
+        """
+        Predict ``a_t`` (stored with ``o_{t+1}``) from the embeddings of ``o_t`` and ``o_{t+1}``, for every ``t`` of a
+        window whose successor is in the same episode.
+        """
+        has_next = batch.is_first[:, 1:] == 0  # [B, T-1]
+        predicted = self.world_model.inverse_dynamics(embed[:, :-1][has_next], embed[:, 1:][has_next])  # [N, A]
+        return inverse_dynamics_loss(predicted, batch.actions[:, 1:][has_next])
+
     def _reconstruction_term(self, features: th.Tensor, observations: th.Tensor) -> th.Tensor:
         """Unit-Gaussian negative log-likelihood of the observations (up to its constant), summed over pixels."""
         assert self.world_model.decoder is not None
@@ -542,6 +566,7 @@ class DBD(OffPolicyAlgorithm):
         total = total + losses.get("continuation_loss", 0.0)
         total = total + self.bisim_coef * losses.get("bisim_loss", 0.0)
         total = total + self.overshooting_coef * losses.get("overshooting_loss", 0.0)
+        total = total + self.inverse_dynamics_coef * losses.get("inverse_dynamics_loss", 0.0)
         return total + self.reconstruction_coef * losses.get("reconstruction_loss", 0.0)
 
     # ------------------------------------------------------------------ behaviour

@@ -12,6 +12,7 @@ from torch.nn import functional as F
 
 __all__ = [
     "bisimulation_loss",
+    "inverse_dynamics_loss",
     "kl_loss",
     "lambda_return",
     "open_loop_reward_loss",
@@ -237,6 +238,24 @@ def open_loop_reward_loss(predicted_rewards: th.Tensor, rewards: th.Tensor, is_f
         total = total + (error * valid).sum()
         count = count + valid.sum()
     return total / count.clamp(min=1.0)
+
+
+def inverse_dynamics_loss(predicted_actions: th.Tensor, actions: th.Tensor) -> th.Tensor:
+    """
+    Inverse-dynamics prior on the representation (Kemertas & Aumentado-Armstrong 2021, "Towards Robust Bisimulation
+    Metric Learning", their remedy for embeddings that collapse when rewards say little): the mean absolute error
+    ``mean |â − a|`` of the action ``a_t`` predicted from the embeddings of ``o_t`` and ``o_{t+1}``. What the action
+    changes must then stay visible in the embeddings, while what it does not change (a background video) need not.
+
+    :param predicted_actions: Predicted actions, shape ``(N, A)``.
+    :param actions: Actions taken, scaled to ``[-1, 1]``, shape ``(N, A)``.
+    :return: The mean over rows and action dimensions (0 for ``N = 0``).
+    """
+    _check_ndim("predicted_actions", predicted_actions, 2, "(N, A)")
+    _check_same_shape("predicted_actions", predicted_actions, "actions", actions)
+    if predicted_actions.numel() == 0:
+        return predicted_actions.sum()
+    return (predicted_actions - actions).abs().mean()
 
 
 def shift_left(sequence: th.Tensor, steps: int) -> th.Tensor:

@@ -107,6 +107,8 @@ class DBDPolicy(BasePolicy):
     :param cnn_depth: Channels of the first convolution of the image encoder/decoder (32).
     :param use_decoder: Build an observation decoder (Dreamer baseline and hybrid).
     :param use_continuation: Build a continuation head (episodes that terminate).
+    :param use_inverse_dynamics: Build an inverse-dynamics head (``[e_t, e_{t+1}] → a_t`` on encoder embeddings; DBD's
+        ``inverse_dynamics_coef``).
     :param actor_learning_rate: Learning rate of the actor (8e-5).
     :param critic_learning_rate: Learning rate of the critic (8e-5).
     :param features_extractor_class: Encoder class; default :class:`ConvEncoder` for images, else :class:`MlpEncoder`.
@@ -135,6 +137,7 @@ class DBDPolicy(BasePolicy):
         cnn_depth: int = 32,
         use_decoder: bool = False,
         use_continuation: bool = True,
+        use_inverse_dynamics: bool = False,
         actor_learning_rate: float = 8e-5,
         critic_learning_rate: float = 8e-5,
         features_extractor_class: type[BaseFeaturesExtractor] | None = None,
@@ -166,6 +169,7 @@ class DBDPolicy(BasePolicy):
         self.cnn_depth = cnn_depth
         self.use_decoder = use_decoder
         self.use_continuation = use_continuation
+        self.use_inverse_dynamics = use_inverse_dynamics
         self.actor_learning_rate = actor_learning_rate
         self.critic_learning_rate = critic_learning_rate
         self._build(lr_schedule)
@@ -176,15 +180,24 @@ class DBDPolicy(BasePolicy):
 
     def _head_sizes(self) -> dict[str, list[int]]:
         width = self.hidden_size
-        sizes = {"reward": [width] * 2, "critic": [width] * 3, "actor": [width] * 4, "continuation": [width] * 3}
+        sizes = {
+            "reward": [width] * 2,
+            "critic": [width] * 3,
+            "actor": [width] * 4,
+            "continuation": [width] * 3,
+            "inverse_dynamics": [width] * 2,
+        }
         if isinstance(self.net_arch, dict):
-            unknown = set(self.net_arch) - {"pi", "qf", "vf", "reward", "continuation"}
+            unknown = set(self.net_arch) - {"pi", "qf", "vf", *sizes}
             if unknown:
-                raise ValueError(f"Unknown net_arch keys {sorted(unknown)}; use pi, qf (or vf), reward, continuation")
+                raise ValueError(
+                    f"Unknown net_arch keys {sorted(unknown)}; use pi, qf (or vf), reward, continuation, inverse_dynamics"
+                )
             sizes["actor"] = list(self.net_arch.get("pi", sizes["actor"]))
             sizes["critic"] = list(self.net_arch.get("qf", self.net_arch.get("vf", sizes["critic"])))
             sizes["reward"] = list(self.net_arch.get("reward", sizes["reward"]))
             sizes["continuation"] = list(self.net_arch.get("continuation", sizes["continuation"]))
+            sizes["inverse_dynamics"] = list(self.net_arch.get("inverse_dynamics", sizes["inverse_dynamics"]))
         elif self.net_arch is not None:
             sizes = {key: list(self.net_arch) for key in sizes}
         return sizes
@@ -226,6 +239,11 @@ class DBDPolicy(BasePolicy):
             if self.use_continuation
             else None,
             decoder=self._make_decoder(feature_dim) if self.use_decoder else None,
+            inverse_dynamics_head=build_mlp(
+                2 * self.features_extractor.features_dim, sizes["inverse_dynamics"], action_dim, self.activation_fn
+            )
+            if self.use_inverse_dynamics
+            else None,
         )
         self.actor = Actor(feature_dim, action_dim, sizes["actor"], self.activation_fn)
         self.critic = build_mlp(feature_dim, sizes["critic"], 1, self.activation_fn)
@@ -255,6 +273,7 @@ class DBDPolicy(BasePolicy):
             cnn_depth=self.cnn_depth,
             use_decoder=self.use_decoder,
             use_continuation=self.use_continuation,
+            use_inverse_dynamics=self.use_inverse_dynamics,
             actor_learning_rate=self.actor_learning_rate,
             critic_learning_rate=self.critic_learning_rate,
             features_extractor_class=self.features_extractor_class,

@@ -216,6 +216,8 @@ class WorldModel(nn.Module):
     :param reward_head: ``[s, h] → reward mean`` (``(N, feature_dim) → (N, 1)``).
     :param continuation_head: ``[s, h] → continuation logit``, or ``None``.
     :param decoder: ``[s, h] → observation mean``, or ``None``.
+    :param inverse_dynamics_head: ``[e_t, e_{t+1}] → a_t`` on encoder embeddings (``(N, 2·embed_dim) → (N, A)``),
+        or ``None``.
     """
 
     def __init__(
@@ -225,6 +227,7 @@ class WorldModel(nn.Module):
         reward_head: nn.Module,
         continuation_head: nn.Module | None = None,
         decoder: nn.Module | None = None,
+        inverse_dynamics_head: nn.Module | None = None,
     ):
         super().__init__()
         self.encoder = encoder
@@ -232,6 +235,7 @@ class WorldModel(nn.Module):
         self.reward_head = reward_head
         self.continuation_head = continuation_head
         self.decoder = decoder
+        self.inverse_dynamics_head = inverse_dynamics_head
         #: Memory format of the image batches :meth:`embed` encodes (see :meth:`use_channels_last`).
         self.image_memory_format = th.contiguous_format
 
@@ -291,3 +295,14 @@ class WorldModel(nn.Module):
         """Logit of the probability that the episode continues, shape ``features.shape[:-1]``."""
         assert self.continuation_head is not None
         return self.continuation_head(features).squeeze(-1).float()
+
+    def inverse_dynamics(self, embed: th.Tensor, next_embed: th.Tensor) -> th.Tensor:
+        """
+        Action predicted from the embeddings of two consecutive observations (float32 also under autocast).
+
+        :param embed: Embeddings of ``o_t``, shape ``(N, embed_dim)``.
+        :param next_embed: Embeddings of ``o_{t+1}``, shape ``(N, embed_dim)``.
+        :return: Predicted ``a_t``, shape ``(N, A)``.
+        """
+        assert self.inverse_dynamics_head is not None
+        return self.inverse_dynamics_head(th.cat([embed, next_embed], dim=-1)).float()

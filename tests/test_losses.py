@@ -9,6 +9,7 @@ from sb3_dbd.losses import (
     bisimulation_loss,
     kl_loss,
     lambda_return,
+    inverse_dynamics_loss,
     open_loop_reward_loss,
     return_range,
     shift_left,
@@ -289,3 +290,21 @@ def test_open_loop_reward_loss_is_zero_when_nothing_counts_and_rejects_bad_shape
         open_loop_reward_loss(th.ones(2, 1, 4), th.zeros(1, 3), th.zeros(1, 3))
     with pytest.raises(ValueError, match="is_first"):
         open_loop_reward_loss(th.ones(2, 1, 3), th.zeros(1, 3), th.zeros(1, 4))
+
+
+def test_inverse_dynamics_loss_matches_hand_computed_value():
+    predicted = th.tensor([[0.5, -1.0], [0.0, 0.25]], requires_grad=True)
+    actions = th.tensor([[1.0, -1.0], [-0.5, 0.0]])
+    # |0.5 − 1| + 0 + |0 + 0.5| + |0.25 − 0| = 1.25 over 4 entries
+    loss = inverse_dynamics_loss(predicted, actions)
+    assert loss.item() == pytest.approx(1.25 / 4)
+    loss.backward()
+    th.testing.assert_close(predicted.grad, th.tensor([[-1.0, 0.0], [1.0, 1.0]]) / 4)
+    assert inverse_dynamics_loss(th.zeros(0, 2), th.zeros(0, 2)).item() == 0.0
+
+
+def test_inverse_dynamics_loss_checks_shapes():
+    with pytest.raises(ValueError, match=r"`predicted_actions` must be a 2-D tensor of shape \(N, A\)"):
+        inverse_dynamics_loss(th.zeros(3), th.zeros(3))
+    with pytest.raises(ValueError, match="`predicted_actions` and `actions` must have the same shape"):
+        inverse_dynamics_loss(th.zeros(3, 2), th.zeros(3, 1))

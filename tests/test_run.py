@@ -209,6 +209,12 @@ def test_unsupported_spaces_raise_clear_errors():
         ({"overshooting_horizon": 2.5}, "overshooting_horizon must be an integer >= 0"),
         ({"overshooting_horizon": 8}, r"overshooting_horizon \(8\) must be shorter than sequence_length \(8\)"),
         ({"overshooting_coef": -0.5}, "overshooting_coef"),
+        ({"inverse_dynamics_coef": -1.0}, "inverse_dynamics_coef must be >= 0"),
+        (
+            {"policy_kwargs": {**TINY_POLICY_KWARGS, "use_inverse_dynamics": True}},
+            r"Set inverse_dynamics_coef > 0 instead of policy_kwargs\['use_inverse_dynamics'\]",
+        ),
+        ({"policy_kwargs": {**TINY_POLICY_KWARGS, "use_decoder": True}}, r"Set reconstruction_coef > 0 instead of"),
         ({"replay_buffer_kwargs": {"sequence_length": 3}}, "sequence_length"),
         ({"tau": 0.0}, "tau"),
         ({"target_update_interval": 0}, "target_update_interval"),
@@ -408,6 +414,42 @@ def test_no_overshooting_by_default():
     model.learn(120)
     assert model.overshooting_horizon == 0
     assert "train/overshooting_loss" not in model.logger.name_to_value
+
+
+def test_inverse_dynamics_predicts_each_action_from_consecutive_embeddings_of_one_episode():
+    model = DBD("CnnPolicy", image_env(), seed=0, inverse_dynamics_coef=2.0, **TINY_ALGO_KWARGS)
+    model.learn(120)
+    assert np.isfinite(logged(model, "inverse_dynamics_loss"))
+    batch = model.replay_buffer.sample(3)
+    is_first = batch.is_first.clone()
+    is_first[0, 3] = 1.0  # an episode starts inside the first window: the pair (2, 3) is left out
+    batch = batch._replace(is_first=is_first)
+    embed = model.world_model.embed(model.policy.preprocess(batch.observations))
+    batch_size, length = is_first.shape
+    rows = [(b, t) for b in range(batch_size) for t in range(length - 1) if is_first[b, t + 1] == 0]
+    assert (0, 2) not in rows and len(rows) < batch_size * (length - 1)
+    predicted = th.cat([model.world_model.inverse_dynamics(embed[b, t][None], embed[b, t + 1][None]) for b, t in rows])
+    taken = th.stack([batch.actions[b, t + 1] for b, t in rows])  # a_t is stored with o_{t+1}
+    term = model._inverse_dynamics_term(embed, batch)
+    th.testing.assert_close(term, (predicted - taken).abs().mean())
+    losses, _ = model._world_model_losses(batch)
+    weighted = model._weighted_world_model_loss(losses)
+    model.inverse_dynamics_coef = 0.0
+    th.testing.assert_close(weighted - model._weighted_world_model_loss(losses), 2.0 * losses["inverse_dynamics_loss"])
+    # Its gradient trains the head and the encoder, and nothing of the RSSM (the states could copy a_t from h_{t+1}).
+    model.world_model.zero_grad(set_to_none=True)
+    term.backward()
+    for name in ("encoder", "inverse_dynamics_head"):
+        assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in getattr(model.world_model, name).parameters())
+    assert all(p.grad is None for p in model.world_model.rssm.parameters())
+    assert all(p.grad is None for p in model.world_model.reward_head.parameters())
+
+
+def test_no_inverse_dynamics_head_by_default():
+    model = DBD("MlpPolicy", "Pendulum-v1", seed=0, **TINY_ALGO_KWARGS)
+    model.learn(120)
+    assert model.world_model.inverse_dynamics_head is None
+    assert "train/inverse_dynamics_loss" not in model.logger.name_to_value
 
 
 def test_rollout_is_imagination_with_the_actions_fixed():
