@@ -97,8 +97,9 @@ class DBDPolicy(BasePolicy):
     :param action_space: ``Box`` action space.
     :param lr_schedule: Learning-rate schedule of the world model.
     :param net_arch: SB3-style MLP widths for the reward, value and actor heads: a list (shared by all) or a
-        dict with keys ``pi`` (actor) / ``qf`` or ``vf`` (critic) / ``reward``; ``None`` uses Dreamer v1's depths
-        (reward 2, value 3, actor 4 layers of ``hidden_size``).
+        dict with keys ``pi`` (actor) / ``qf`` or ``vf`` (critic) / ``reward`` / ``continuation`` / ``inverse_dynamics``;
+        ``None`` uses Dreamer v1's depths (reward 2, value 3, actor 4, continuation 3 layers of ``hidden_size``; the
+        inverse-dynamics head 2).
     :param activation_fn: Activation of the MLPs (Dreamer v1: ELU).
     :param deter_size: Width of the deterministic state ``h`` (200).
     :param stoch_size: Width of the stochastic state ``s`` (30).
