@@ -24,7 +24,8 @@ over the imagination horizon: ``open_loop_reward_error`` (prior rolled forward u
 ``filtered_reward_error`` (posterior), ``reward_spread`` (error of predicting the average reward), and
 ``open_loop_latent_error`` (distance of the prior from the posterior after the last step, relative to random pairs),
 and the unweighted world-model losses on 8 fresh batches of the replay buffer (``reward_loss``, ``kl_loss``,
-``bisim_loss``, ``overshooting_loss``). The trained DBD/Dreamer model is saved next to the curve (``model.zip``).
+``bisim_loss``, ``overshooting_loss``, ``inverse_dynamics_loss``). The trained DBD/Dreamer model is saved next to the
+curve (``model.zip``).
 
 Usage::
 
@@ -57,7 +58,7 @@ from sb3_dbd.open_loop import open_loop_error, preserved_random_state
 # The keys of OpenLoopError.summary().
 OPEN_LOOP_COLUMNS = ("open_loop_reward_error", "filtered_reward_error", "reward_spread", "open_loop_latent_error")
 BASELINE_POLICIES = ("random", "zero")
-LOSS_COLUMNS = ("reward_loss", "kl_loss", "bisim_loss", "overshooting_loss")
+LOSS_COLUMNS = ("reward_loss", "kl_loss", "bisim_loss", "overshooting_loss", "inverse_dynamics_loss")
 
 PENDULUM_KWARGS = dict(
     learning_starts=1000,
