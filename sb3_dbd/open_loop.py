@@ -5,11 +5,14 @@ with the actor's actions, and the reward head and critic are read off those imag
 hold the state (a high :func:`~sb3_dbd.metrics.linear_probe_r2`) while its prior cannot predict it, and then the
 actor learns from rewards that never happen. :func:`open_loop_error` measures this on replayed sequences: it filters
 the posterior over ``context`` real observations, then rolls the prior forward under the *recorded* actions for
-``horizon`` steps, exactly as imagination does, and compares the predicted rewards with the real ones.
+``horizon`` steps, exactly as imagination does, and compares the predicted rewards with the real ones. It also
+reports :func:`latent_signal_to_noise`: a stochastic state whose means lie closer together than its samples' noise
+reaches gives imagination nothing to roll forward but the noise.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import TYPE_CHECKING, NamedTuple
@@ -22,7 +25,7 @@ from sb3_dbd.world_model import WorldModel
 if TYPE_CHECKING:
     from sb3_dbd.dbd import DBD
 
-__all__ = ["OpenLoopError", "open_loop_error", "preserved_random_state"]
+__all__ = ["OpenLoopError", "latent_signal_to_noise", "open_loop_error", "preserved_random_state"]
 
 
 @contextmanager
@@ -48,6 +51,10 @@ class OpenLoopError(NamedTuple):
         the mean L1 distance between posterior means of random pairs of states, shape ``(H,)``: 0 tracks the
         posterior exactly, about 1 is no closer than a random state.
     :param n_windows: Number of sequences the errors average over (steps after an episode start are left out).
+    :param latent_signal_to_noise: :func:`latent_signal_to_noise` of the posterior over all steps of the windows: the
+        mean L1 distance between the posterior means of random pairs of states over the L1 norm of the noise of a
+        posterior sample. Below about 1 the sampled stochastic state, which the transition and the heads read, is more
+        noise than state, and imagination, which rolls such samples forward, cannot follow the environment.
     """
 
     open_loop_reward: np.ndarray
@@ -55,17 +62,20 @@ class OpenLoopError(NamedTuple):
     reward_spread: np.ndarray
     latent: np.ndarray
     n_windows: int
+    latent_signal_to_noise: float
 
     def summary(self) -> dict[str, float]:
         """
         :return: The reward errors averaged over the horizon (``open_loop_reward_error``, ``filtered_reward_error``,
-            ``reward_spread``) and the latent error after the last step (``open_loop_latent_error``).
+            ``reward_spread``), the latent error after the last step (``open_loop_latent_error``) and
+            ``latent_signal_to_noise``.
         """
         return dict(
             open_loop_reward_error=float(self.open_loop_reward.mean()),
             filtered_reward_error=float(self.filtered_reward.mean()),
             reward_spread=float(self.reward_spread.mean()),
             open_loop_latent_error=float(self.latent[-1]),
+            latent_signal_to_noise=self.latent_signal_to_noise,
         )
 
 
@@ -122,7 +132,8 @@ def _open_loop_error(model: DBD, n_windows: int, context: int, horizon: int) -> 
     posterior_mean = posterior.mean[:, future]  # [B, H, Z]
     latent_distance = (th.stack(prior_means, dim=1) - posterior_mean).abs().sum(-1)  # [B, H]
     flat = posterior.mean.flatten(0, 1)
-    random_pair_distance = (flat - flat[th.randperm(flat.shape[0], device=flat.device)]).abs().sum(-1).mean()
+    partner = th.randperm(flat.shape[0], device=flat.device)
+    random_pair_distance = (flat - flat[partner]).abs().sum(-1).mean()
 
     def masked_mean(errors: th.Tensor) -> np.ndarray:
         count = valid.sum(dim=0).clamp(min=1)
@@ -134,4 +145,27 @@ def _open_loop_error(model: DBD, n_windows: int, context: int, horizon: int) -> 
         reward_spread=masked_mean(spread),
         latent=masked_mean(latent_distance) / max(float(random_pair_distance), 1e-8),
         n_windows=n_windows,
+        latent_signal_to_noise=float(latent_signal_to_noise(flat, posterior.std.flatten(0, 1), partner)),
     )
+
+
+def latent_signal_to_noise(mean: th.Tensor, std: th.Tensor, partner: th.Tensor) -> th.Tensor:
+    """
+    How far apart the states of a diagonal-Gaussian latent are, relative to the noise of its samples: the mean L1
+    distance ``‖μ_i − μ_{partner(i)}‖₁`` between the means of paired states, divided by the mean L1 norm of the
+    sampling noise, ``E‖σ_i ⊙ ε‖₁ = √(2/π)·Σ_z σ_iz`` for ``ε ~ N(0, I)``.
+
+    :param mean: Means, shape ``(N, Z)``.
+    :param std: Standard deviations, shape ``(N, Z)``.
+    :param partner: Index of each row's partner (e.g. a random permutation), shape ``(N,)``.
+    :return: The ratio, a scalar tensor.
+    :raises ValueError: On mismatched shapes.
+    """
+    if mean.ndim != 2 or mean.shape != std.shape or partner.shape != mean.shape[:1]:
+        raise ValueError(
+            f"Need mean and std of shape (N, Z) and partner of shape (N,), got {tuple(mean.shape)}, "
+            f"{tuple(std.shape)} and {tuple(partner.shape)}"
+        )
+    signal = (mean - mean[partner]).abs().sum(-1).mean()
+    noise = math.sqrt(2.0 / math.pi) * std.sum(-1).mean()
+    return signal / noise.clamp(min=1e-12)

@@ -23,6 +23,7 @@ For DBD/Dreamer also the world model's open-loop error on 256 replayed windows (
 over the imagination horizon: ``open_loop_reward_error`` (prior rolled forward under the recorded actions),
 ``filtered_reward_error`` (posterior), ``reward_spread`` (error of predicting the average reward), and
 ``open_loop_latent_error`` (distance of the prior from the posterior after the last step, relative to random pairs),
+``latent_signal_to_noise`` (distance between the posterior means of random pairs over the noise of a sample),
 and the unweighted world-model losses on 8 fresh batches of the replay buffer (``reward_loss``, ``kl_loss``,
 ``bisim_loss``, ``overshooting_loss``, ``inverse_dynamics_loss``). The trained DBD/Dreamer model is saved next to the
 curve (``model.zip``).
@@ -56,7 +57,13 @@ from sb3_dbd.metrics import linear_probe_r2
 from sb3_dbd.open_loop import open_loop_error, preserved_random_state
 
 # The keys of OpenLoopError.summary().
-OPEN_LOOP_COLUMNS = ("open_loop_reward_error", "filtered_reward_error", "reward_spread", "open_loop_latent_error")
+OPEN_LOOP_COLUMNS = (
+    "open_loop_reward_error",
+    "filtered_reward_error",
+    "reward_spread",
+    "open_loop_latent_error",
+    "latent_signal_to_noise",
+)
 BASELINE_POLICIES = ("random", "zero")
 LOSS_COLUMNS = ("reward_loss", "kl_loss", "bisim_loss", "overshooting_loss", "inverse_dynamics_loss")
 
@@ -218,7 +225,8 @@ class CurveCallback(BaseCallback):
                 f"  actions at a bound {saturated:.0%}  stochastic {stochastic_mean:8.1f} ± {stochastic_std:.1f}"
                 f"  probe R² {probe:.3f} ({' '.join(f'{r2:.2f}' for r2 in per_dim)})"
                 f"  open-loop reward error {model_errors['open_loop_reward_error']:.2f}"
-                f" (posterior {model_errors['filtered_reward_error']:.2f}, spread {model_errors['reward_spread']:.2f})",
+                f" (posterior {model_errors['filtered_reward_error']:.2f}, spread {model_errors['reward_spread']:.2f})"
+                f"  latent signal/noise {model_errors['latent_signal_to_noise']:.2f}",
                 flush=True,
             )
         return True

@@ -5,7 +5,8 @@ and prints :func:`sb3_dbd.open_loop.open_loop_error` at every step ``k = 1 … H
 observation: the reward error of the prior rolled forward under the recorded actions (what imagination sees), that of
 the posterior, the reward spread (the error of predicting the average reward everywhere) and the prior's distance
 from the posterior relative to random pairs of states. Where the open-loop error reaches the spread, imagination
-knows no more about the reward than a constant does.
+knows no more about the reward than a constant does. The second line gives the posterior's latent signal-to-noise
+ratio (:func:`sb3_dbd.open_loop.latent_signal_to_noise`).
 
 Usage::
 
@@ -60,6 +61,7 @@ def main() -> None:
     fill_replay_buffer(model, model.get_env(), args.steps)
     errors = open_loop_error(model, n_windows=args.windows, context=args.context, horizon=args.horizon)
     print(f"{args.model}: {args.steps} steps collected on {args.env} {args.env_kwargs or ''}, {errors.n_windows} windows")
+    print(f"latent signal-to-noise {errors.latent_signal_to_noise:.3f} (posterior means of random pairs / sample noise)")
     print(f"{'k':>3} {'open-loop reward error':>23} {'posterior reward error':>23} {'reward spread':>14} {'latent error':>13}")
     for k in range(len(errors.open_loop_reward)):
         print(

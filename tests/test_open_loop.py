@@ -16,7 +16,7 @@ from torch import nn
 from conftest import TINY_ALGO_KWARGS
 from sb3_dbd import DBD
 from sb3_dbd.callbacks import OpenLoopErrorCallback
-from sb3_dbd.open_loop import open_loop_error
+from sb3_dbd.open_loop import latent_signal_to_noise, open_loop_error
 
 CONTEXT, HORIZON = 3, 4
 REPO = Path(__file__).resolve().parents[1]
@@ -53,6 +53,7 @@ def test_shapes_and_ranges(pendulum_model):
         assert field.shape == (HORIZON,)
         assert np.all(np.isfinite(field)) and np.all(field >= 0)
     assert errors.n_windows == 32
+    assert np.isfinite(errors.latent_signal_to_noise) and errors.latent_signal_to_noise > 0
     assert open_loop_error(pendulum_model, n_windows=8, context=CONTEXT).open_loop_reward.shape == (
         pendulum_model.imagination_horizon,
     )
@@ -116,7 +117,13 @@ def test_callback_logs_and_leaves_training_unchanged(tmp_path):
     with_callback = _train(tmp_path / "with", [OpenLoopErrorCallback(eval_freq=50, n_windows=8, context=2)])
     without = _train(tmp_path / "without", [])
     log = pd.read_csv(tmp_path / "with" / "progress.csv")
-    for key in ("open_loop_reward_error", "filtered_reward_error", "reward_spread", "open_loop_latent_error"):
+    for key in (
+        "open_loop_reward_error",
+        "filtered_reward_error",
+        "reward_spread",
+        "open_loop_latent_error",
+        "latent_signal_to_noise",
+    ):
         values = log[f"model/{key}"].dropna()
         assert len(values) > 0 and np.all(values >= 0), key
     for (name, a), b in zip(with_callback.policy.state_dict().items(), without.policy.state_dict().values(), strict=True):
@@ -137,7 +144,22 @@ def test_summary_averages_the_horizon(pendulum_model):
         "filtered_reward_error": pytest.approx(float(np.mean(errors.filtered_reward))),
         "reward_spread": pytest.approx(float(np.mean(errors.reward_spread))),
         "open_loop_latent_error": pytest.approx(float(errors.latent[-1])),
+        "latent_signal_to_noise": errors.latent_signal_to_noise,
     }
+
+
+def test_latent_signal_to_noise_matches_hand_computed_value():
+    mean = th.tensor([[0.0, 0.0], [1.0, 2.0], [0.0, 4.0]])
+    std = th.tensor([[0.5, 0.5], [0.5, 0.5], [1.0, 2.0]])
+    partner = th.tensor([1, 2, 0])
+    # Pair distances |0−1|+|0−2| = 3, |1−0|+|2−4| = 3, |0−0|+|4−0| = 4: mean 10/3. Noise: √(2/π)·(1 + 1 + 3)/3.
+    expected = (10 / 3) / (np.sqrt(2 / np.pi) * 5 / 3)
+    assert latent_signal_to_noise(mean, std, partner).item() == pytest.approx(expected)
+    # The noise term is E‖σ ⊙ ε‖₁.
+    noise = (std * th.randn(200_000, 3, 2, generator=th.Generator().manual_seed(0))).abs().sum(-1).mean()
+    assert (10 / 3) / noise.item() == pytest.approx(expected, rel=1e-2)
+    with pytest.raises(ValueError, match="partner of shape"):
+        latent_signal_to_noise(mean, std, th.tensor([0, 1]))
 
 
 def test_open_loop_script_prints_one_row_per_step(tmp_path, monkeypatch, capsys):
@@ -149,7 +171,8 @@ def test_open_loop_script_prints_one_row_per_step(tmp_path, monkeypatch, capsys)
     runpy.run_path(str(REPO / "scripts" / "open_loop.py"), run_name="__main__")
     lines = capsys.readouterr().out.strip().splitlines()
     assert "60 steps collected" in lines[0] and "8 windows" in lines[0]
-    rows = np.array([line.split() for line in lines[2:]], dtype=float)
+    assert lines[1].startswith("latent signal-to-noise ") and float(lines[1].split()[2]) > 0
+    rows = np.array([line.split() for line in lines[3:]], dtype=float)
     assert rows.shape == (3, 5)  # k, open-loop error, posterior error, spread, latent error
     np.testing.assert_array_equal(rows[:, 0], [1, 2, 3])
     assert np.isfinite(rows).all() and (rows[:, 1:] >= 0).all()
