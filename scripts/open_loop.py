@@ -13,10 +13,14 @@ Usage::
     RUN=logs/dbd/sb3_dbd-cartpole-balance-video-train-v0_1
     python scripts/open_loop.py $RUN/sb3_dbd-cartpole-balance-video-train-v0.zip \\
         --env sb3_dbd/cartpole-balance-video-train-v0 --steps 2000
+    # a model of scripts/benchmark_learning.py's cartpole-balance-state task (the id is registered by that script)
+    python scripts/open_loop.py runs/learning/cartpole-balance-state/dbd/model.zip \\
+        --env benchmark/cartpole-balance-state-v0 --gym-packages benchmark_learning
 """
 
 import argparse
 import ast
+import importlib
 import pathlib
 
 import numpy as np
@@ -44,6 +48,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("model", type=pathlib.Path, help="saved model (.zip)")
     parser.add_argument("--env", required=True, help="gymnasium id to collect on (the training env)")
+    parser.add_argument(
+        "--gym-packages",
+        nargs="+",
+        default=[],
+        help="modules to import before making the env, to register its id (as rl_zoo3's --gym-packages)",
+    )
     parser.add_argument("--env-kwargs", type=ast.literal_eval, default={}, help="gym.make arguments, a dict literal")
     parser.add_argument("--algo", choices=["dbd", "dreamer"], default="dbd")
     parser.add_argument("--steps", type=int, default=2000, help="agent steps to collect")
@@ -53,6 +63,8 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
 
+    for package in args.gym_packages:
+        importlib.import_module(package)
     th.manual_seed(args.seed)
     np.random.seed(args.seed)
     env = make_vec_env(args.env, n_envs=1, seed=args.seed, env_kwargs=args.env_kwargs)

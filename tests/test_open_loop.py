@@ -176,3 +176,19 @@ def test_open_loop_script_prints_one_row_per_step(tmp_path, monkeypatch, capsys)
     assert rows.shape == (3, 5)  # k, open-loop error, posterior error, spread, latent error
     np.testing.assert_array_equal(rows[:, 0], [1, 2, 3])
     assert np.isfinite(rows).all() and (rows[:, 1:] >= 0).all()
+
+
+def test_open_loop_script_imports_gym_packages_before_making_the_env(tmp_path, monkeypatch, capsys):
+    spec = gym.spec(PIXEL_ID)
+    (tmp_path / "alias_envs.py").write_text(
+        "import gymnasium as gym\n"
+        f"gym.register('test/open-loop-alias-v0', entry_point={spec.entry_point!r}, kwargs={spec.kwargs!r}, "
+        "max_episode_steps=20)\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    model = DBD("CnnPolicy", gym.make(PIXEL_ID, max_episode_steps=20), seed=0, **TINY_ALGO_KWARGS)
+    model.save(tmp_path / "model.zip")
+    argv = ["open_loop.py", str(tmp_path / "model.zip"), "--env", "test/open-loop-alias-v0", "--gym-packages", "alias_envs"]
+    monkeypatch.setattr(sys, "argv", [*argv, "--steps", "60", "--windows", "8", "--context", "2", "--horizon", "3"])
+    runpy.run_path(str(REPO / "scripts" / "open_loop.py"), run_name="__main__")
+    assert "60 steps collected on test/open-loop-alias-v0" in capsys.readouterr().out
