@@ -1,12 +1,13 @@
 """Open-loop error of a saved model, step by step over the imagination horizon.
 
-Loads a DBD / Dreamer model, fills its (empty) replay buffer with episodes of its own sampling policy on ``--env``,
-and prints :func:`sb3_dbd.open_loop.open_loop_error` at every step ``k = 1 … H`` after the last filtered
-observation: the reward error of the prior rolled forward under the recorded actions (what imagination sees), that of
-the posterior, the reward spread (the error of predicting the average reward everywhere) and the prior's distance
-from the posterior relative to random pairs of states. Where the open-loop error reaches the spread, imagination
-knows no more about the reward than a constant does. The second line gives the posterior's latent signal-to-noise
-ratio (:func:`sb3_dbd.open_loop.latent_signal_to_noise`).
+Loads a DBD / Dreamer model, fills its (empty) replay buffer with episodes of its own sampling policy on ``--env``
+(with ``--random-actions``: of uniformly random actions, the same kind of data for every model), and prints
+:func:`sb3_dbd.open_loop.open_loop_error` at every step ``k = 1 … H`` after the last filtered observation: the reward
+error of the prior rolled forward under the recorded actions (what imagination sees), that of the posterior, the
+reward spread (the error of predicting the average reward everywhere) and the prior's distance from the posterior
+relative to random pairs of states. Where the open-loop error reaches the spread, imagination knows no more about the
+reward than a constant does. The second line gives the posterior's latent signal-to-noise ratio
+(:func:`sb3_dbd.open_loop.latent_signal_to_noise`).
 
 Usage::
 
@@ -33,12 +34,18 @@ from sb3_dbd import DBD, Dreamer
 from sb3_dbd.open_loop import open_loop_error
 
 
-def fill_replay_buffer(model: DBD, env: VecEnv, steps: int) -> None:
-    """Store ``steps`` transitions of the model's sampling policy (the recurrent latent carried across steps)."""
+def fill_replay_buffer(model: DBD, env: VecEnv, steps: int, random_actions: bool = False) -> None:
+    """
+    Store ``steps`` transitions of the model's sampling policy (the recurrent latent carried across steps), or of
+    uniformly random actions, which visit the same kind of states whatever the model.
+    """
     obs = env.reset()
     state, episode_start = None, np.ones(env.num_envs, dtype=bool)
     for _ in range(steps):
-        action, state = model.predict(obs, state=state, episode_start=episode_start, deterministic=False)
+        if random_actions:
+            action = np.stack([env.action_space.sample() for _ in range(env.num_envs)])
+        else:
+            action, state = model.predict(obs, state=state, episode_start=episode_start, deterministic=False)
         next_obs, rewards, dones, infos = env.step(action)
         model.replay_buffer.add(obs, next_obs, model.policy.scale_action(action), rewards, dones, infos)
         obs, episode_start = next_obs, dones
@@ -57,6 +64,11 @@ def main() -> None:
     parser.add_argument("--env-kwargs", type=ast.literal_eval, default={}, help="gym.make arguments, a dict literal")
     parser.add_argument("--algo", choices=["dbd", "dreamer"], default="dbd")
     parser.add_argument("--steps", type=int, default=2000, help="agent steps to collect")
+    parser.add_argument(
+        "--random-actions",
+        action="store_true",
+        help="collect with uniformly random actions instead of the model's policy (the same data for every model)",
+    )
     parser.add_argument("--windows", type=int, default=256, help="replayed windows to average over")
     parser.add_argument("--context", type=int, default=5, help="observations filtered before the open-loop rollout")
     parser.add_argument("--horizon", type=int, help="open-loop steps (default: the model's imagination_horizon)")
@@ -70,9 +82,13 @@ def main() -> None:
     env = make_vec_env(args.env, n_envs=1, seed=args.seed, env_kwargs=args.env_kwargs)
     algo_class = {"dbd": DBD, "dreamer": Dreamer}[args.algo]
     model = algo_class.load(args.model, env=env, device="cpu")  # wraps env as training did (image transposition)
-    fill_replay_buffer(model, model.get_env(), args.steps)
+    collecting_env = model.get_env()
+    assert collecting_env is not None
+    collecting_env.action_space.seed(args.seed)
+    fill_replay_buffer(model, collecting_env, args.steps, random_actions=args.random_actions)
     errors = open_loop_error(model, n_windows=args.windows, context=args.context, horizon=args.horizon)
-    print(f"{args.model}: {args.steps} steps collected on {args.env} {args.env_kwargs or ''}, {errors.n_windows} windows")
+    policy = "random actions" if args.random_actions else "its policy"
+    print(f"{args.model}: {args.steps} steps of {policy} on {args.env} {args.env_kwargs or ''}, {errors.n_windows} windows")
     print(f"latent signal-to-noise {errors.latent_signal_to_noise:.3f} (posterior means of random pairs / sample noise)")
     print(f"{'k':>3} {'open-loop reward error':>23} {'posterior reward error':>23} {'reward spread':>14} {'latent error':>13}")
     for k in range(len(errors.open_loop_reward)):

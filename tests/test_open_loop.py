@@ -170,7 +170,7 @@ def test_open_loop_script_prints_one_row_per_step(tmp_path, monkeypatch, capsys)
     monkeypatch.setattr(sys, "argv", argv)
     runpy.run_path(str(REPO / "scripts" / "open_loop.py"), run_name="__main__")
     lines = capsys.readouterr().out.strip().splitlines()
-    assert "60 steps collected" in lines[0] and "8 windows" in lines[0]
+    assert "60 steps of its policy" in lines[0] and "8 windows" in lines[0]
     assert lines[1].startswith("latent signal-to-noise ") and float(lines[1].split()[2]) > 0
     rows = np.array([line.split() for line in lines[3:]], dtype=float)
     assert rows.shape == (3, 5)  # k, open-loop error, posterior error, spread, latent error
@@ -178,7 +178,7 @@ def test_open_loop_script_prints_one_row_per_step(tmp_path, monkeypatch, capsys)
     assert np.isfinite(rows).all() and (rows[:, 1:] >= 0).all()
 
 
-def test_open_loop_script_imports_gym_packages_before_making_the_env(tmp_path, monkeypatch, capsys):
+def test_open_loop_script_imports_gym_packages_and_collects_random_actions(tmp_path, monkeypatch, capsys):
     spec = gym.spec(PIXEL_ID)
     (tmp_path / "alias_envs.py").write_text(
         "import gymnasium as gym\n"
@@ -189,6 +189,7 @@ def test_open_loop_script_imports_gym_packages_before_making_the_env(tmp_path, m
     model = DBD("CnnPolicy", gym.make(PIXEL_ID, max_episode_steps=20), seed=0, **TINY_ALGO_KWARGS)
     model.save(tmp_path / "model.zip")
     argv = ["open_loop.py", str(tmp_path / "model.zip"), "--env", "test/open-loop-alias-v0", "--gym-packages", "alias_envs"]
+    argv += ["--random-actions"]
     monkeypatch.setattr(sys, "argv", [*argv, "--steps", "60", "--windows", "8", "--context", "2", "--horizon", "3"])
     runpy.run_path(str(REPO / "scripts" / "open_loop.py"), run_name="__main__")
-    assert "60 steps collected on test/open-loop-alias-v0" in capsys.readouterr().out
+    assert "60 steps of random actions on test/open-loop-alias-v0" in capsys.readouterr().out
