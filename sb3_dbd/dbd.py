@@ -124,7 +124,13 @@ class DBD(OffPolicyAlgorithm):
     :param bisim_reward_scale: Factor ``k`` on the rewards in the bisimulation metric,
         ``(1 − c_T)·k·|Δr| + c_T·W2`` (1.0: the paper). The metric's fixed point, and with it the distances between
         latents, scales with ``k``; ``k = 1/(1 − c_T)`` (100 at ``c_T = 0.99``) gives DBC's released form
-        ``|Δr| + c_T·W2``, whose distances are large next to the posterior noise.
+        ``|Δr| + c_T·W2``. The loss grows with ``k²``: ``bisim_reward_scale=k, bisim_coef=c/k²`` is the term at weight
+        ``c`` on latents measured in units of ``1/k``, the same balance against the other losses at ``k`` times the
+        spread. At ``k = 1`` the metric's distances on cartpole-balance (rewards of a few units) lie far inside the
+        posterior's sampling noise (:func:`~sb3_dbd.open_loop.latent_signal_to_noise` 0.15–0.25): the stochastic state
+        the transition reads is mostly noise, and imagination cannot follow the environment. ``k = 20`` or ``50`` with
+        ``c = 0.05`` raised that ratio to 0.8–1.6 and the returns from states from at most 456 to 675–809
+        (docs/benchmarks.md).
     :param bisim_latent_distance: Distance between latents in the bisimulation loss: ``"l1"`` (default, the paper's
         ``‖s − s'‖₁``) or ``"l2"``, the norm of the W2 target (:func:`~sb3_dbd.losses.bisimulation_loss`; the choice
         of distance of Kemertas & Aumentado-Armstrong 2021). With L1 the loss fits ``‖Δs‖₁ ≥ ‖Δs‖₂`` to a Euclidean
