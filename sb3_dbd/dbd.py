@@ -156,7 +156,8 @@ class DBD(OffPolicyAlgorithm):
         (:func:`~sb3_dbd.losses.inverse_dynamics_loss`). It asks the encoder to keep what the actions move (the cart and,
         through it, the pole) and not what they leave alone (a background video), a dense signal next to the rewards.
         The embeddings, not the RSSM states, are used: the posterior at ``t + 1`` sees ``a_t`` through ``h_{t+1}`` and
-        could copy it. Pairs that cross an episode start are left out. Logged as ``train/inverse_dynamics_loss``.
+        could copy it. Pairs that cross an episode start are left out. Logged as ``train/inverse_dynamics_loss``. On
+        cartpole-balance it did not help DBD, from states or pixels (docs/benchmarks.md).
     :param image_shift: Random-shift augmentation of the training images by up to this many pixels (0, the default:
         off; DrQ uses 4 at 84×84): each replayed window is padded and cropped back at a random offset, the same for all
         its frames (:func:`~sb3_dbd.augmentation.random_shift`). Only :meth:`train` sees shifted images; acting does not.
