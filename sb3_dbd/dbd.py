@@ -129,8 +129,8 @@ class DBD(OffPolicyAlgorithm):
         spread. At ``k = 1`` the metric's distances on cartpole-balance (rewards of a few units) lie far inside the
         posterior's sampling noise (:func:`~sb3_dbd.open_loop.latent_signal_to_noise` 0.15–0.25): the stochastic state
         the transition reads is mostly noise, and imagination cannot follow the environment. ``k = 20`` or ``50`` with
-        ``c = 0.05`` raised that ratio to 0.8–1.6 and the returns from states from at most 456 to 675–809
-        (docs/benchmarks.md).
+        ``c = 0.05`` raised that ratio to 0.8–1.6 and the returns from states from at most 456 to 675–883; on pixels
+        the returns stayed at the random policy's level (docs/benchmarks.md).
     :param bisim_latent_distance: Distance between latents in the bisimulation loss: ``"l1"`` (default, the paper's
         ``‖s − s'‖₁``) or ``"l2"``, the norm of the W2 target (:func:`~sb3_dbd.losses.bisimulation_loss`; the choice
         of distance of Kemertas & Aumentado-Armstrong 2021). With L1 the loss fits ``‖Δs‖₁ ≥ ‖Δs‖₂`` to a Euclidean
