@@ -196,9 +196,8 @@ class DBDPolicy(BasePolicy):
                 )
             sizes["actor"] = list(self.net_arch.get("pi", sizes["actor"]))
             sizes["critic"] = list(self.net_arch.get("qf", self.net_arch.get("vf", sizes["critic"])))
-            sizes["reward"] = list(self.net_arch.get("reward", sizes["reward"]))
-            sizes["continuation"] = list(self.net_arch.get("continuation", sizes["continuation"]))
-            sizes["inverse_dynamics"] = list(self.net_arch.get("inverse_dynamics", sizes["inverse_dynamics"]))
+            for head in ("reward", "continuation", "inverse_dynamics"):  # keys named as the heads
+                sizes[head] = list(self.net_arch.get(head, sizes[head]))
         elif self.net_arch is not None:
             sizes = {key: list(self.net_arch) for key in sizes}
         return sizes
