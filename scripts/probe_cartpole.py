@@ -12,7 +12,8 @@ tells a model that sees the lean from one that only sees how far the pole is fro
 
 The physical state is ``info["state"]`` of the ``sb3_dbd/cartpole-*`` pixel envs (``[x, θ, ẋ, ω]``); on dm_control's
 flattened state vector (``[x, cos θ, sin θ, ẋ, ω]``, the ``benchmark/cartpole-balance-state-v0`` task of
-``scripts/benchmark_learning.py``) it is read from the observation.
+``scripts/benchmark_learning.py``) it is read from the observation. Frames are stacked as the model was trained on
+them (``--frame-stack`` of ``scripts/benchmark_learning.py``, rl_zoo3's ``frame_stack``), found from its image channels.
 
 Usage::
 
@@ -30,6 +31,7 @@ import pathlib
 import gymnasium as gym
 import numpy as np
 import torch as th
+from stable_baselines3.common.preprocessing import is_image_space, is_image_space_channels_first
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecFrameStack
 
 import sb3_dbd  # noqa: F401  (registers the pixel env ids)
@@ -104,8 +106,30 @@ def probe_table(latents: np.ndarray, states: np.ndarray) -> tuple[dict[str, tupl
     return {name: (r2(values, every), r2(values, upright)) for name, values in quantities.items()}, int(upright.sum())
 
 
-def make_probe_env(env_id: str, env_kwargs: dict, frame_stack: int, seed: int) -> VecEnv:
-    """The env to probe on: ``info["state"]`` read from the observation where the env does not report it."""
+def frames_stacked(model_space: gym.Space, env_space: gym.Space) -> int:
+    """
+    :return: How many of the env's observations the model takes at once (``VecFrameStack`` on the channel axis):
+        the ratio of the channels of the model's images to those of the env's, 1 for vector observations.
+    """
+    if not is_image_space(env_space, check_channels=False):
+        return 1
+
+    def channels(space: gym.Space) -> int:
+        return space.shape[0] if is_image_space_channels_first(space) else space.shape[-1]
+
+    model_channels, env_channels = channels(model_space), channels(env_space)
+    if model_channels % env_channels:
+        raise ValueError(
+            f"The model takes images of shape {model_space.shape}, which are not a stack of the env's {env_space.shape}"
+        )
+    return model_channels // env_channels
+
+
+def make_probe_env(env_id: str, env_kwargs: dict, model_space: gym.Space, seed: int) -> VecEnv:
+    """
+    The env to probe on, its frames stacked as the model was trained on them, with ``info["state"]`` read from the
+    observation where the env does not report it.
+    """
 
     def make() -> gym.Env:
         env = gym.make(env_id, **env_kwargs)
@@ -114,6 +138,7 @@ def make_probe_env(env_id: str, env_kwargs: dict, frame_stack: int, seed: int) -
 
     env = DummyVecEnv([make])
     env.seed(seed)
+    frame_stack = frames_stacked(model_space, env.observation_space)
     return VecFrameStack(env, frame_stack) if frame_stack > 1 else env
 
 
@@ -123,7 +148,6 @@ def main() -> None:
     parser.add_argument("--env", required=True, help="gymnasium id of a cartpole env (the training env)")
     parser.add_argument("--gym-packages", nargs="+", default=[], help="modules to import to register the env id")
     parser.add_argument("--env-kwargs", type=ast.literal_eval, default={}, help="gym.make arguments, a dict literal")
-    parser.add_argument("--frame-stack", type=int, default=1, help="frames the model was trained on (VecFrameStack)")
     parser.add_argument("--algo", choices=["dbd", "dreamer"], default="dbd")
     parser.add_argument("--steps", type=int, default=2000, help="agent steps of the model's sampling policy")
     parser.add_argument("--seed", type=int, default=123)
@@ -132,8 +156,8 @@ def main() -> None:
     for package in args.gym_packages:
         importlib.import_module(package)
     th.manual_seed(args.seed)
-    env = make_probe_env(args.env, args.env_kwargs, args.frame_stack, args.seed)
     model = {"dbd": DBD, "dreamer": Dreamer}[args.algo].load(args.model, device="cpu")
+    env = make_probe_env(args.env, args.env_kwargs, model.observation_space, args.seed)
     latents, states = collect_latents(model, env, n_steps=args.steps, deterministic=False, feature="full")
     table, n_upright = probe_table(latents, states)
     print(f"{args.model}: {args.steps} steps of its policy on {args.env}, {n_upright} near upright (cos θ > {UPRIGHT_COS})")

@@ -9,6 +9,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium import spaces
+from stable_baselines3.common.vec_env import DummyVecEnv, VecFrameStack
 
 from conftest import TINY_ALGO_KWARGS
 from sb3_dbd import DBD
@@ -90,6 +91,25 @@ def test_state_vector_observations_give_the_physical_state(probe):
     np.testing.assert_allclose(info["state"], [0.5, -math.pi / 6, -1.0, 2.0])
     with pytest.raises(ValueError, match="flattened state vector of 5 entries"):
         probe["StateFromObservation"](gym.make("Pendulum-v1"))
+
+
+def test_frames_stacked_from_the_model_channels(probe):
+    image = spaces.Box(0, 255, (64, 64, 3), np.uint8)
+    stacked = spaces.Box(0, 255, (9, 64, 64), np.uint8)  # three frames, transposed as SB3 stores them
+    assert probe["frames_stacked"](stacked, image) == 3
+    assert probe["frames_stacked"](spaces.Box(0, 255, (3, 64, 64), np.uint8), image) == 1
+    assert probe["frames_stacked"](spaces.Box(-1, 1, (5,)), spaces.Box(-1, 1, (5,))) == 1
+    with pytest.raises(ValueError, match="not a stack"):
+        probe["frames_stacked"](spaces.Box(0, 255, (4, 64, 64), np.uint8), image)
+
+
+def test_script_stacks_frames_as_the_model_was_trained(tmp_path, monkeypatch, capsys):
+    env = VecFrameStack(DummyVecEnv([lambda: gym.make(PIXEL_ID, max_episode_steps=20)]), 2)
+    DBD("CnnPolicy", env, seed=0, **TINY_ALGO_KWARGS).save(tmp_path / "model.zip")
+    argv = ["probe_cartpole.py", str(tmp_path / "model.zip"), "--env", PIXEL_ID, "--env-kwargs", "{'max_episode_steps': 20}"]
+    monkeypatch.setattr(sys, "argv", [*argv, "--steps", "40"])
+    runpy.run_path(str(SCRIPT), run_name="__main__")
+    assert "40 steps of its policy" in capsys.readouterr().out
 
 
 def test_script_prints_one_row_per_quantity(tmp_path, monkeypatch, capsys):
