@@ -20,9 +20,8 @@ import numpy as np
 import torch as th
 
 import sb3_dbd  # noqa: F401  (registers the pixel env ids)
+from probe_cartpole import UPRIGHT_COS  # the same "near upright" as the probes of trained models
 from sb3_dbd.torch_layers import ConvEncoder
-
-UPRIGHT_COS = 0.7
 
 
 def collect_upright_frames(env_id: str, steps: int, action_repeat: int, seed: int):
