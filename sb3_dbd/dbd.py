@@ -32,6 +32,7 @@ from sb3_dbd.losses import (
     lambda_return,
     open_loop_reward_loss,
     return_range,
+    self_prediction_loss,
     shift_left,
     symexp,
     symlog,
@@ -158,6 +159,15 @@ class DBD(OffPolicyAlgorithm):
         The embeddings, not the RSSM states, are used: the posterior at ``t + 1`` sees ``a_t`` through ``h_{t+1}`` and
         could copy it. Pairs that cross an episode start are left out. Logged as ``train/inverse_dynamics_loss``. On
         cartpole-balance it did not help DBD, from states or pixels (docs/benchmarks.md).
+    :param self_prediction_horizon: Open-loop steps ``K`` of the self-prediction loss (0, the default: off). From every
+        posterior state of a window the prior is rolled ``K`` steps under the recorded actions, a head predicts the
+        encoder's embedding of each observation reached, and ``1 − cos`` to the stop-gradient embedding is minimised
+        (:func:`~sb3_dbd.losses.self_prediction_loss`; SimSiam, EfficientZero's temporal consistency). It asks the
+        state, without a decoder, for how the scene moves. On cartpole-balance, whose reward is mirror-symmetric, the
+        one-step losses never ask the pixel model which way the pole leans (docs/benchmarks.md). Its gradient reaches
+        the transition, the prior and, through the start states, the encoder; the target embedding gets none. Logged
+        as ``train/self_prediction_loss``.
+    :param self_prediction_coef: Weight of the self-prediction loss (1.0).
     :param image_shift: Random-shift augmentation of the training images by up to this many pixels (0, the default:
         off; DrQ uses 4 at 84×84): each replayed window is padded and cropped back at a random offset, the same for all
         its frames (:func:`~sb3_dbd.augmentation.random_shift`). Only :meth:`train` sees shifted images; acting does not.
@@ -246,6 +256,8 @@ class DBD(OffPolicyAlgorithm):
         overshooting_horizon: int = 0,
         overshooting_coef: float = 1.0,
         inverse_dynamics_coef: float = 0.0,
+        self_prediction_horizon: int = 0,
+        self_prediction_coef: float = 1.0,
         image_shift: int = 0,
         actor_entropy_coef: float = 0.0,
         normalize_returns: bool = False,
@@ -314,6 +326,8 @@ class DBD(OffPolicyAlgorithm):
         self.overshooting_horizon = overshooting_horizon
         self.overshooting_coef = overshooting_coef
         self.inverse_dynamics_coef = inverse_dynamics_coef
+        self.self_prediction_horizon = self_prediction_horizon
+        self.self_prediction_coef = self_prediction_coef
         self.image_shift = image_shift
         self.actor_entropy_coef = actor_entropy_coef
         self.normalize_returns = normalize_returns
@@ -350,6 +364,7 @@ class DBD(OffPolicyAlgorithm):
             "bisim_reward_scale",
             "overshooting_coef",
             "inverse_dynamics_coef",
+            "self_prediction_coef",
         ):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
@@ -373,9 +388,13 @@ class DBD(OffPolicyAlgorithm):
         if not 0.0 <= self.td_lambda <= 1.0:
             raise ValueError(f"td_lambda must be in [0, 1], got {self.td_lambda}")
         self._check_observations()
-        for key, coef in (("use_decoder", "reconstruction_coef"), ("use_inverse_dynamics", "inverse_dynamics_coef")):
+        for key, option in (
+            ("use_decoder", "reconstruction_coef"),
+            ("use_inverse_dynamics", "inverse_dynamics_coef"),
+            ("use_self_prediction", "self_prediction_horizon"),
+        ):
             if key in self.policy_kwargs:
-                raise ValueError(f"Set {coef} > 0 instead of policy_kwargs['{key}'] to build that head")
+                raise ValueError(f"Set {option} > 0 instead of policy_kwargs['{key}'] to build that head")
 
     def _check_observations(self) -> None:
         if isinstance(self.observation_space, spaces.Dict):
@@ -393,13 +412,15 @@ class DBD(OffPolicyAlgorithm):
     def _check_horizons(self) -> None:
         if self.imagination_horizon < 1:
             raise ValueError(f"imagination_horizon must be >= 1, got {self.imagination_horizon}")
-        if not isinstance(self.overshooting_horizon, int | np.integer) or self.overshooting_horizon < 0:
-            raise ValueError(f"overshooting_horizon must be an integer >= 0 (0: off), got {self.overshooting_horizon!r}")
-        if self.overshooting_horizon >= self.sequence_length:
-            raise ValueError(
-                f"overshooting_horizon ({self.overshooting_horizon}) must be shorter than sequence_length "
-                f"({self.sequence_length}): the predicted rewards are compared with the window's"
-            )
+        for name, what in (("overshooting_horizon", "rewards"), ("self_prediction_horizon", "embeddings")):
+            horizon = getattr(self, name)
+            if not isinstance(horizon, int | np.integer) or horizon < 0:
+                raise ValueError(f"{name} must be an integer >= 0 (0: off), got {horizon!r}")
+            if horizon >= self.sequence_length:
+                raise ValueError(
+                    f"{name} ({horizon}) must be shorter than sequence_length ({self.sequence_length}): "
+                    f"the predicted {what} are compared with the window's"
+                )
 
     def _check_speed_options(self) -> None:
         if self.precision not in PRECISIONS:
@@ -441,6 +462,7 @@ class DBD(OffPolicyAlgorithm):
             self.lr_schedule,
             use_decoder=self.reconstruction_coef > 0,
             use_inverse_dynamics=self.inverse_dynamics_coef > 0,
+            use_self_prediction=self.self_prediction_horizon > 0,
             actor_learning_rate=self.actor_learning_rate,
             critic_learning_rate=self.critic_learning_rate,
             **self.policy_kwargs,
@@ -495,6 +517,8 @@ class DBD(OffPolicyAlgorithm):
             losses["overshooting_loss"] = self._overshooting_term(posterior, batch)
         if self.world_model.inverse_dynamics_head is not None:
             losses["inverse_dynamics_loss"] = self._inverse_dynamics_term(embed, batch)
+        if self.world_model.self_prediction_head is not None:
+            losses["self_prediction_loss"] = self._self_prediction_term(posterior, embed, batch)
         return losses, posterior
 
     def _bisimulation_term(
@@ -544,11 +568,28 @@ class DBD(OffPolicyAlgorithm):
         as one batch; steps past the window or into a new episode are masked in the loss.
         """
         batch_size, length = batch.is_first.shape
-        horizon = self.overshooting_horizon
-        actions = th.stack([shift_left(batch.actions, k).flatten(0, 1) for k in range(1, horizon + 1)])  # [K, B*T, A]
-        features = self.world_model.rssm.rollout(posterior.deter.flatten(0, 1), posterior.stoch.flatten(0, 1), actions)
-        predicted = self.world_model.reward(features).view(horizon, batch_size, length)  # [K, B, T]
+        features = self._open_loop_features(posterior, batch, self.overshooting_horizon)  # [K, B*T, F]
+        predicted = self.world_model.reward(features).view(-1, batch_size, length)  # [K, B, T]
         return open_loop_reward_loss(predicted, batch.rewards, batch.is_first)
+
+    def _self_prediction_term(self, posterior: RSSMState, embed: th.Tensor, batch: SequenceReplayBufferSamples) -> th.Tensor:
+        """
+        Self-prediction: roll the prior ``K`` steps from every posterior state ``(b, t)`` under the recorded actions and
+        predict the embeddings of ``o_{t+1} … o_{t+K}`` from the states reached (masked as for overshooting).
+        """
+        features = self._open_loop_features(posterior, batch, self.self_prediction_horizon)  # [K, B*T, F]
+        predicted = self.world_model.predict_embedding(features).view(-1, *embed.shape)  # [K, B, T, E]
+        return self_prediction_loss(predicted, embed, batch.is_first)
+
+    def _open_loop_features(self, posterior: RSSMState, batch: SequenceReplayBufferSamples, horizon: int) -> th.Tensor:
+        """
+        Model states after rolling the prior ``1 … K`` steps from every posterior state ``(b, t)`` under the recorded
+        actions ``a_t … a_{t+K−1}`` (stored with ``o_{t+1} … o_{t+K}``); all ``B·T`` starts run as one batch.
+
+        :return: Shape ``(K, B·T, feature_dim)``.
+        """
+        actions = th.stack([shift_left(batch.actions, k).flatten(0, 1) for k in range(1, horizon + 1)])  # [K, B*T, A]
+        return self.world_model.rssm.rollout(posterior.deter.flatten(0, 1), posterior.stoch.flatten(0, 1), actions)
 
     def _inverse_dynamics_term(self, embed: th.Tensor, batch: SequenceReplayBufferSamples) -> th.Tensor:
         """
@@ -574,6 +615,7 @@ class DBD(OffPolicyAlgorithm):
         total = total + self.bisim_coef * losses.get("bisim_loss", 0.0)
         total = total + self.overshooting_coef * losses.get("overshooting_loss", 0.0)
         total = total + self.inverse_dynamics_coef * losses.get("inverse_dynamics_loss", 0.0)
+        total = total + self.self_prediction_coef * losses.get("self_prediction_loss", 0.0)
         return total + self.reconstruction_coef * losses.get("reconstruction_loss", 0.0)
 
     # ------------------------------------------------------------------ behaviour

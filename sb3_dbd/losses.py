@@ -15,8 +15,10 @@ __all__ = [
     "inverse_dynamics_loss",
     "kl_loss",
     "lambda_return",
+    "open_loop_masks",
     "open_loop_reward_loss",
     "return_range",
+    "self_prediction_loss",
     "shift_left",
     "symexp",
     "symlog",
@@ -231,11 +233,64 @@ def open_loop_reward_loss(predicted_rewards: th.Tensor, rewards: th.Tensor, is_f
         )
     total = predicted_rewards.new_zeros(())
     count = predicted_rewards.new_zeros(())
-    valid = th.ones_like(rewards)
-    for k in range(1, predicted_rewards.shape[0] + 1):
-        valid = valid * shift_left(1.0 - is_first, k)  # [B, T]: t + k in the window, same episode as t
+    for k, valid in enumerate(open_loop_masks(is_first, predicted_rewards.shape[0]), start=1):
         error = 0.5 * (predicted_rewards[k - 1] - shift_left(rewards, k)).pow(2)
         total = total + (error * valid).sum()
+        count = count + valid.sum()
+    return total / count.clamp(min=1.0)
+
+
+def open_loop_masks(is_first: th.Tensor, horizon: int) -> list[th.Tensor]:
+    """
+    Which open-loop predictions of a window count: entry ``k − 1`` is 1.0 at ``t`` where ``t + k`` is inside the window
+    and no episode starts in ``(t, t + k]`` (a rollout from ``t`` knows nothing of resets).
+
+    :param is_first: 1.0 where a new episode starts, shape ``(B, T)``.
+    :param horizon: Open-loop steps ``K``.
+    :return: ``K`` masks, each of shape ``(B, T)``.
+    """
+    masks = []
+    valid = th.ones_like(is_first)
+    for k in range(1, horizon + 1):
+        valid = valid * shift_left(1.0 - is_first, k)
+        masks.append(valid)
+    return masks
+
+
+def self_prediction_loss(predicted_embeddings: th.Tensor, embeddings: th.Tensor, is_first: th.Tensor) -> th.Tensor:
+    """
+    Self-predictive representation loss (SimSiam's negative cosine similarity with a stop-gradient target, Chen & He
+    2021, as EfficientZero's temporal consistency, Ye et al. 2021): ``1 − cos(ê, sg(e))`` between the embedding of
+    ``o_{t+k}`` predicted ``k`` steps open-loop from the model state at ``t`` and the encoder's own embedding of
+    ``o_{t+k}``. Predicting what the encoder will see next asks the state for how the scene moves (which way the pole
+    leans, not only how far), what a reward alone never asks for when it is symmetric.
+
+    The target is centred on the batch's mean embedding, ``e − mean_{b,t}(e)``, so that the cosine measures what tells
+    observations apart and not the part all embeddings share (after a ReLU every embedding is non-negative, and the
+    cosine between two raw embeddings is high whatever they show). Row ``k − 1`` of ``predicted_embeddings`` holds, at
+    time ``t``, the prediction for ``t + k``; it counts where :func:`open_loop_masks` says so. No gradient reaches
+    ``embeddings`` (the target).
+
+    :param predicted_embeddings: Predicted embeddings, shape ``(K, B, T, E)``.
+    :param embeddings: The encoder's embeddings of the window, shape ``(B, T, E)``.
+    :param is_first: 1.0 where a new episode starts, shape ``(B, T)``.
+    :return: The mean of ``1 − cos`` over all counted predictions, in ``[0, 2]`` (0 when none counts).
+    """
+    _check_ndim("predicted_embeddings", predicted_embeddings, 4, "(K, B, T, E)")
+    _check_ndim("embeddings", embeddings, 3, "(B, T, E)")
+    _check_ndim("is_first", is_first, 2, "(B, T)")
+    if predicted_embeddings.shape[1:] != embeddings.shape or embeddings.shape[:2] != is_first.shape:
+        raise ValueError(
+            f"`predicted_embeddings` (K, B, T, E), `embeddings` (B, T, E) and `is_first` (B, T) must agree, got "
+            f"{tuple(predicted_embeddings.shape)}, {tuple(embeddings.shape)} and {tuple(is_first.shape)}"
+        )
+    target = embeddings.detach()
+    target = target - target.mean(dim=(0, 1))
+    total = predicted_embeddings.new_zeros(())
+    count = predicted_embeddings.new_zeros(())
+    for k, valid in enumerate(open_loop_masks(is_first, predicted_embeddings.shape[0]), start=1):
+        similarity = F.cosine_similarity(predicted_embeddings[k - 1], shift_left(target, k), dim=-1)  # [B, T]
+        total = total + ((1.0 - similarity) * valid).sum()
         count = count + valid.sum()
     return total / count.clamp(min=1.0)
 

@@ -97,9 +97,9 @@ class DBDPolicy(BasePolicy):
     :param action_space: ``Box`` action space.
     :param lr_schedule: Learning-rate schedule of the world model.
     :param net_arch: SB3-style MLP widths for the reward, value and actor heads: a list (shared by all) or a
-        dict with keys ``pi`` (actor) / ``qf`` or ``vf`` (critic) / ``reward`` / ``continuation`` / ``inverse_dynamics``;
-        ``None`` uses Dreamer v1's depths (reward 2, value 3, actor 4, continuation 3 layers of ``hidden_size``; the
-        inverse-dynamics head 2).
+        dict with keys ``pi`` (actor) / ``qf`` or ``vf`` (critic) / ``reward`` / ``continuation`` / ``inverse_dynamics``
+        / ``self_prediction``; ``None`` uses Dreamer v1's depths (reward 2, value 3, actor 4, continuation 3 layers of
+        ``hidden_size``; the inverse-dynamics and self-prediction heads 2).
     :param activation_fn: Activation of the MLPs (Dreamer v1: ELU).
     :param deter_size: Width of the deterministic state ``h`` (200).
     :param stoch_size: Width of the stochastic state ``s`` (30).
@@ -110,6 +110,8 @@ class DBDPolicy(BasePolicy):
     :param use_continuation: Build a continuation head (episodes that terminate).
     :param use_inverse_dynamics: Build an inverse-dynamics head (``[e_t, e_{t+1}] → a_t`` on encoder embeddings; DBD's
         ``inverse_dynamics_coef``).
+    :param use_self_prediction: Build a self-prediction head (``[s, h] → e``, the embedding of the observation a model
+        state stands for; DBD's ``self_prediction_horizon``).
     :param actor_learning_rate: Learning rate of the actor (8e-5).
     :param critic_learning_rate: Learning rate of the critic (8e-5).
     :param features_extractor_class: Encoder class; default :class:`ConvEncoder` for images, else :class:`MlpEncoder`.
@@ -139,6 +141,7 @@ class DBDPolicy(BasePolicy):
         use_decoder: bool = False,
         use_continuation: bool = True,
         use_inverse_dynamics: bool = False,
+        use_self_prediction: bool = False,
         actor_learning_rate: float = 8e-5,
         critic_learning_rate: float = 8e-5,
         features_extractor_class: type[BaseFeaturesExtractor] | None = None,
@@ -171,6 +174,7 @@ class DBDPolicy(BasePolicy):
         self.use_decoder = use_decoder
         self.use_continuation = use_continuation
         self.use_inverse_dynamics = use_inverse_dynamics
+        self.use_self_prediction = use_self_prediction
         self.actor_learning_rate = actor_learning_rate
         self.critic_learning_rate = critic_learning_rate
         self._build(lr_schedule)
@@ -187,16 +191,18 @@ class DBDPolicy(BasePolicy):
             "actor": [width] * 4,
             "continuation": [width] * 3,
             "inverse_dynamics": [width] * 2,
+            "self_prediction": [width] * 2,
         }
         if isinstance(self.net_arch, dict):
             unknown = set(self.net_arch) - {"pi", "qf", "vf", *sizes}
             if unknown:
                 raise ValueError(
-                    f"Unknown net_arch keys {sorted(unknown)}; use pi, qf (or vf), reward, continuation, inverse_dynamics"
+                    f"Unknown net_arch keys {sorted(unknown)}; use pi, qf (or vf), reward, continuation, inverse_dynamics, "
+                    "self_prediction"
                 )
             sizes["actor"] = list(self.net_arch.get("pi", sizes["actor"]))
             sizes["critic"] = list(self.net_arch.get("qf", self.net_arch.get("vf", sizes["critic"])))
-            for head in ("reward", "continuation", "inverse_dynamics"):  # keys named as the heads
+            for head in ("reward", "continuation", "inverse_dynamics", "self_prediction"):  # keys named as the heads
                 sizes[head] = list(self.net_arch.get(head, sizes[head]))
         elif self.net_arch is not None:
             sizes = {key: list(self.net_arch) for key in sizes}
@@ -244,6 +250,11 @@ class DBDPolicy(BasePolicy):
             )
             if self.use_inverse_dynamics
             else None,
+            self_prediction_head=build_mlp(
+                feature_dim, sizes["self_prediction"], self.features_extractor.features_dim, self.activation_fn
+            )
+            if self.use_self_prediction
+            else None,
         )
         self.actor = Actor(feature_dim, action_dim, sizes["actor"], self.activation_fn)
         self.critic = build_mlp(feature_dim, sizes["critic"], 1, self.activation_fn)
@@ -274,6 +285,7 @@ class DBDPolicy(BasePolicy):
             use_decoder=self.use_decoder,
             use_continuation=self.use_continuation,
             use_inverse_dynamics=self.use_inverse_dynamics,
+            use_self_prediction=self.use_self_prediction,
             actor_learning_rate=self.actor_learning_rate,
             critic_learning_rate=self.critic_learning_rate,
             features_extractor_class=self.features_extractor_class,

@@ -218,6 +218,8 @@ class WorldModel(nn.Module):
     :param decoder: ``[s, h] → observation mean``, or ``None``.
     :param inverse_dynamics_head: ``[e_t, e_{t+1}] → a_t`` on encoder embeddings (``(N, 2·embed_dim) → (N, A)``),
         or ``None``.
+    :param self_prediction_head: ``[s, h] → e``, the embedding of the observation a model state stands for
+        (``(N, feature_dim) → (N, embed_dim)``), or ``None``.
     """
 
     def __init__(
@@ -228,6 +230,7 @@ class WorldModel(nn.Module):
         continuation_head: nn.Module | None = None,
         decoder: nn.Module | None = None,
         inverse_dynamics_head: nn.Module | None = None,
+        self_prediction_head: nn.Module | None = None,
     ):
         super().__init__()
         self.encoder = encoder
@@ -236,6 +239,7 @@ class WorldModel(nn.Module):
         self.continuation_head = continuation_head
         self.decoder = decoder
         self.inverse_dynamics_head = inverse_dynamics_head
+        self.self_prediction_head = self_prediction_head
         #: Memory format of the image batches :meth:`embed` encodes (see :meth:`use_channels_last`).
         self.image_memory_format = th.contiguous_format
 
@@ -306,3 +310,13 @@ class WorldModel(nn.Module):
         """
         assert self.inverse_dynamics_head is not None
         return self.inverse_dynamics_head(th.cat([embed, next_embed], dim=-1)).float()
+
+    def predict_embedding(self, features: th.Tensor) -> th.Tensor:
+        """
+        Embedding of the observation that a model state stands for (float32 also under autocast).
+
+        :param features: Model states ``[s, h]``, shape ``(..., feature_dim)``.
+        :return: Predicted embeddings, shape ``(..., embed_dim)``.
+        """
+        assert self.self_prediction_head is not None
+        return self.self_prediction_head(features).float()

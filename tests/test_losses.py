@@ -10,8 +10,10 @@ from sb3_dbd.losses import (
     kl_loss,
     lambda_return,
     inverse_dynamics_loss,
+    open_loop_masks,
     open_loop_reward_loss,
     return_range,
+    self_prediction_loss,
     shift_left,
     symexp,
     symlog,
@@ -290,6 +292,49 @@ def test_open_loop_reward_loss_is_zero_when_nothing_counts_and_rejects_bad_shape
         open_loop_reward_loss(th.ones(2, 1, 4), th.zeros(1, 3), th.zeros(1, 3))
     with pytest.raises(ValueError, match="is_first"):
         open_loop_reward_loss(th.ones(2, 1, 3), th.zeros(1, 3), th.zeros(1, 4))
+
+
+def test_open_loop_masks_end_at_the_window_and_at_episode_starts():
+    is_first = th.tensor([[1.0, 0.0, 1.0, 0.0, 0.0]])
+    first, second = open_loop_masks(is_first, 2)
+    assert first.tolist() == [[1.0, 0.0, 1.0, 1.0, 0.0]]  # t = 1 runs into the start at t = 2; t = 4 past the window
+    assert second.tolist() == [[0.0, 0.0, 1.0, 0.0, 0.0]]
+
+
+def test_self_prediction_loss_matches_hand_computed_value():
+    # One window of 3 steps, no episode start inside, K = 1; embeddings of 2 dimensions.
+    embeddings = th.tensor([[[1.0, 0.0], [3.0, 2.0], [2.0, 4.0]]])  # batch mean (2, 2)
+    # Centred targets: t = 1 → (1, 0), t = 2 → (0, 2). Predictions for them at t = 0 and t = 1.
+    predicted = th.tensor([[[[5.0, 0.0], [1.0, 1.0], [9.0, 9.0]]]])  # [K=1, B=1, T=3, E=2]; t = 2 is past the window
+    expected = ((1.0 - 1.0) + (1.0 - 1.0 / math.sqrt(2.0))) / 2
+    assert self_prediction_loss(predicted, embeddings, th.zeros(1, 3)).item() == pytest.approx(expected)
+    # An episode starting at t = 2 leaves only the prediction made at t = 0.
+    assert self_prediction_loss(predicted, embeddings, th.tensor([[0.0, 0.0, 1.0]])).item() == pytest.approx(0.0, abs=1e-7)
+    # The loss does not depend on the predictions' length, and an opposite prediction scores 2.
+    assert self_prediction_loss(-3.0 * predicted, embeddings, th.tensor([[0.0, 0.0, 1.0]])).item() == pytest.approx(2.0)
+
+
+def test_self_prediction_loss_gives_no_gradient_to_the_target_nor_to_masked_predictions():
+    th.manual_seed(0)
+    embeddings = th.randn(2, 5, 4, requires_grad=True)
+    is_first = th.tensor([[1.0, 0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 0.0, 0.0]])
+    predicted = th.randn(2, 2, 5, 4, requires_grad=True)
+    self_prediction_loss(predicted, embeddings, is_first).backward()
+    assert embeddings.grad is None
+    masks = open_loop_masks(is_first, 2)
+    for k in range(2):
+        counted = predicted.grad[k].abs().sum(dim=-1) > 0  # [B, T]
+        assert th.equal(counted, masks[k].bool()), k
+
+
+def test_self_prediction_loss_is_zero_when_nothing_counts_and_rejects_bad_shapes():
+    assert self_prediction_loss(th.ones(1, 1, 2, 3), th.randn(1, 2, 3), th.ones(1, 2)).item() == 0.0
+    with pytest.raises(ValueError, match="predicted_embeddings"):
+        self_prediction_loss(th.ones(1, 2, 3), th.zeros(1, 2, 3), th.zeros(1, 2))
+    with pytest.raises(ValueError, match="must agree"):
+        self_prediction_loss(th.ones(1, 1, 2, 4), th.zeros(1, 2, 3), th.zeros(1, 2))
+    with pytest.raises(ValueError, match="must agree"):
+        self_prediction_loss(th.ones(1, 1, 2, 3), th.zeros(1, 2, 3), th.zeros(1, 3))
 
 
 def test_inverse_dynamics_loss_matches_hand_computed_value():

@@ -11,7 +11,7 @@ from stable_baselines3.common.vec_env import VecFrameStack
 from conftest import TINY_ALGO_KWARGS, TINY_POLICY_KWARGS
 from sb3_dbd import DBD, Dreamer
 from sb3_dbd.buffers import SequenceReplayBuffer
-from sb3_dbd.losses import bisimulation_loss, open_loop_reward_loss, shift_left, symexp, symlog
+from sb3_dbd.losses import bisimulation_loss, open_loop_reward_loss, self_prediction_loss, shift_left, symexp, symlog
 
 LOSS_KEYS = ["world_model_loss", "reward_loss", "kl_loss", "actor_loss", "value_loss", "imagined_return"]
 
@@ -209,6 +209,13 @@ def test_unsupported_spaces_raise_clear_errors():
         ({"overshooting_horizon": 2.5}, "overshooting_horizon must be an integer >= 0"),
         ({"overshooting_horizon": 8}, r"overshooting_horizon \(8\) must be shorter than sequence_length \(8\)"),
         ({"overshooting_coef": -0.5}, "overshooting_coef"),
+        ({"self_prediction_horizon": -2}, "self_prediction_horizon must be an integer >= 0"),
+        ({"self_prediction_horizon": 8}, r"self_prediction_horizon \(8\) must be shorter than sequence_length \(8\)"),
+        ({"self_prediction_coef": -1.0}, "self_prediction_coef must be >= 0"),
+        (
+            {"policy_kwargs": {**TINY_POLICY_KWARGS, "use_self_prediction": True}},
+            r"Set self_prediction_horizon > 0 instead of policy_kwargs\['use_self_prediction'\]",
+        ),
         ({"inverse_dynamics_coef": -1.0}, "inverse_dynamics_coef must be >= 0"),
         (
             {"policy_kwargs": {**TINY_POLICY_KWARGS, "use_inverse_dynamics": True}},
@@ -414,6 +421,55 @@ def test_no_overshooting_by_default():
     model.learn(120)
     assert model.overshooting_horizon == 0
     assert "train/overshooting_loss" not in model.logger.name_to_value
+
+
+def test_self_prediction_predicts_the_embeddings_reached_open_loop_and_trains_the_dynamics_and_encoder():
+    model = DBD("CnnPolicy", image_env(), seed=0, self_prediction_horizon=2, self_prediction_coef=3.0, **TINY_ALGO_KWARGS)
+    model.learn(120)
+    assert np.isfinite(logged(model, "self_prediction_loss"))
+    batch = model.replay_buffer.sample(4)
+    th.manual_seed(0)
+    losses, posterior = model._world_model_losses(batch)
+    embed = model.world_model.embed(model.policy.preprocess(batch.observations))
+    # The term: the prior rolled 2 steps under the recorded actions, its states mapped to embeddings.
+    state = posterior.deter.flatten(0, 1), posterior.stoch.flatten(0, 1)
+    actions = th.stack([shift_left(batch.actions, k).flatten(0, 1) for k in (1, 2)])
+    th.manual_seed(5)
+    features = model.world_model.rssm.rollout(*state, actions)
+    predicted = model.world_model.predict_embedding(features).view(2, *embed.shape)
+    expected = self_prediction_loss(predicted, embed, batch.is_first)
+    th.manual_seed(5)
+    th.testing.assert_close(model._self_prediction_term(posterior, embed, batch), expected)
+    weighted = model._weighted_world_model_loss(losses)
+    model.self_prediction_coef = 0.0
+    th.testing.assert_close(weighted - model._weighted_world_model_loss(losses), 3.0 * losses["self_prediction_loss"])
+    # Its gradient reaches the head, the RSSM and, through the start states, the encoder.
+    model.world_model.zero_grad(set_to_none=True)
+    losses["self_prediction_loss"].backward()
+    world_model = model.world_model
+    for name, module in [
+        ("encoder", world_model.encoder),
+        ("head", world_model.self_prediction_head),
+        ("rssm", world_model.rssm),
+    ]:
+        assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in module.parameters()), name
+    assert all(p.grad is None for p in world_model.reward_head.parameters())
+
+
+def test_self_prediction_head_is_saved_and_off_by_default(tmp_path):
+    model = DBD("MlpPolicy", "Pendulum-v1", seed=0, self_prediction_horizon=1, **TINY_ALGO_KWARGS)
+    model.learn(120)
+    model.save(tmp_path / "model.zip")
+    loaded = DBD.load(tmp_path / "model.zip")
+    assert loaded.self_prediction_horizon == 1
+    for original, restored in zip(
+        model.world_model.self_prediction_head.parameters(), loaded.world_model.self_prediction_head.parameters(), strict=True
+    ):
+        assert th.equal(original, restored)
+    plain = DBD("MlpPolicy", "Pendulum-v1", seed=0, **TINY_ALGO_KWARGS)
+    plain.learn(120)
+    assert plain.world_model.self_prediction_head is None
+    assert "train/self_prediction_loss" not in plain.logger.name_to_value
 
 
 def test_inverse_dynamics_predicts_each_action_from_consecutive_embeddings_of_one_episode():
