@@ -65,6 +65,7 @@ def test_sampler_gives_valid_constructor_kwargs(sampler, algo_class, bisim):
         assert model.overshooting_horizon == kwargs["overshooting_horizon"] < model.sequence_length
         assert model.inverse_dynamics_coef == kwargs["inverse_dynamics_coef"]
         assert (model.world_model.inverse_dynamics_head is not None) == (kwargs["inverse_dynamics_coef"] > 0)
+        assert (model.world_model.self_prediction_head is not None) == (kwargs["self_prediction_horizon"] > 0)
         assert model.policy.deter_size == kwargs["policy_kwargs"]["deter_size"]
         study.tell(trial, 0.0)
 
