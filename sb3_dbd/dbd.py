@@ -166,8 +166,8 @@ class DBD(OffPolicyAlgorithm):
         state, without a decoder, for how the scene moves. On cartpole-balance, whose reward is mirror-symmetric, the
         one-step losses never ask the pixel model which way the pole leans (docs/benchmarks.md). Its gradient reaches
         the transition, the prior and, through the start states, the encoder; the target embedding gets none. Logged
-        as ``train/self_prediction_loss``. On distracted pixel cartpole-balance (``K = 5``) two of three seeds ended
-        above 400 and one at 238, and the lean stayed mostly unlearned (docs/benchmarks.md).
+        as ``train/self_prediction_loss``. On distracted pixel cartpole-balance (``K = 5``) two of four seeds ended
+        above 400 and two at 238, and the lean stayed mostly unlearned (docs/benchmarks.md).
     :param self_prediction_coef: Weight of the self-prediction loss (1.0).
     :param image_shift: Random-shift augmentation of the training images by up to this many pixels (0, the default:
         off; DrQ uses 4 at 84×84): each replayed window is padded and cropped back at a random offset, the same for all
