@@ -514,12 +514,15 @@ class DBD(OffPolicyAlgorithm):
             losses["bisim_loss"] = self._bisimulation_term(posterior, prior_mean, prior_std, batch)
         if self.world_model.decoder is not None:
             losses["reconstruction_loss"] = self._reconstruction_term(features, observations)
-        if self.overshooting_horizon > 0:
-            losses["overshooting_loss"] = self._overshooting_term(posterior, batch)
         if self.world_model.inverse_dynamics_head is not None:
             losses["inverse_dynamics_loss"] = self._inverse_dynamics_term(embed, batch)
-        if self.world_model.self_prediction_head is not None:
-            losses["self_prediction_loss"] = self._self_prediction_term(posterior, embed, batch)
+        open_loop_horizon = max(self.overshooting_horizon, self.self_prediction_horizon)
+        if open_loop_horizon > 0:
+            open_loop = self._open_loop_features(posterior, batch, open_loop_horizon)  # one rollout for both terms
+            if self.overshooting_horizon > 0:
+                losses["overshooting_loss"] = self._overshooting_term(open_loop, batch)
+            if self.self_prediction_horizon > 0:
+                losses["self_prediction_loss"] = self._self_prediction_term(open_loop, embed, batch)
         return losses, posterior
 
     def _bisimulation_term(
@@ -562,30 +565,35 @@ class DBD(OffPolicyAlgorithm):
             latent_distance=self.bisim_latent_distance,
         )
 
-    def _overshooting_term(self, posterior: RSSMState, batch: SequenceReplayBufferSamples) -> th.Tensor:
+    def _overshooting_term(self, open_loop: th.Tensor, batch: SequenceReplayBufferSamples) -> th.Tensor:
         """
-        Reward overshooting: roll the prior ``K`` steps from every posterior state ``(b, t)`` under the recorded actions
-        ``a_t … a_{t+K−1}`` (stored with ``o_{t+1} … o_{t+K}``) and score the predicted rewards. All ``B·T`` starts run
-        as one batch; steps past the window or into a new episode are masked in the loss.
+        Reward overshooting: score the rewards predicted from the first ``K = overshooting_horizon`` steps of the prior
+        rolled from every posterior state (:meth:`_open_loop_features`); steps past the window or into a new episode
+        are masked in the loss.
+
+        :param open_loop: Open-loop model states, shape ``(K', B·T, feature_dim)`` with ``K' >= K``.
         """
         batch_size, length = batch.is_first.shape
-        features = self._open_loop_features(posterior, batch, self.overshooting_horizon)  # [K, B*T, F]
+        features = open_loop[: self.overshooting_horizon]  # [K, B*T, F]
         predicted = self.world_model.reward(features).view(-1, batch_size, length)  # [K, B, T]
         return open_loop_reward_loss(predicted, batch.rewards, batch.is_first)
 
-    def _self_prediction_term(self, posterior: RSSMState, embed: th.Tensor, batch: SequenceReplayBufferSamples) -> th.Tensor:
+    def _self_prediction_term(self, open_loop: th.Tensor, embed: th.Tensor, batch: SequenceReplayBufferSamples) -> th.Tensor:
         """
-        Self-prediction: roll the prior ``K`` steps from every posterior state ``(b, t)`` under the recorded actions and
-        predict the embeddings of ``o_{t+1} … o_{t+K}`` from the states reached (masked as for overshooting).
+        Self-prediction: predict the embeddings of ``o_{t+1} … o_{t+K}`` from the first ``K = self_prediction_horizon``
+        steps of the prior rolled from every posterior state (:meth:`_open_loop_features`), masked as for overshooting.
+
+        :param open_loop: Open-loop model states, shape ``(K', B·T, feature_dim)`` with ``K' >= K``.
         """
-        features = self._open_loop_features(posterior, batch, self.self_prediction_horizon)  # [K, B*T, F]
+        features = open_loop[: self.self_prediction_horizon]  # [K, B*T, F]
         predicted = self.world_model.predict_embedding(features).view(-1, *embed.shape)  # [K, B, T, E]
         return self_prediction_loss(predicted, embed, batch.is_first)
 
     def _open_loop_features(self, posterior: RSSMState, batch: SequenceReplayBufferSamples, horizon: int) -> th.Tensor:
         """
         Model states after rolling the prior ``1 … K`` steps from every posterior state ``(b, t)`` under the recorded
-        actions ``a_t … a_{t+K−1}`` (stored with ``o_{t+1} … o_{t+K}``); all ``B·T`` starts run as one batch.
+        actions ``a_t … a_{t+K−1}`` (stored with ``o_{t+1} … o_{t+K}``); all ``B·T`` starts run as one batch. Reward
+        overshooting and self-prediction share one rollout, as long as the longer of their horizons.
 
         :return: Shape ``(K, B·T, feature_dim)``.
         """

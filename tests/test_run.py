@@ -389,6 +389,14 @@ def test_symlog_critic_bootstraps_with_symexp_and_regresses_in_symlog_space():
     th.testing.assert_close(behavior["value_loss"], expected_value_loss)
 
 
+def rolled_under_recorded_actions(model, posterior, batch, horizon: int) -> th.Tensor:
+    """The prior rolled ``horizon`` steps from every posterior state under ``a_t, a_{t+1}, …``, with seed 5."""
+    state = posterior.deter.flatten(0, 1), posterior.stoch.flatten(0, 1)
+    actions = th.stack([shift_left(batch.actions, k).flatten(0, 1) for k in range(1, horizon + 1)])
+    th.manual_seed(5)
+    return model.world_model.rssm.rollout(*state, actions)
+
+
 def test_reward_overshooting_scores_open_loop_rewards_and_trains_the_dynamics_and_encoder():
     model = DBD("CnnPolicy", image_env(), seed=0, overshooting_horizon=3, overshooting_coef=0.5, **TINY_ALGO_KWARGS)
     model.learn(120)
@@ -397,14 +405,11 @@ def test_reward_overshooting_scores_open_loop_rewards_and_trains_the_dynamics_an
     th.manual_seed(0)
     losses, posterior = model._world_model_losses(batch)
     # The term: the prior rolled 3 steps under the recorded actions a_t, a_{t+1}, a_{t+2}, scored against the window.
-    state = posterior.deter.flatten(0, 1), posterior.stoch.flatten(0, 1)
-    actions = th.stack([shift_left(batch.actions, k).flatten(0, 1) for k in (1, 2, 3)])
-    th.manual_seed(5)
-    features = model.world_model.rssm.rollout(*state, actions)
+    features = rolled_under_recorded_actions(model, posterior, batch, 3)
     predicted = model.world_model.reward(features).view(3, *batch.rewards.shape)
     expected = open_loop_reward_loss(predicted, batch.rewards, batch.is_first)
     th.manual_seed(5)
-    th.testing.assert_close(model._overshooting_term(posterior, batch), expected)
+    th.testing.assert_close(model._overshooting_term(model._open_loop_features(posterior, batch, 3), batch), expected)
     weighted = model._weighted_world_model_loss(losses)
     model.overshooting_coef = 0.0
     th.testing.assert_close(weighted - model._weighted_world_model_loss(losses), 0.5 * losses["overshooting_loss"])
@@ -432,14 +437,14 @@ def test_self_prediction_predicts_the_embeddings_reached_open_loop_and_trains_th
     losses, posterior = model._world_model_losses(batch)
     embed = model.world_model.embed(model.policy.preprocess(batch.observations))
     # The term: the prior rolled 2 steps under the recorded actions, its states mapped to embeddings.
-    state = posterior.deter.flatten(0, 1), posterior.stoch.flatten(0, 1)
-    actions = th.stack([shift_left(batch.actions, k).flatten(0, 1) for k in (1, 2)])
-    th.manual_seed(5)
-    features = model.world_model.rssm.rollout(*state, actions)
+    features = rolled_under_recorded_actions(model, posterior, batch, 2)
     predicted = model.world_model.predict_embedding(features).view(2, *embed.shape)
     expected = self_prediction_loss(predicted, embed, batch.is_first)
-    th.manual_seed(5)
-    th.testing.assert_close(model._self_prediction_term(posterior, embed, batch), expected)
+    # A longer rollout, shared with reward overshooting, gives the same term from its first 2 steps.
+    for rollout_horizon in (2, 4):
+        th.manual_seed(5)
+        open_loop = model._open_loop_features(posterior, batch, rollout_horizon)
+        th.testing.assert_close(model._self_prediction_term(open_loop, embed, batch), expected)
     weighted = model._weighted_world_model_loss(losses)
     model.self_prediction_coef = 0.0
     th.testing.assert_close(weighted - model._weighted_world_model_loss(losses), 3.0 * losses["self_prediction_loss"])
@@ -454,6 +459,22 @@ def test_self_prediction_predicts_the_embeddings_reached_open_loop_and_trains_th
     ]:
         assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in module.parameters()), name
     assert all(p.grad is None for p in world_model.reward_head.parameters())
+
+
+def test_overshooting_and_self_prediction_share_one_rollout_of_the_longer_horizon():
+    model = DBD("MlpPolicy", "Pendulum-v1", seed=0, overshooting_horizon=3, self_prediction_horizon=2, **TINY_ALGO_KWARGS)
+    model.learn(120)
+    rssm = model.world_model.rssm
+    rollout, horizons = rssm.rollout, []
+
+    def counted_rollout(deter, stoch, actions):
+        horizons.append(actions.shape[0])
+        return rollout(deter, stoch, actions)
+
+    rssm.rollout = counted_rollout
+    losses, _ = model._world_model_losses(model.replay_buffer.sample(4))
+    assert horizons == [3]
+    assert np.isfinite(losses["overshooting_loss"].item()) and np.isfinite(losses["self_prediction_loss"].item())
 
 
 def test_self_prediction_head_is_saved_and_off_by_default(tmp_path):
