@@ -30,6 +30,7 @@ from sb3_dbd.losses import (
     inverse_dynamics_loss,
     kl_loss,
     lambda_return,
+    latent_overshooting_loss,
     open_loop_reward_loss,
     return_range,
     self_prediction_loss,
@@ -151,6 +152,14 @@ class DBD(OffPolicyAlgorithm):
         reaches the transition, the prior and, through the start states, the encoder. Logged as
         ``train/overshooting_loss``.
     :param overshooting_coef: Weight of the reward overshooting loss (1.0).
+    :param latent_overshooting_horizon: Open-loop steps ``K`` of latent overshooting (0, the default: off; PlaNet's
+        eq. 7). From every posterior state of a window the prior is rolled ``K`` steps under the recorded actions and
+        each prior reached is fitted to the posterior the filter infers at that step, ``KL(sg(q) ‖ p_k)``
+        (:func:`~sb3_dbd.losses.latent_overshooting_loss`, with ``kl_free_nats`` as its floor). The one-step KL only asks
+        the prior to predict one step ahead, and imagination rolls it ``imagination_horizon`` steps; this term asks for
+        the rollout itself. Its gradient reaches the transition, the prior and, through the start states, the encoder;
+        the posterior it is fitted to gets none. Logged as ``train/latent_overshooting_loss`` (the unclamped KL).
+    :param latent_overshooting_coef: Weight of latent overshooting (1.0; PlaNet weights every distance by ``β``).
     :param inverse_dynamics_coef: Weight of an inverse-dynamics loss on the encoder (0, the default: off; Kemertas &
         Aumentado-Armstrong 2021 use 10 next to their bisimulation loss): a head predicts each action ``a_t`` from the
         embeddings of ``o_t`` and ``o_{t+1}`` and the mean absolute error is minimised
@@ -256,6 +265,8 @@ class DBD(OffPolicyAlgorithm):
         bisim_latent_distance: str = "l1",
         overshooting_horizon: int = 0,
         overshooting_coef: float = 1.0,
+        latent_overshooting_horizon: int = 0,
+        latent_overshooting_coef: float = 1.0,
         inverse_dynamics_coef: float = 0.0,
         self_prediction_horizon: int = 0,
         self_prediction_coef: float = 1.0,
@@ -326,6 +337,8 @@ class DBD(OffPolicyAlgorithm):
         self.bisim_latent_distance = bisim_latent_distance
         self.overshooting_horizon = overshooting_horizon
         self.overshooting_coef = overshooting_coef
+        self.latent_overshooting_horizon = latent_overshooting_horizon
+        self.latent_overshooting_coef = latent_overshooting_coef
         self.inverse_dynamics_coef = inverse_dynamics_coef
         self.self_prediction_horizon = self_prediction_horizon
         self.self_prediction_coef = self_prediction_coef
@@ -364,6 +377,7 @@ class DBD(OffPolicyAlgorithm):
             "kl_free_nats",
             "bisim_reward_scale",
             "overshooting_coef",
+            "latent_overshooting_coef",
             "inverse_dynamics_coef",
             "self_prediction_coef",
         ):
@@ -413,7 +427,11 @@ class DBD(OffPolicyAlgorithm):
     def _check_horizons(self) -> None:
         if self.imagination_horizon < 1:
             raise ValueError(f"imagination_horizon must be >= 1, got {self.imagination_horizon}")
-        for name, what in (("overshooting_horizon", "rewards"), ("self_prediction_horizon", "embeddings")):
+        for name, what in (
+            ("overshooting_horizon", "rewards"),
+            ("latent_overshooting_horizon", "posteriors"),
+            ("self_prediction_horizon", "embeddings"),
+        ):
             horizon = getattr(self, name)
             if not isinstance(horizon, int | np.integer) or horizon < 0:
                 raise ValueError(f"{name} must be an integer >= 0 (0: off), got {horizon!r}")
@@ -516,11 +534,15 @@ class DBD(OffPolicyAlgorithm):
             losses["reconstruction_loss"] = self._reconstruction_term(features, observations)
         if self.world_model.inverse_dynamics_head is not None:
             losses["inverse_dynamics_loss"] = self._inverse_dynamics_term(embed, batch)
-        open_loop_horizon = max(self.overshooting_horizon, self.self_prediction_horizon)
+        open_loop_horizon = max(self.overshooting_horizon, self.latent_overshooting_horizon, self.self_prediction_horizon)
         if open_loop_horizon > 0:
-            open_loop = self._open_loop_features(posterior, batch, open_loop_horizon)  # one rollout for both terms
+            open_loop = self._open_loop_features(posterior, batch, open_loop_horizon)  # one rollout for all terms
             if self.overshooting_horizon > 0:
                 losses["overshooting_loss"] = self._overshooting_term(open_loop, batch)
+            if self.latent_overshooting_horizon > 0:
+                losses["latent_overshooting_loss_clamped"], losses["latent_overshooting_loss"] = (
+                    self._latent_overshooting_term(open_loop, posterior, batch)
+                )
             if self.self_prediction_horizon > 0:
                 losses["self_prediction_loss"] = self._self_prediction_term(open_loop, embed, batch)
         return losses, posterior
@@ -578,6 +600,25 @@ class DBD(OffPolicyAlgorithm):
         predicted = self.world_model.reward(features).view(-1, batch_size, length)  # [K, B, T]
         return open_loop_reward_loss(predicted, batch.rewards, batch.is_first)
 
+    def _latent_overshooting_term(
+        self, open_loop: th.Tensor, posterior: RSSMState, batch: SequenceReplayBufferSamples
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """
+        Latent overshooting: fit the priors of the first ``K = latent_overshooting_horizon`` steps of the prior rolled
+        from every posterior state (:meth:`_open_loop_features`) to the posteriors of those steps, masked as for
+        overshooting.
+
+        :param open_loop: Open-loop model states ``[s, h]``, shape ``(K', B·T, feature_dim)`` with ``K' >= K``.
+        :return: ``(loss, kl)`` as :func:`~sb3_dbd.losses.latent_overshooting_loss` returns them.
+        """
+        rssm = self.world_model.rssm
+        deter = open_loop[: self.latent_overshooting_horizon, :, rssm.stoch_size :]  # [K, B*T, deter]
+        prior_mean, prior_std = rssm.prior(deter)
+        shape = (-1, *posterior.mean.shape)  # [K, B, T, Z]
+        return latent_overshooting_loss(
+            prior_mean.view(shape), prior_std.view(shape), posterior.mean, posterior.std, batch.is_first, self.kl_free_nats
+        )
+
     def _self_prediction_term(self, open_loop: th.Tensor, embed: th.Tensor, batch: SequenceReplayBufferSamples) -> th.Tensor:
         """
         Self-prediction: predict the embeddings of ``o_{t+1} … o_{t+K}`` from the first ``K = self_prediction_horizon``
@@ -593,7 +634,7 @@ class DBD(OffPolicyAlgorithm):
         """
         Model states after rolling the prior ``1 … K`` steps from every posterior state ``(b, t)`` under the recorded
         actions ``a_t … a_{t+K−1}`` (stored with ``o_{t+1} … o_{t+K}``); all ``B·T`` starts run as one batch. Reward
-        overshooting and self-prediction share one rollout, as long as the longer of their horizons.
+        overshooting, latent overshooting and self-prediction share one rollout, as long as the longest of their horizons.
 
         :return: Shape ``(K, B·T, feature_dim)``.
         """
@@ -623,6 +664,7 @@ class DBD(OffPolicyAlgorithm):
         total = total + losses.get("continuation_loss", 0.0)
         total = total + self.bisim_coef * losses.get("bisim_loss", 0.0)
         total = total + self.overshooting_coef * losses.get("overshooting_loss", 0.0)
+        total = total + self.latent_overshooting_coef * losses.get("latent_overshooting_loss_clamped", 0.0)
         total = total + self.inverse_dynamics_coef * losses.get("inverse_dynamics_loss", 0.0)
         total = total + self.self_prediction_coef * losses.get("self_prediction_loss", 0.0)
         return total + self.reconstruction_coef * losses.get("reconstruction_loss", 0.0)
@@ -721,7 +763,7 @@ class DBD(OffPolicyAlgorithm):
         if self.uses_target_critic and (self._n_updates + 1) % self.target_update_interval == 0:
             polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
 
-        metrics = {name: loss.detach() for name, loss in {**losses, **behavior}.items() if name != "kl_loss_clamped"}
+        metrics = {name: loss.detach() for name, loss in {**losses, **behavior}.items() if not name.endswith("_clamped")}
         metrics.update(
             model_grad_norm=model_grad_norm,
             actor_grad_norm=actor_grad_norm,

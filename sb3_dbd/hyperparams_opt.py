@@ -65,6 +65,7 @@ def _sample_common(trial: optuna.Trial) -> None:
     trial.suggest_categorical("sequence_length", [16, 32, 50, 64])
     trial.suggest_categorical("imagination_horizon", [5, 10, 15, 20])
     trial.suggest_categorical("overshooting_horizon", [0, 5, 10])  # below every sequence_length above
+    trial.suggest_categorical("latent_overshooting_horizon", [0, 5, 10])
     trial.suggest_categorical("inverse_dynamics_coef", [0.0, 1.0, 10.0])
     trial.suggest_categorical("self_prediction_horizon", [0, 1, 5])  # below every sequence_length above
     trial.suggest_categorical("model_size", list(MODEL_SIZES))
@@ -74,8 +75,8 @@ def sample_dbd_params(trial: optuna.Trial, n_actions: int, n_envs: int, addition
     """
     Search space of DBD: learning rates, ``bisim_coef``, ``bisim_latent``, ``bisim_latent_distance``,
     ``bisim_reward_scale``, ``reward_coef``, ``kl_free_nats``, ``kl_balance``, ``sequence_length``,
-    ``imagination_horizon``, ``overshooting_horizon``, ``inverse_dynamics_coef``, ``self_prediction_horizon``,
-    ``model_size``, the actor's ``normalize_returns`` and ``actor_entropy_coef``, and the critic's ``symlog_values``
+    ``imagination_horizon``, ``overshooting_horizon``, ``latent_overshooting_horizon``, ``inverse_dynamics_coef``,
+    ``self_prediction_horizon``, ``model_size``, the actor's ``normalize_returns`` and ``actor_entropy_coef``, and the critic's ``symlog_values``
     and ``tau`` (1: no target critic, 0.02: a slow one).
 
     :param trial: The Optuna trial.

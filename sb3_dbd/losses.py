@@ -240,6 +240,56 @@ def open_loop_reward_loss(predicted_rewards: th.Tensor, rewards: th.Tensor, is_f
     return total / count.clamp(min=1.0)
 
 
+def latent_overshooting_loss(
+    prior_mean: th.Tensor,
+    prior_std: th.Tensor,
+    posterior_mean: th.Tensor,
+    posterior_std: th.Tensor,
+    is_first: th.Tensor,
+    free_nats: float = 0.0,
+) -> tuple[th.Tensor, th.Tensor]:
+    """
+    Latent overshooting (PlaNet, Hafner et al. 2019, "Learning Latent Dynamics for Planning from Pixels", eq. 7):
+    ``KL(sg(q(s_{t+k})) ‖ p_k(s_{t+k}))`` between the posterior at ``t + k`` and the prior reached by rolling the
+    dynamics ``k`` steps open-loop from the posterior at ``t`` under the recorded actions, for ``k = 1 … K``, summed over
+    latent dimensions. The posterior is the target (no gradient reaches it, as in PlaNet for ``k > 1``), so the term
+    trains the dynamics, the prior and the start states to predict what the filter will infer ``k`` steps later: the
+    multi-step version of the one-step KL's prior side, whose ``k = 1`` term it repeats.
+
+    Row ``k − 1`` of ``prior_mean`` and ``prior_std`` holds, at time ``t``, the prior for ``t + k``; it counts where
+    :func:`open_loop_masks` says so. As in :func:`kl_loss`, the mean over all counted predictions is clamped from
+    below at ``free_nats``.
+
+    :param prior_mean: Open-loop prior means, shape ``(K, B, T, Z)``.
+    :param prior_std: Open-loop prior standard deviations, shape ``(K, B, T, Z)``.
+    :param posterior_mean: Posterior means of the window, shape ``(B, T, Z)``.
+    :param posterior_std: Posterior standard deviations of the window, shape ``(B, T, Z)``.
+    :param is_first: 1.0 where a new episode starts, shape ``(B, T)``.
+    :param free_nats: The floor on the mean KL (0: none).
+    :return: ``(loss, kl)``: the clamped loss and the unclamped mean KL (for logging), both scalars (0 when none counts).
+    """
+    _check_ndim("prior_mean", prior_mean, 4, "(K, B, T, Z)")
+    _check_same_shape("prior_mean", prior_mean, "prior_std", prior_std)
+    _check_same_shape("posterior_mean", posterior_mean, "posterior_std", posterior_std)
+    _check_ndim("is_first", is_first, 2, "(B, T)")
+    if prior_mean.shape[1:] != posterior_mean.shape or posterior_mean.shape[:2] != is_first.shape:
+        raise ValueError(
+            f"`prior_mean` (K, B, T, Z), `posterior_mean` (B, T, Z) and `is_first` (B, T) must agree, got "
+            f"{tuple(prior_mean.shape)}, {tuple(posterior_mean.shape)} and {tuple(is_first.shape)}"
+        )
+    target_mean, target_std = posterior_mean.detach(), posterior_std.detach()
+    total = prior_mean.new_zeros(())
+    count = prior_mean.new_zeros(())
+    for k, valid in enumerate(open_loop_masks(is_first, prior_mean.shape[0]), start=1):
+        padding = (1.0 - valid).unsqueeze(-1)  # a unit std where the prediction does not count (zero-padded past T)
+        target = Normal(shift_left(target_mean, k), shift_left(target_std, k) + padding)
+        kl = kl_divergence(target, Normal(prior_mean[k - 1], prior_std[k - 1])).sum(dim=-1)  # [B, T]
+        total = total + (kl * valid).sum()
+        count = count + valid.sum()
+    kl = total / count.clamp(min=1.0)
+    return th.clamp(kl, min=free_nats), kl.detach()
+
+
 def open_loop_masks(is_first: th.Tensor, horizon: int) -> list[th.Tensor]:
     """
     Which open-loop predictions of a window count: entry ``k − 1`` is 1.0 at ``t`` where ``t + k`` is inside the window

@@ -8,8 +8,9 @@ from torch.distributions import Normal, TanhTransform, TransformedDistribution
 from sb3_dbd.losses import (
     bisimulation_loss,
     kl_loss,
-    lambda_return,
     inverse_dynamics_loss,
+    lambda_return,
+    latent_overshooting_loss,
     open_loop_masks,
     open_loop_reward_loss,
     return_range,
@@ -335,6 +336,62 @@ def test_self_prediction_loss_is_zero_when_nothing_counts_and_rejects_bad_shapes
         self_prediction_loss(th.ones(1, 1, 2, 4), th.zeros(1, 2, 3), th.zeros(1, 2))
     with pytest.raises(ValueError, match="must agree"):
         self_prediction_loss(th.ones(1, 1, 2, 3), th.zeros(1, 2, 3), th.zeros(1, 3))
+
+
+def _gaussian_kl(mean_q, std_q, mean_p, std_p):
+    return math.log(std_p / std_q) + (std_q**2 + (mean_q - mean_p) ** 2) / (2 * std_p**2) - 0.5
+
+
+def test_latent_overshooting_loss_matches_hand_computed_value():
+    # One window of 3 steps, K = 2, one latent dimension. Posteriors N(0, 1), N(1, 1), N(2, 0.5).
+    posterior_mean = th.tensor([[[0.0], [1.0], [2.0]]])
+    posterior_std = th.tensor([[[1.0], [1.0], [0.5]]])
+    # Row k − 1, time t: the prior for t + k. Entries past the window are never counted (they are garbage here).
+    prior_mean = th.tensor([[[[1.0], [0.0], [7.0]]], [[[2.0], [7.0], [7.0]]]])  # [K=2, B=1, T=3, Z=1]
+    prior_std = th.tensor([[[[1.0], [2.0], [9.0]]], [[[1.0], [9.0], [9.0]]]])
+    counted = [
+        _gaussian_kl(1.0, 1.0, 1.0, 1.0),  # k = 1 from t = 0: exact, 0
+        _gaussian_kl(2.0, 0.5, 0.0, 2.0),  # k = 1 from t = 1: log 4 + 4.25 / 8 − 0.5
+        _gaussian_kl(2.0, 0.5, 2.0, 1.0),  # k = 2 from t = 0: log 2 + 0.125 − 0.5
+    ]
+    loss, kl = latent_overshooting_loss(prior_mean, prior_std, posterior_mean, posterior_std, th.zeros(1, 3))
+    assert kl.item() == pytest.approx(sum(counted) / 3) and loss.item() == pytest.approx(0.578564, abs=1e-6)
+    # An episode starting at t = 2 leaves only the exact prediction made at t = 0 for t = 1.
+    loss, kl = latent_overshooting_loss(prior_mean, prior_std, posterior_mean, posterior_std, th.tensor([[0.0, 0.0, 1.0]]))
+    assert loss.item() == pytest.approx(0.0, abs=1e-7)
+    # Free nats clamp the loss, not the KL that is logged.
+    loss, kl = latent_overshooting_loss(prior_mean, prior_std, posterior_mean, posterior_std, th.zeros(1, 3), free_nats=1.0)
+    assert loss.item() == 1.0 and kl.item() == pytest.approx(0.578564, abs=1e-6)
+
+
+def test_latent_overshooting_loss_trains_only_the_counted_priors():
+    th.manual_seed(0)
+    posterior_mean = th.randn(2, 5, 3, requires_grad=True)
+    posterior_std = (th.rand(2, 5, 3) + 0.1).requires_grad_()
+    is_first = th.tensor([[1.0, 0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 0.0, 0.0]])
+    prior_mean = th.randn(2, 2, 5, 3, requires_grad=True)
+    prior_std = (th.rand(2, 2, 5, 3) + 0.1).requires_grad_()
+    loss, kl = latent_overshooting_loss(prior_mean, prior_std, posterior_mean, posterior_std, is_first)
+    loss.backward()
+    assert posterior_mean.grad is None and posterior_std.grad is None and not kl.requires_grad
+    masks = open_loop_masks(is_first, 2)
+    for k in range(2):
+        assert th.equal(prior_mean.grad[k].abs().sum(dim=-1) > 0, masks[k].bool()), k
+        assert th.equal(prior_std.grad[k].abs().sum(dim=-1) > 0, masks[k].bool()), k
+
+
+def test_latent_overshooting_loss_is_zero_when_nothing_counts_and_rejects_bad_shapes():
+    ones = th.ones(1, 1, 2, 3)
+    loss, kl = latent_overshooting_loss(ones, ones, th.zeros(1, 2, 3), th.ones(1, 2, 3), th.ones(1, 2))
+    assert loss.item() == 0.0 and kl.item() == 0.0
+    with pytest.raises(ValueError, match="prior_mean"):
+        latent_overshooting_loss(th.ones(1, 2, 3), th.ones(1, 2, 3), th.zeros(1, 2, 3), th.ones(1, 2, 3), th.zeros(1, 2))
+    with pytest.raises(ValueError, match="prior_std"):
+        latent_overshooting_loss(ones, th.ones(1, 1, 2, 4), th.zeros(1, 2, 3), th.ones(1, 2, 3), th.zeros(1, 2))
+    with pytest.raises(ValueError, match="must agree"):
+        latent_overshooting_loss(ones, ones, th.zeros(1, 2, 4), th.ones(1, 2, 4), th.zeros(1, 2))
+    with pytest.raises(ValueError, match="must agree"):
+        latent_overshooting_loss(ones, ones, th.zeros(1, 2, 3), th.ones(1, 2, 3), th.zeros(1, 3))
 
 
 def test_inverse_dynamics_loss_matches_hand_computed_value():

@@ -11,7 +11,15 @@ from stable_baselines3.common.vec_env import VecFrameStack
 from conftest import TINY_ALGO_KWARGS, TINY_POLICY_KWARGS
 from sb3_dbd import DBD, Dreamer
 from sb3_dbd.buffers import SequenceReplayBuffer
-from sb3_dbd.losses import bisimulation_loss, open_loop_reward_loss, self_prediction_loss, shift_left, symexp, symlog
+from sb3_dbd.losses import (
+    bisimulation_loss,
+    latent_overshooting_loss,
+    open_loop_reward_loss,
+    self_prediction_loss,
+    shift_left,
+    symexp,
+    symlog,
+)
 
 LOSS_KEYS = ["world_model_loss", "reward_loss", "kl_loss", "actor_loss", "value_loss", "imagined_return"]
 
@@ -209,6 +217,12 @@ def test_unsupported_spaces_raise_clear_errors():
         ({"overshooting_horizon": 2.5}, "overshooting_horizon must be an integer >= 0"),
         ({"overshooting_horizon": 8}, r"overshooting_horizon \(8\) must be shorter than sequence_length \(8\)"),
         ({"overshooting_coef": -0.5}, "overshooting_coef"),
+        ({"latent_overshooting_horizon": -1}, "latent_overshooting_horizon must be an integer >= 0"),
+        (
+            {"latent_overshooting_horizon": 8},
+            r"latent_overshooting_horizon \(8\) must be shorter than sequence_length \(8\): the predicted posteriors",
+        ),
+        ({"latent_overshooting_coef": -1.0}, "latent_overshooting_coef must be >= 0"),
         ({"self_prediction_horizon": -2}, "self_prediction_horizon must be an integer >= 0"),
         ({"self_prediction_horizon": 8}, r"self_prediction_horizon \(8\) must be shorter than sequence_length \(8\)"),
         ({"self_prediction_coef": -1.0}, "self_prediction_coef must be >= 0"),
@@ -461,8 +475,64 @@ def test_self_prediction_predicts_the_embeddings_reached_open_loop_and_trains_th
     assert all(p.grad is None for p in world_model.reward_head.parameters())
 
 
-def test_overshooting_and_self_prediction_share_one_rollout_of_the_longer_horizon():
-    model = DBD("MlpPolicy", "Pendulum-v1", seed=0, overshooting_horizon=3, self_prediction_horizon=2, **TINY_ALGO_KWARGS)
+def test_latent_overshooting_fits_the_open_loop_priors_to_the_posteriors_and_trains_the_dynamics_and_encoder():
+    kwargs = dict(latent_overshooting_horizon=2, latent_overshooting_coef=0.25, kl_free_nats=0.0)  # no floor: a gradient
+    model = DBD("CnnPolicy", image_env(), seed=0, **kwargs, **TINY_ALGO_KWARGS)
+    model.learn(120)
+    assert np.isfinite(logged(model, "latent_overshooting_loss"))
+    assert "train/latent_overshooting_loss_clamped" not in model.logger.name_to_value
+    batch = model.replay_buffer.sample(4)
+    th.manual_seed(0)
+    losses, posterior = model._world_model_losses(batch)
+    # The term: the priors of the deterministic states reached by the rollout, fitted to the window's posteriors.
+    rssm = model.world_model.rssm
+    deter = rolled_under_recorded_actions(model, posterior, batch, 2)[..., rssm.stoch_size :]
+    prior_mean, prior_std = (x.view(2, *posterior.mean.shape) for x in rssm.prior(deter))
+    expected = latent_overshooting_loss(
+        prior_mean, prior_std, posterior.mean, posterior.std, batch.is_first, model.kl_free_nats
+    )
+    for rollout_horizon in (2, 3):  # a longer shared rollout gives the same term from its first 2 steps
+        th.manual_seed(5)
+        open_loop = model._open_loop_features(posterior, batch, rollout_horizon)
+        for value, reference in zip(model._latent_overshooting_term(open_loop, posterior, batch), expected, strict=True):
+            th.testing.assert_close(value, reference)
+    # Its first step is the filter's one-step prior, wherever no episode starts in between.
+    th.manual_seed(0)
+    embed = model.world_model.embed(model.policy.preprocess(batch.observations))
+    _, filter_prior_mean, _ = rssm.observe(embed, batch.actions, batch.is_first)
+    keep = batch.is_first[:, 1:] == 0
+    assert keep.any()
+    th.testing.assert_close(prior_mean[0][:, :-1][keep], filter_prior_mean[:, 1:][keep])
+    weighted = model._weighted_world_model_loss(losses)
+    model.latent_overshooting_coef = 0.0
+    th.testing.assert_close(
+        weighted - model._weighted_world_model_loss(losses), 0.25 * losses["latent_overshooting_loss_clamped"]
+    )
+    # Its gradient reaches the RSSM and, through the start states, the encoder; not the reward head.
+    model.world_model.zero_grad(set_to_none=True)
+    losses["latent_overshooting_loss_clamped"].backward()
+    for name, module in [("encoder", model.world_model.encoder), ("rssm", rssm)]:
+        assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in module.parameters()), name
+    assert all(p.grad is None for p in model.world_model.reward_head.parameters())
+
+
+def test_no_latent_overshooting_by_default():
+    model = DBD("MlpPolicy", "Pendulum-v1", seed=0, **TINY_ALGO_KWARGS)
+    model.learn(120)
+    assert model.latent_overshooting_horizon == 0
+    assert "train/latent_overshooting_loss" not in model.logger.name_to_value
+
+
+def test_open_loop_terms_share_one_rollout_of_the_longest_horizon():
+    model = DBD(
+        "MlpPolicy",
+        "Pendulum-v1",
+        seed=0,
+        overshooting_horizon=3,
+        latent_overshooting_horizon=4,
+        self_prediction_horizon=2,
+        **TINY_ALGO_KWARGS,
+    )
     model.learn(120)
     rssm = model.world_model.rssm
     rollout, horizons = rssm.rollout, []
@@ -473,8 +543,9 @@ def test_overshooting_and_self_prediction_share_one_rollout_of_the_longer_horizo
 
     rssm.rollout = counted_rollout
     losses, _ = model._world_model_losses(model.replay_buffer.sample(4))
-    assert horizons == [3]
-    assert np.isfinite(losses["overshooting_loss"].item()) and np.isfinite(losses["self_prediction_loss"].item())
+    assert horizons == [4]
+    for name in ("overshooting_loss", "latent_overshooting_loss", "self_prediction_loss"):
+        assert np.isfinite(losses[name].item()), name
 
 
 def test_self_prediction_head_is_saved_and_off_by_default(tmp_path):

@@ -63,6 +63,7 @@ def test_sampler_gives_valid_constructor_kwargs(sampler, algo_class, bisim):
         assert model.sequence_length == kwargs["sequence_length"]
         assert model.kl_balance == kwargs["kl_balance"]
         assert model.overshooting_horizon == kwargs["overshooting_horizon"] < model.sequence_length
+        assert model.latent_overshooting_horizon == kwargs["latent_overshooting_horizon"] < model.sequence_length
         assert model.inverse_dynamics_coef == kwargs["inverse_dynamics_coef"]
         assert (model.world_model.inverse_dynamics_head is not None) == (kwargs["inverse_dynamics_coef"] > 0)
         assert (model.world_model.self_prediction_head is not None) == (kwargs["self_prediction_horizon"] > 0)
