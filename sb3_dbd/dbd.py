@@ -158,7 +158,8 @@ class DBD(OffPolicyAlgorithm):
         (:func:`~sb3_dbd.losses.latent_overshooting_loss`, with ``kl_free_nats`` as its floor). The one-step KL only asks
         the prior to predict one step ahead, and imagination rolls it ``imagination_horizon`` steps; this term asks for
         the rollout itself. Its gradient reaches the transition, the prior and, through the start states, the encoder;
-        the posterior it is fitted to gets none. Logged as ``train/latent_overshooting_loss`` (the unclamped KL).
+        the posterior it is fitted to gets none. Logged as ``train/latent_overshooting_loss`` (the unclamped KL). On
+        distracted pixel cartpole-balance (``K = 5``) it did not help: 256.5 and 287.0 over two seeds (docs/benchmarks.md).
     :param latent_overshooting_coef: Weight of latent overshooting (1.0; PlaNet weights every distance by ``β``).
     :param inverse_dynamics_coef: Weight of an inverse-dynamics loss on the encoder (0, the default: off; Kemertas &
         Aumentado-Armstrong 2021 use 10 next to their bisimulation loss): a head predicts each action ``a_t`` from the

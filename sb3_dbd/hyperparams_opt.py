@@ -76,8 +76,8 @@ def sample_dbd_params(trial: optuna.Trial, n_actions: int, n_envs: int, addition
     Search space of DBD: learning rates, ``bisim_coef``, ``bisim_latent``, ``bisim_latent_distance``,
     ``bisim_reward_scale``, ``reward_coef``, ``kl_free_nats``, ``kl_balance``, ``sequence_length``,
     ``imagination_horizon``, ``overshooting_horizon``, ``latent_overshooting_horizon``, ``inverse_dynamics_coef``,
-    ``self_prediction_horizon``, ``model_size``, the actor's ``normalize_returns`` and ``actor_entropy_coef``, and the critic's ``symlog_values``
-    and ``tau`` (1: no target critic, 0.02: a slow one).
+    ``self_prediction_horizon``, ``model_size``, the actor's ``normalize_returns`` and ``actor_entropy_coef``, and the
+    critic's ``symlog_values`` and ``tau`` (1: no target critic, 0.02: a slow one).
 
     :param trial: The Optuna trial.
     :param n_actions: Action dimension (unused).
