@@ -5,6 +5,7 @@ Abstractions"); the Dreamer-v1 terms follow Hafner et al. (2020), "Dream to Cont
 """
 
 import math
+from collections.abc import Callable
 
 import torch as th
 from torch.distributions import Normal, kl_divergence
@@ -231,13 +232,11 @@ def open_loop_reward_loss(predicted_rewards: th.Tensor, rewards: th.Tensor, is_f
             f"`predicted_rewards` must have shape (K, B, T) with (B, T) = {tuple(rewards.shape)}, "
             f"got {tuple(predicted_rewards.shape)}"
         )
-    total = predicted_rewards.new_zeros(())
-    count = predicted_rewards.new_zeros(())
-    for k, valid in enumerate(open_loop_masks(is_first, predicted_rewards.shape[0]), start=1):
-        error = 0.5 * (predicted_rewards[k - 1] - shift_left(rewards, k)).pow(2)
-        total = total + (error * valid).sum()
-        count = count + valid.sum()
-    return total / count.clamp(min=1.0)
+
+    def step_error(k: int, _valid: th.Tensor) -> th.Tensor:
+        return 0.5 * (predicted_rewards[k - 1] - shift_left(rewards, k)).pow(2)
+
+    return _mean_over_counted_predictions(predicted_rewards, is_first, step_error)
 
 
 def latent_overshooting_loss(
@@ -278,16 +277,33 @@ def latent_overshooting_loss(
             f"{tuple(prior_mean.shape)}, {tuple(posterior_mean.shape)} and {tuple(is_first.shape)}"
         )
     target_mean, target_std = posterior_mean.detach(), posterior_std.detach()
-    total = prior_mean.new_zeros(())
-    count = prior_mean.new_zeros(())
-    for k, valid in enumerate(open_loop_masks(is_first, prior_mean.shape[0]), start=1):
+
+    def step_kl(k: int, valid: th.Tensor) -> th.Tensor:
         padding = (1.0 - valid).unsqueeze(-1)  # a unit std where the prediction does not count (zero-padded past T)
         target = Normal(shift_left(target_mean, k), shift_left(target_std, k) + padding)
-        kl = kl_divergence(target, Normal(prior_mean[k - 1], prior_std[k - 1])).sum(dim=-1)  # [B, T]
-        total = total + (kl * valid).sum()
-        count = count + valid.sum()
-    kl = total / count.clamp(min=1.0)
+        return kl_divergence(target, Normal(prior_mean[k - 1], prior_std[k - 1])).sum(dim=-1)  # [B, T]
+
+    kl = _mean_over_counted_predictions(prior_mean, is_first, step_kl)
     return th.clamp(kl, min=free_nats), kl.detach()
+
+
+def _mean_over_counted_predictions(
+    predictions: th.Tensor, is_first: th.Tensor, step_error: Callable[[int, th.Tensor], th.Tensor]
+) -> th.Tensor:
+    """
+    Mean of an open-loop loss over the predictions :func:`open_loop_masks` counts (0 when none counts).
+
+    :param predictions: The open-loop predictions, shape ``(K, B, T, ...)``: their first dimension gives the horizon
+        and their dtype and device the result's.
+    :param is_first: 1.0 where a new episode starts, shape ``(B, T)``.
+    :param step_error: Maps ``k`` and its mask ``(B, T)`` to the errors of the ``k``-step predictions, shape ``(B, T)``.
+    """
+    total = predictions.new_zeros(())
+    count = predictions.new_zeros(())
+    for k, valid in enumerate(open_loop_masks(is_first, predictions.shape[0]), start=1):
+        total = total + (step_error(k, valid) * valid).sum()
+        count = count + valid.sum()
+    return total / count.clamp(min=1.0)
 
 
 def open_loop_masks(is_first: th.Tensor, horizon: int) -> list[th.Tensor]:
@@ -336,13 +352,11 @@ def self_prediction_loss(predicted_embeddings: th.Tensor, embeddings: th.Tensor,
         )
     target = embeddings.detach()
     target = target - target.mean(dim=(0, 1))
-    total = predicted_embeddings.new_zeros(())
-    count = predicted_embeddings.new_zeros(())
-    for k, valid in enumerate(open_loop_masks(is_first, predicted_embeddings.shape[0]), start=1):
-        similarity = F.cosine_similarity(predicted_embeddings[k - 1], shift_left(target, k), dim=-1)  # [B, T]
-        total = total + ((1.0 - similarity) * valid).sum()
-        count = count + valid.sum()
-    return total / count.clamp(min=1.0)
+
+    def step_error(k: int, _valid: th.Tensor) -> th.Tensor:
+        return 1.0 - F.cosine_similarity(predicted_embeddings[k - 1], shift_left(target, k), dim=-1)  # [B, T]
+
+    return _mean_over_counted_predictions(predicted_embeddings, is_first, step_error)
 
 
 def inverse_dynamics_loss(predicted_actions: th.Tensor, actions: th.Tensor) -> th.Tensor:
