@@ -32,6 +32,11 @@ def logged(model, key):
     return model.logger.name_to_value[f"train/{key}"]
 
 
+def received_gradient(module) -> bool:
+    """Whether a nonzero gradient reached some parameter of ``module``."""
+    return any(p.grad is not None and p.grad.abs().sum() > 0 for p in module.parameters())
+
+
 @pytest.mark.parametrize("n_envs", [1, 2])
 def test_mlp_policy_learns_on_pendulum(n_envs):
     model = DBD("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=n_envs, seed=0), seed=0, **TINY_ALGO_KWARGS)
@@ -432,14 +437,15 @@ def test_reward_overshooting_scores_open_loop_rewards_and_trains_the_dynamics_an
     losses["overshooting_loss"].backward()
     rssm = model.world_model.rssm
     for name, module in [("encoder", model.world_model.encoder), ("reward", model.world_model.reward_head), ("rssm", rssm)]:
-        assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in module.parameters()), name
+        assert received_gradient(module), name
 
 
-def test_no_overshooting_by_default():
+def test_no_reward_or_latent_overshooting_by_default():
     model = DBD("MlpPolicy", "Pendulum-v1", seed=0, **TINY_ALGO_KWARGS)
     model.learn(120)
-    assert model.overshooting_horizon == 0
+    assert model.overshooting_horizon == model.latent_overshooting_horizon == 0
     assert "train/overshooting_loss" not in model.logger.name_to_value
+    assert "train/latent_overshooting_loss" not in model.logger.name_to_value
 
 
 def test_self_prediction_predicts_the_embeddings_reached_open_loop_and_trains_the_dynamics_and_encoder():
@@ -471,7 +477,7 @@ def test_self_prediction_predicts_the_embeddings_reached_open_loop_and_trains_th
         ("head", world_model.self_prediction_head),
         ("rssm", world_model.rssm),
     ]:
-        assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in module.parameters()), name
+        assert received_gradient(module), name
     assert all(p.grad is None for p in world_model.reward_head.parameters())
 
 
@@ -512,15 +518,8 @@ def test_latent_overshooting_fits_the_open_loop_priors_to_the_posteriors_and_tra
     model.world_model.zero_grad(set_to_none=True)
     losses["latent_overshooting_loss_clamped"].backward()
     for name, module in [("encoder", model.world_model.encoder), ("rssm", rssm)]:
-        assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in module.parameters()), name
+        assert received_gradient(module), name
     assert all(p.grad is None for p in model.world_model.reward_head.parameters())
-
-
-def test_no_latent_overshooting_by_default():
-    model = DBD("MlpPolicy", "Pendulum-v1", seed=0, **TINY_ALGO_KWARGS)
-    model.learn(120)
-    assert model.latent_overshooting_horizon == 0
-    assert "train/latent_overshooting_loss" not in model.logger.name_to_value
 
 
 def test_open_loop_terms_share_one_rollout_of_the_longest_horizon():
@@ -588,7 +587,7 @@ def test_inverse_dynamics_predicts_each_action_from_consecutive_embeddings_of_on
     model.world_model.zero_grad(set_to_none=True)
     term.backward()
     for name in ("encoder", "inverse_dynamics_head"):
-        assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in getattr(model.world_model, name).parameters())
+        assert received_gradient(getattr(model.world_model, name)), name
     assert all(p.grad is None for p in model.world_model.rssm.parameters())
     assert all(p.grad is None for p in model.world_model.reward_head.parameters())
 
