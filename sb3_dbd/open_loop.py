@@ -79,7 +79,9 @@ class OpenLoopError(NamedTuple):
         )
 
 
-def open_loop_error(model: DBD, n_windows: int = 64, context: int = 5, horizon: int | None = None) -> OpenLoopError:
+def open_loop_error(
+    model: DBD, n_windows: int = 64, context: int = 5, horizon: int | None = None, sample: bool = True
+) -> OpenLoopError:
     """
     Open-loop prediction error of ``model``'s world model on windows drawn from its replay buffer.
 
@@ -90,6 +92,8 @@ def open_loop_error(model: DBD, n_windows: int = 64, context: int = 5, horizon: 
     :param n_windows: Number of sequences to draw.
     :param context: Observations filtered before the open-loop rollout starts (at least 1).
     :param horizon: Open-loop steps ``H`` (default: the model's ``imagination_horizon``).
+    :param sample: Roll forward samples of the prior, as imagination does (default), or its means: the error of the
+        prior's mean prediction, without the noise of its samples.
     :return: The errors as an :class:`OpenLoopError`.
     :raises ValueError: If ``context`` or ``horizon`` is below 1, or the buffer holds no window of
         ``context + horizon`` steps.
@@ -98,11 +102,11 @@ def open_loop_error(model: DBD, n_windows: int = 64, context: int = 5, horizon: 
     if context < 1 or horizon < 1:
         raise ValueError(f"context and horizon must be at least 1, got context={context}, horizon={horizon}")
     with preserved_random_state(model.device):
-        return _open_loop_error(model, n_windows, context, horizon)
+        return _open_loop_error(model, n_windows, context, horizon, sample)
 
 
 @th.no_grad()
-def _open_loop_error(model: DBD, n_windows: int, context: int, horizon: int) -> OpenLoopError:
+def _open_loop_error(model: DBD, n_windows: int, context: int, horizon: int, sample: bool) -> OpenLoopError:
     buffer = model.replay_buffer
     time_indices, env_indices = buffer.window_indices(n_windows, context + horizon)
     batch = buffer._get_samples((time_indices, env_indices), env=model._vec_normalize_env)
@@ -117,7 +121,7 @@ def _open_loop_error(model: DBD, n_windows: int, context: int, horizon: int) -> 
         for step in range(context, context + horizon):
             deter = rssm.transition(deter, stoch, batch.actions[:, step])
             mean, std = rssm.prior(deter)
-            stoch = mean + std * th.randn_like(std)
+            stoch = mean + std * th.randn_like(std) if sample else mean
             predicted_rewards.append(world_model.reward(th.cat([stoch, deter], dim=-1)))
             prior_means.append(mean)
     finally:

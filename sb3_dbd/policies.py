@@ -104,6 +104,7 @@ class DBDPolicy(BasePolicy):
     :param deter_size: Width of the deterministic state ``h`` (200).
     :param stoch_size: Width of the stochastic state ``s`` (30).
     :param rssm_hidden_size: Hidden width of the RSSM (200).
+    :param rssm_min_std: Lower bound of the standard deviations of the RSSM's prior and posterior (Dreamer v1: 0.1).
     :param hidden_size: Width of the reward/value/actor MLPs (400).
     :param cnn_depth: Channels of the first convolution of the image encoder/decoder (32).
     :param use_decoder: Build an observation decoder (Dreamer baseline and hybrid).
@@ -136,6 +137,7 @@ class DBDPolicy(BasePolicy):
         deter_size: int = 200,
         stoch_size: int = 30,
         rssm_hidden_size: int = 200,
+        rssm_min_std: float = 0.1,
         hidden_size: int = 400,
         cnn_depth: int = 32,
         use_decoder: bool = False,
@@ -169,6 +171,7 @@ class DBDPolicy(BasePolicy):
         self.deter_size = deter_size
         self.stoch_size = stoch_size
         self.rssm_hidden_size = rssm_hidden_size
+        self.rssm_min_std = rssm_min_std
         self.hidden_size = hidden_size
         self.cnn_depth = cnn_depth
         self.use_decoder = use_decoder
@@ -235,6 +238,7 @@ class DBDPolicy(BasePolicy):
             stoch_size=self.stoch_size,
             hidden_size=self.rssm_hidden_size,
             activation_fn=self.activation_fn,
+            min_std=self.rssm_min_std,
         )
         feature_dim = rssm.feature_dim
         self.world_model = WorldModel(
@@ -280,6 +284,7 @@ class DBDPolicy(BasePolicy):
             deter_size=self.deter_size,
             stoch_size=self.stoch_size,
             rssm_hidden_size=self.rssm_hidden_size,
+            rssm_min_std=self.rssm_min_std,
             hidden_size=self.hidden_size,
             cnn_depth=self.cnn_depth,
             use_decoder=self.use_decoder,

@@ -27,7 +27,8 @@ class RSSM(nn.Module):
     :param stoch_size: Width of the stochastic state ``s``.
     :param hidden_size: Width of the hidden layers of the transition, prior and posterior.
     :param activation_fn: Activation class.
-    :param min_std: Lower bound of the standard deviations.
+    :param min_std: Lower bound of the standard deviations (positive, so that the KL and W2 stay finite).
+    :raises ValueError: If ``min_std`` is not positive.
     """
 
     def __init__(
@@ -41,6 +42,8 @@ class RSSM(nn.Module):
         min_std: float = 0.1,
     ):
         super().__init__()
+        if not min_std > 0:
+            raise ValueError(f"min_std must be positive (the KL of a zero std is infinite), got {min_std}")
         self.deter_size = deter_size
         self.stoch_size = stoch_size
         self.min_std = min_std

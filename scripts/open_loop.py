@@ -27,7 +27,7 @@ import pathlib
 import numpy as np
 import torch as th
 from stable_baselines3.common.env_util import make_vec_env
-from stable_baselines3.common.vec_env import VecEnv
+from stable_baselines3.common.vec_env import VecEnv, VecFrameStack
 
 import sb3_dbd  # noqa: F401  (registers the pixel env ids)
 from sb3_dbd import DBD, Dreamer
@@ -72,6 +72,14 @@ def main() -> None:
     parser.add_argument("--windows", type=int, default=256, help="replayed windows to average over")
     parser.add_argument("--context", type=int, default=5, help="observations filtered before the open-loop rollout")
     parser.add_argument("--horizon", type=int, help="open-loop steps (default: the model's imagination_horizon)")
+    parser.add_argument(
+        "--frame-stack", type=int, default=1, help="stack the last N observations, as the model was trained (VecFrameStack)"
+    )
+    parser.add_argument(
+        "--prior-mean",
+        action="store_true",
+        help="roll forward the prior's means instead of its samples (the mean prediction, without the sampling noise)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
 
@@ -80,15 +88,23 @@ def main() -> None:
     th.manual_seed(args.seed)
     np.random.seed(args.seed)
     env = make_vec_env(args.env, n_envs=1, seed=args.seed, env_kwargs=args.env_kwargs)
+    if args.frame_stack > 1:
+        env = VecFrameStack(env, args.frame_stack)
     algo_class = {"dbd": DBD, "dreamer": Dreamer}[args.algo]
     model = algo_class.load(args.model, env=env, device="cpu")  # wraps env as training did (image transposition)
     collecting_env = model.get_env()
     assert collecting_env is not None
     collecting_env.action_space.seed(args.seed)
     fill_replay_buffer(model, collecting_env, args.steps, random_actions=args.random_actions)
-    errors = open_loop_error(model, n_windows=args.windows, context=args.context, horizon=args.horizon)
+    errors = open_loop_error(
+        model, n_windows=args.windows, context=args.context, horizon=args.horizon, sample=not args.prior_mean
+    )
     policy = "random actions" if args.random_actions else "its policy"
-    print(f"{args.model}: {args.steps} steps of {policy} on {args.env} {args.env_kwargs or ''}, {errors.n_windows} windows")
+    rollout = "prior means" if args.prior_mean else "prior samples"
+    print(
+        f"{args.model}: {args.steps} steps of {policy} on {args.env} {args.env_kwargs or ''}, "
+        f"{errors.n_windows} windows, open loop on {rollout}"
+    )
     print(f"latent signal-to-noise {errors.latent_signal_to_noise:.3f} (posterior means of random pairs / sample noise)")
     print(f"{'k':>3} {'open-loop reward error':>23} {'posterior reward error':>23} {'reward spread':>14} {'latent error':>13}")
     for k in range(len(errors.open_loop_reward)):

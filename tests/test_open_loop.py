@@ -10,7 +10,9 @@ import pandas as pd
 import pytest
 import torch as th
 from stable_baselines3 import SAC
+from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import configure
+from stable_baselines3.common.vec_env import VecFrameStack
 from torch import nn
 
 from conftest import TINY_ALGO_KWARGS
@@ -72,6 +74,40 @@ def test_constant_reward_head_error_is_the_mean_absolute_deviation(pendulum_mode
         pendulum_model.world_model.reward_head.load_state_dict(state)
     np.testing.assert_allclose(errors.open_loop_reward, expected, rtol=1e-5)
     np.testing.assert_allclose(errors.filtered_reward, expected, rtol=1e-5)
+
+
+def _prior_mean_rollout_error(model: DBD, n_windows: int, seed: int) -> np.ndarray:
+    """The open-loop reward error of the prior's means, rolled by hand from the posterior after CONTEXT steps."""
+    np.random.seed(seed)
+    time_indices, env_indices = model.replay_buffer.window_indices(n_windows, CONTEXT + HORIZON)
+    batch = model.replay_buffer._get_samples((time_indices, env_indices))
+    world_model, rssm = model.world_model, model.world_model.rssm
+    with th.no_grad():
+        posterior, _, _ = rssm.observe(world_model.embed(batch.observations), batch.actions, batch.is_first)
+        deter, stoch = posterior.deter[:, CONTEXT - 1], posterior.stoch[:, CONTEXT - 1]
+        errors = []
+        for step in range(CONTEXT, CONTEXT + HORIZON):
+            deter = rssm.transition(deter, stoch, batch.actions[:, step])
+            stoch, _ = rssm.prior(deter)
+            errors.append((world_model.reward(th.cat([stoch, deter], dim=-1)) - batch.rewards[:, step]).abs())
+    valid = (th.cumsum(batch.is_first[:, CONTEXT:], dim=1) == 0).numpy()
+    return (th.stack(errors, dim=1).numpy() * valid).sum(axis=0) / valid.sum(axis=0)
+
+
+def test_prior_means_roll_forward_without_noise(pendulum_model):
+    pendulum_model.policy.set_training_mode(False)
+    by_seed = []
+    for torch_seed in (0, 1):
+        np.random.seed(3)  # the same windows
+        th.manual_seed(torch_seed)  # different posterior samples at the start, different prior samples after it
+        by_seed.append(open_loop_error(pendulum_model, 32, CONTEXT, HORIZON, sample=False).open_loop_reward)
+    th.manual_seed(0)
+    np.testing.assert_allclose(by_seed[0], _prior_mean_rollout_error(pendulum_model, 32, seed=3), rtol=1e-5)
+    assert not np.allclose(by_seed[0], by_seed[1])  # the start state is still a posterior sample
+    np.random.seed(3)
+    th.manual_seed(0)
+    sampled = open_loop_error(pendulum_model, 32, CONTEXT, HORIZON).open_loop_reward
+    assert not np.allclose(sampled, by_seed[0])
 
 
 def test_leaves_the_random_state_as_it_was(pendulum_model):
@@ -193,3 +229,17 @@ def test_open_loop_script_imports_gym_packages_and_collects_random_actions(tmp_p
     monkeypatch.setattr(sys, "argv", [*argv, "--steps", "60", "--windows", "8", "--context", "2", "--horizon", "3"])
     runpy.run_path(str(REPO / "scripts" / "open_loop.py"), run_name="__main__")
     assert "60 steps of random actions on test/open-loop-alias-v0" in capsys.readouterr().out
+
+
+def test_open_loop_script_stacks_frames_and_rolls_prior_means(tmp_path, monkeypatch, capsys):
+    env = VecFrameStack(make_vec_env(PIXEL_ID, n_envs=1, env_kwargs={"max_episode_steps": 20}), 2)
+    model = DBD("CnnPolicy", env, seed=0, **TINY_ALGO_KWARGS)
+    assert model.observation_space.shape[0] == 6
+    model.save(tmp_path / "model.zip")
+    argv = ["open_loop.py", str(tmp_path / "model.zip"), "--env", PIXEL_ID, "--env-kwargs", "{'max_episode_steps': 20}"]
+    argv += ["--frame-stack", "2", "--prior-mean", "--steps", "60", "--windows", "8", "--context", "2", "--horizon", "3"]
+    monkeypatch.setattr(sys, "argv", argv)
+    runpy.run_path(str(REPO / "scripts" / "open_loop.py"), run_name="__main__")
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[0].endswith("open loop on prior means")
+    assert np.array([line.split() for line in lines[3:]], dtype=float).shape == (3, 5)

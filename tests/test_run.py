@@ -190,6 +190,7 @@ def test_default_hyperparameters_are_dreamer_v1():
     assert isinstance(model.replay_buffer, SequenceReplayBuffer)
     policy = DBD("CnnPolicy", image_env(), buffer_size=100).policy
     assert (policy.deter_size, policy.stoch_size, policy.rssm_hidden_size, policy.hidden_size) == (200, 30, 200, 400)
+    assert policy.world_model.rssm.min_std == 0.1
     assert policy.world_model.encoder.features_dim == 1024  # Dreamer v1 at 64×64, depth 32
 
 
@@ -241,6 +242,7 @@ def test_unsupported_spaces_raise_clear_errors():
             r"Set inverse_dynamics_coef > 0 instead of policy_kwargs\['use_inverse_dynamics'\]",
         ),
         ({"policy_kwargs": {**TINY_POLICY_KWARGS, "use_decoder": True}}, r"Set reconstruction_coef > 0 instead of"),
+        ({"policy_kwargs": {**TINY_POLICY_KWARGS, "rssm_min_std": 0.0}}, r"min_std must be positive .* got 0.0"),
         ({"replay_buffer_kwargs": {"sequence_length": 3}}, "sequence_length"),
         ({"tau": 0.0}, "tau"),
         ({"target_update_interval": 0}, "target_update_interval"),
@@ -249,6 +251,20 @@ def test_unsupported_spaces_raise_clear_errors():
 def test_bad_hyperparameters_raise(kwargs, match):
     with pytest.raises(ValueError, match=match):
         DBD("MlpPolicy", "Pendulum-v1", **{**TINY_ALGO_KWARGS, **kwargs})
+
+
+def test_rssm_min_std_bounds_the_prior_and_posterior_stds():
+    policy_kwargs = {**TINY_POLICY_KWARGS, "rssm_min_std": 0.02}
+    model = DBD("MlpPolicy", "Pendulum-v1", seed=0, **{**TINY_ALGO_KWARGS, "policy_kwargs": policy_kwargs})
+    rssm = model.world_model.rssm
+    with th.no_grad():
+        for layer in (rssm.prior_net[-1], rssm.posterior_out[-1]):  # std logits far below zero: softplus ≈ 0
+            layer.bias[rssm.stoch_size :] = -30.0
+        deter = th.randn(64, rssm.deter_size)
+        _, prior_std = rssm.prior(deter)
+        _, posterior_std = rssm.posterior(deter, rssm.posterior_embed(th.randn(64, model.world_model.encoder.features_dim)))
+    for std in (prior_std, posterior_std):
+        assert std.min() >= 0.02 and std.max() < 0.03
 
 
 def test_latent_is_carried_during_warmup_with_the_action_taken():

@@ -54,14 +54,18 @@ def test_round_trip_gives_identical_predictions_and_optimizers(tmp_path, algo):
     assert (loaded.bisim_coef, loaded.reconstruction_coef) == (model.bisim_coef, model.reconstruction_coef)
 
 
-def test_actor_options_and_return_scale_survive_the_round_trip(tmp_path):
-    model = trained(normalize_returns=True, actor_entropy_coef=0.01, return_scale_decay=0.5, tau=0.1)
+def test_actor_options_return_scale_and_rssm_min_std_survive_the_round_trip(tmp_path):
+    policy_kwargs = {**TINY_ALGO_KWARGS["policy_kwargs"], "rssm_min_std": 0.05}
+    model = trained(
+        normalize_returns=True, actor_entropy_coef=0.01, return_scale_decay=0.5, tau=0.1, policy_kwargs=policy_kwargs
+    )
     assert model.actor.return_scale.item() > 0
     model.save(tmp_path / "model")
     loaded = DBD.load(tmp_path / "model.zip", device="cpu")
     assert th.equal(loaded.actor.return_scale, model.actor.return_scale)
     assert (loaded.normalize_returns, loaded.actor_entropy_coef, loaded.return_scale_decay) == (True, 0.01, 0.5)
     assert (loaded.tau, loaded.target_update_interval, loaded.uses_target_critic) == (0.1, 1, True)
+    assert loaded.world_model.rssm.min_std == model.world_model.rssm.min_std == 0.05
     for saved, restored in zip(model.critic_target.parameters(), loaded.critic_target.parameters(), strict=True):
         assert th.equal(saved, restored)
         assert not restored.requires_grad
