@@ -7,7 +7,9 @@ error of the prior rolled forward under the recorded actions (what imagination s
 reward spread (the error of predicting the average reward everywhere) and the prior's distance from the posterior
 relative to random pairs of states. Where the open-loop error reaches the spread, imagination knows no more about the
 reward than a constant does. The second line gives the posterior's latent signal-to-noise ratio
-(:func:`sb3_dbd.open_loop.latent_signal_to_noise`).
+(:func:`sb3_dbd.open_loop.latent_signal_to_noise`). ``--prior-mean`` rolls forward the prior's means instead of its
+samples, which separates the error of the prior's mean prediction from the noise of its samples; ``--frame-stack N``
+stacks frames as a model trained with ``VecFrameStack`` (``benchmark_learning.py --frame-stack``) takes them.
 
 Usage::
 
