@@ -301,7 +301,21 @@ class DBDPolicy(BasePolicy):
 
     # ------------------------------------------------------------------ acting
     def preprocess(self, observations: th.Tensor) -> th.Tensor:
-        """Observations as the encoder expects them (images as floats in ``[0, 1]``), any leading shape."""
+        """
+        Observations as the encoder expects them (images as floats in ``[0, 1]``), any leading shape.
+
+        The values are those of SB3's ``preprocess_obs``. uint8 images take one pass less: the float copy is scaled in
+        place, and under ``channels_last`` the uint8 images are laid out channels-last before they become floats,
+        where the copy moves a fourth of the bytes (:meth:`WorldModel.embed` then needs no copy of its own).
+        """
+        if (
+            observations.dtype == th.uint8
+            and self.normalize_images
+            and is_image_space(self.observation_space, check_channels=False)
+        ):
+            if self.world_model.image_memory_format == th.channels_last and observations.ndim >= 4:
+                observations = observations.movedim(-3, -1).contiguous().movedim(-1, -3)
+            return observations.float().div_(255.0)
         return preprocess_obs(observations, self.observation_space, normalize_images=self.normalize_images)  # type: ignore[return-value]
 
     def initial_state(self, n_envs: int) -> LatentState:

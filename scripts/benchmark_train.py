@@ -5,8 +5,9 @@ Measures, in one run and on one device:
 - a dense fp32 matrix multiply, as the peak the training step is compared to;
 - one full gradient step (``DBD._gradient_step``: world-model losses incl. bisimulation, actor, critic, three
   optimizer steps) at Dreamer-v1 size (batch 50 × length 50, horizon 15, 64×64×3, deter 200, stoch 30) and at the
-  small CPU size of ``zoo_configs``; FLOPs of the step are counted with ``torch.utils.flop_counter`` (on the eager
-  float32 step; every variant does the same arithmetic);
+  small CPU size of ``zoo_configs``, and at the size of the pixel cartpole learning checks (``pixel-check``: batch
+  16 × 16, horizon 15, 3 stacked frames, CNN depth 16); FLOPs of the step are counted with
+  ``torch.utils.flop_counter`` (on the eager float32 step; every variant does the same arithmetic);
 - each speed option (``precision``, ``channels_last``, ``torch_compile``) next to the plain float32 step of the same
   size, as a speed-up: the variants take turns in ``--rounds`` rounds and the median is reported, so that changes in
   the machine's load hit all of them alike. ``first s`` is the time of the first two steps, which includes compiling.
@@ -34,6 +35,16 @@ SIZES = {
         sequence_length=32,
         imagination_horizon=10,
         policy_kwargs=dict(deter_size=64, stoch_size=16, rssm_hidden_size=64, hidden_size=64, cnn_depth=8),
+    ),
+    # The pixel cartpole runs of docs/benchmarks.md ("Learning checks"): 3 stacked frames, CNN depth 16.
+    "pixel-check": dict(
+        batch_size=16,
+        sequence_length=16,
+        imagination_horizon=15,
+        n_channels=9,
+        policy_kwargs=dict(
+            deter_size=64, stoch_size=16, rssm_hidden_size=64, hidden_size=64, cnn_depth=16, use_continuation=False
+        ),
     ),
 }
 
@@ -67,13 +78,18 @@ VARIANTS = {
 
 
 def filled_model(algo: type[DBD], size: dict, device: str, **options) -> DBD:
-    """A model on 64×64×3 images whose buffer holds enough random frames for ``size``'s batches."""
-    env = FakeImageEnv(screen_height=64, screen_width=64, n_channels=3, discrete=False)
+    """
+    A model on 64×64 images (3 channels unless ``size`` names ``n_channels``) whose buffer holds enough random frames
+    for ``size``'s batches.
+    """
+    size = dict(size)
+    n_channels = size.pop("n_channels", 3)
+    env = FakeImageEnv(screen_height=64, screen_width=64, n_channels=n_channels, discrete=False)
     model = algo("CnnPolicy", env, buffer_size=1000, learning_starts=0, device=device, seed=0, **size, **options)
     buffer = model.replay_buffer
     rng = np.random.default_rng(0)
     for step in range(600):
-        obs = rng.integers(0, 256, (1, 3, 64, 64), dtype=np.uint8)
+        obs = rng.integers(0, 256, (1, n_channels, 64, 64), dtype=np.uint8)
         done = np.array([step % 250 == 249])
         buffer.add(obs, obs, rng.uniform(-1, 1, (1, buffer.action_dim)), rng.normal(size=1), done, [{}])
     model.policy.set_training_mode(True)
@@ -134,7 +150,7 @@ def main() -> None:
     print(f"baseline: fp32 2048x2048 matmul = {peak:.1f} GFLOP/s (% of matmul below); each variant against float32")
     if any(VARIANTS[v].get("precision") == "bfloat16" for v in args.variants):
         print(f"          bf16 2048x2048 matmul = {matmul_gflops(device, th.bfloat16):.1f} GFLOP/s")
-    header = f"{'size':<11} {'algo':<8} {'variant':<31} {'first s':>8} {'s/step':>8} {'steps/s':>8} {'speed-up':>9}"
+    header = f"{'size':<12} {'algo':<8} {'variant':<31} {'first s':>8} {'s/step':>8} {'steps/s':>8} {'speed-up':>9}"
     print(f"{header} {'GFLOP/step':>11} {'GFLOP/s':>8} {'% of matmul':>12}")
     for size_name in args.sizes:
         for algo_name in args.algos:
@@ -147,7 +163,7 @@ def main() -> None:
             for variant in variants:
                 achieved = flops / seconds[variant] / 1e9
                 print(
-                    f"{size_name:<11} {algo_name:<8} {variant:<31} {first[variant]:>8.1f} {seconds[variant]:>8.3f} "
+                    f"{size_name:<12} {algo_name:<8} {variant:<31} {first[variant]:>8.1f} {seconds[variant]:>8.3f} "
                     f"{1 / seconds[variant]:>8.2f} {seconds['float32'] / seconds[variant]:>8.2f}x {flops / 1e9:>11.1f} "
                     f"{achieved:>8.1f} {100 * achieved / peak:>11.1f}%",
                     flush=True,

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch as th
 from stable_baselines3.common.envs import FakeImageEnv
+from stable_baselines3.common.preprocessing import preprocess_obs
 
 from conftest import TINY_ALGO_KWARGS
 from sb3_dbd import DBD, Dreamer
@@ -58,6 +59,22 @@ def test_channels_last_gives_the_float32_step():
     conv = fast.world_model.encoder.cnn[0].weight
     assert conv.is_contiguous(memory_format=th.channels_last) and not conv.is_contiguous()
     assert_same_step(reference, fast, loss_rtol=1e-4, cosine_tol=1e-5, norm_rtol=2e-3)
+
+
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_image_preprocessing_gives_sb3_values_in_the_encoder_layout(channels_last):
+    model = DBD("CnnPolicy", image_env(), channels_last=channels_last, **TINY_ALGO_KWARGS)
+    images = th.randint(0, 256, (2, 3, 3, 64, 64), dtype=th.uint8)  # [B, T, C, H, W]
+    kept = images.clone()
+    processed = model.policy.preprocess(images)
+    expected = preprocess_obs(images, model.observation_space, normalize_images=True)
+    assert processed.dtype == th.float32 and th.equal(processed, expected) and th.equal(images, kept)
+    flat = processed.flatten(0, 1)  # what WorldModel.embed encodes
+    layout = th.channels_last if channels_last else th.contiguous_format
+    assert flat.is_contiguous(memory_format=layout)
+    assert th.equal(model.policy.preprocess(images[0]), expected[0])  # one frame per env, as when acting
+    floats = th.rand(4, 3, 64, 64)  # already floats: SB3's preprocessing, the input left as it was
+    assert th.equal(model.policy.preprocess(floats), preprocess_obs(floats, model.observation_space))
 
 
 def test_bfloat16_autocast_stays_close_and_keeps_float32_state():
