@@ -60,8 +60,16 @@ class ConvEncoder(BaseFeaturesExtractor):
         self.cnn = nn.Sequential(*layers, nn.Flatten())
 
     def forward(self, observations: th.Tensor) -> th.Tensor:
-        """:param observations: ``(N, C, H, W)`` in ``[0, 1]``. :return: ``(N, features_dim)``."""
-        return self.cnn(observations - 0.5)
+        """
+        :param observations: ``(N, C, H, W)`` in ``[0, 1]``.
+        :return: ``(N, features_dim)``, equal to ``self.cnn(observations - 0.5)``.
+        """
+        # The centring is folded into the first convolution's bias: with no padding every output sees a whole
+        # kernel, so conv(x - 0.5) = conv(x) - 0.5 * (sum of the kernel's weights), and the images are not passed over again.
+        first = self.cnn[0]
+        centred_bias = first.bias - 0.5 * first.weight.sum(dim=(1, 2, 3))
+        features = F.conv2d(observations, first.weight, centred_bias, stride=first.stride)
+        return self.cnn[1:](features)
 
 
 class MlpEncoder(BaseFeaturesExtractor):

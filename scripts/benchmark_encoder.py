@@ -1,0 +1,98 @@
+"""Milliseconds of the image encoder's forward and backward pass on a batch of preprocessed frames.
+
+Compares, in one run and on one device, with the two taking turns in ``--rounds`` rounds (median reported):
+
+- the baseline: the images centred in a pass of their own (``images - 0.5``), then the encoder's layers;
+- ``ConvEncoder.forward``, which folds the centring into the first convolution's bias and so makes no such pass.
+
+Both compute the same function; the script checks the features and the gradients. The backward pass gives gradients
+to the weights only, as in training (the images need none). Default shape: the pixel cartpole runs of
+docs/benchmarks.md (16 sequences of 16 steps, 3 stacked 64×64 RGB frames, CNN depth 16).
+
+Usage::
+
+    python scripts/benchmark_encoder.py
+    python scripts/benchmark_encoder.py --frames 2500 --channels 3 --cnn-depth 32 --threads 2
+"""
+
+import argparse
+import time
+from collections.abc import Callable
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+
+from sb3_dbd.torch_layers import ConvEncoder
+
+
+def centred_then_layers(encoder: ConvEncoder, images: th.Tensor) -> th.Tensor:
+    """The baseline: one pass over the images to centre them, then every layer of ``encoder.cnn``."""
+    features = images - 0.5
+    for layer in encoder.cnn:
+        features = layer(features)
+    return features
+
+
+def median_ms(function: Callable[[], None], repeats: int) -> float:
+    function()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        function()
+        times.append(time.perf_counter() - start)
+    return 1e3 * float(np.median(times))
+
+
+def check_same_function(encoder: ConvEncoder, images: th.Tensor) -> None:
+    ours, baseline = encoder(images), centred_then_layers(encoder, images)
+    grads = th.autograd.grad(ours.sum(), list(encoder.parameters()))
+    baseline_grads = th.autograd.grad(baseline.sum(), list(encoder.parameters()))
+    scale = baseline.abs().max().item()
+    if not th.allclose(ours, baseline, rtol=1e-4, atol=1e-5 * scale):
+        raise RuntimeError("ConvEncoder.forward does not equal the centred images' encoding")
+    for grad, baseline_grad in zip(grads, baseline_grads, strict=True):
+        if not th.allclose(grad, baseline_grad, rtol=1e-3, atol=1e-4 * baseline_grad.abs().max().item()):
+            raise RuntimeError("ConvEncoder.forward's gradients differ from the centred images' encoding")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--frames", type=int, default=256, help="frames per batch (batch size × sequence length)")
+    parser.add_argument("--channels", type=int, default=9, help="image channels (3 per stacked RGB frame)")
+    parser.add_argument("--cnn-depth", type=int, default=16)
+    parser.add_argument("--repeats", type=int, default=5, help="timed calls per round")
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=th.get_num_threads())
+    args = parser.parse_args()
+
+    th.set_num_threads(args.threads)
+    th.manual_seed(0)
+    space = spaces.Box(0, 255, (args.channels, 64, 64), np.uint8)
+    encoder = ConvEncoder(space, cnn_depth=args.cnn_depth)
+    shape = (args.frames, args.channels, 64, 64)
+    print(f"CPU, {th.get_num_threads()} threads; torch {th.__version__}; images {shape}, CNN depth {args.cnn_depth}")
+    print(f"{'layout':<15} {'baseline ms':>12} {'ConvEncoder ms':>15} {'speed-up':>9}")
+    for channels_last in (False, True):
+        layout = th.channels_last if channels_last else th.contiguous_format
+        encoder = encoder.to(memory_format=layout)
+        images = th.rand(shape).contiguous(memory_format=layout)
+        check_same_function(encoder, images)
+
+        def baseline(encoder=encoder, images=images) -> None:
+            centred_then_layers(encoder, images).sum().backward()
+
+        def ours(encoder=encoder, images=images) -> None:
+            encoder(images).sum().backward()
+
+        times: dict[str, list[float]] = {"baseline": [], "ours": []}
+        for _ in range(args.rounds):
+            times["baseline"].append(median_ms(baseline, args.repeats))
+            times["ours"].append(median_ms(ours, args.repeats))
+        base, fast = (float(np.median(times[name])) for name in ("baseline", "ours"))
+        name = "channels_last" if channels_last else "contiguous"
+        print(f"{name:<15} {base:>12.1f} {fast:>15.1f} {base / fast:>8.2f}x", flush=True)
+
+
+if __name__ == "__main__":
+    main()
