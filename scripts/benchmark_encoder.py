@@ -5,8 +5,10 @@ Compares, in one run and on one device, with the two taking turns in ``--rounds`
 - the baseline: the images centred in a pass of their own (``images - 0.5``), then the encoder's layers;
 - ``ConvEncoder.forward``, which folds the centring into the first convolution's bias and so makes no such pass.
 
-Both compute the same function; the script checks the features and the gradients. The backward pass gives gradients
-to the weights only, as in training (the images need none). Default shape: the pixel cartpole runs of
+Both compute the same function; the script checks the features. The fold moves the centring of the first
+convolution's weight gradient after the sum over positions, which rounds differently: the table gives the largest
+error of that gradient, by each path in float32, relative to the exact one (the baseline in float64). The backward
+pass gives gradients to the weights only, as in training (the images need none). Default shape: the pixel cartpole runs of
 docs/benchmarks.md (16 sequences of 16 steps, 3 stacked 64×64 RGB frames, CNN depth 16).
 
 Usage::
@@ -16,6 +18,7 @@ Usage::
 """
 
 import argparse
+import copy
 import time
 from collections.abc import Callable
 
@@ -44,16 +47,22 @@ def median_ms(function: Callable[[], None], repeats: int) -> float:
     return 1e3 * float(np.median(times))
 
 
-def check_same_function(encoder: ConvEncoder, images: th.Tensor) -> None:
+def gradient_errors(encoder: ConvEncoder, images: th.Tensor) -> tuple[float, float]:
+    """
+    Largest error of the first convolution's weight gradient, computed by ``ConvEncoder.forward`` and by the baseline
+    in the encoder's precision, relative to the largest entry of the exact gradient (the baseline in float64).
+    Every other gradient is the same computation in both. Raises if the features differ.
+    """
+    exact = copy.deepcopy(encoder).double()
+    exact_grad = th.autograd.grad(centred_then_layers(exact, images.double()).sum(), exact.cnn[0].weight)[0]
     ours, baseline = encoder(images), centred_then_layers(encoder, images)
-    grads = th.autograd.grad(ours.sum(), list(encoder.parameters()))
-    baseline_grads = th.autograd.grad(baseline.sum(), list(encoder.parameters()))
-    scale = baseline.abs().max().item()
-    if not th.allclose(ours, baseline, rtol=1e-4, atol=1e-5 * scale):
+    if not th.allclose(ours, baseline, rtol=1e-4, atol=1e-5 * baseline.abs().max().item()):
         raise RuntimeError("ConvEncoder.forward does not equal the centred images' encoding")
-    for grad, baseline_grad in zip(grads, baseline_grads, strict=True):
-        if not th.allclose(grad, baseline_grad, rtol=1e-3, atol=1e-4 * baseline_grad.abs().max().item()):
-            raise RuntimeError("ConvEncoder.forward's gradients differ from the centred images' encoding")
+    errors = []
+    for features in (ours, baseline):
+        grad = th.autograd.grad(features.sum(), encoder.cnn[0].weight)[0]
+        errors.append(((grad.double() - exact_grad).abs().max() / exact_grad.abs().max()).item())
+    return errors[0], errors[1]
 
 
 def main() -> None:
@@ -72,12 +81,12 @@ def main() -> None:
     encoder = ConvEncoder(space, cnn_depth=args.cnn_depth)
     shape = (args.frames, args.channels, 64, 64)
     print(f"CPU, {th.get_num_threads()} threads; torch {th.__version__}; images {shape}, CNN depth {args.cnn_depth}")
-    print(f"{'layout':<15} {'baseline ms':>12} {'ConvEncoder ms':>15} {'speed-up':>9}")
+    print(f"{'layout':<15} {'baseline ms':>12} {'ConvEncoder ms':>15} {'speed-up':>9} {'conv1 grad error ours / base':>30}")
     for channels_last in (False, True):
         layout = th.channels_last if channels_last else th.contiguous_format
         encoder = encoder.to(memory_format=layout)
         images = th.rand(shape).contiguous(memory_format=layout)
-        check_same_function(encoder, images)
+        ours_error, baseline_error = gradient_errors(encoder, images)
 
         def baseline(encoder=encoder, images=images) -> None:
             centred_then_layers(encoder, images).sum().backward()
@@ -91,7 +100,8 @@ def main() -> None:
             times["ours"].append(median_ms(ours, args.repeats))
         base, fast = (float(np.median(times[name])) for name in ("baseline", "ours"))
         name = "channels_last" if channels_last else "contiguous"
-        print(f"{name:<15} {base:>12.1f} {fast:>15.1f} {base / fast:>8.2f}x", flush=True)
+        errors = f"{ours_error:.1e} / {baseline_error:.1e}"
+        print(f"{name:<15} {base:>12.1f} {fast:>15.1f} {base / fast:>8.2f}x {errors:>30}", flush=True)
 
 
 if __name__ == "__main__":
