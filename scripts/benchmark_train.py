@@ -6,8 +6,9 @@ Measures, in one run and on one device:
 - one full gradient step (``DBD._gradient_step``: world-model losses incl. bisimulation, actor, critic, three
   optimizer steps) at Dreamer-v1 size (batch 50 × length 50, horizon 15, 64×64×3, deter 200, stoch 30) and at the
   small CPU size of ``zoo_configs``, and at the size of the pixel cartpole learning checks (``pixel-check``: batch
-  16 × 16, horizon 15, 3 stacked frames, CNN depth 16); FLOPs of the step are counted with
-  ``torch.utils.flop_counter`` (on the eager float32 step; every variant does the same arithmetic);
+  16 × 16, horizon 15, 3 stacked frames, CNN depth 16; ``pixel-check-wide``: the same with a 128-unit RSSM and
+  heads); FLOPs of the step are counted with ``torch.utils.flop_counter`` (on the eager float32 step; every variant
+  does the same arithmetic);
 - each speed option (``precision``, ``channels_last``, ``torch_compile``) next to the plain float32 step of the same
   size, as a speed-up: the variants take turns in ``--rounds`` rounds and the median is reported, so that changes in
   the machine's load hit all of them alike. ``first s`` is the time of the first two steps, which includes compiling.
@@ -44,6 +45,16 @@ SIZES = {
         n_channels=9,
         policy_kwargs=dict(
             deter_size=64, stoch_size=16, rssm_hidden_size=64, hidden_size=64, cnn_depth=16, use_continuation=False
+        ),
+    ),
+    # The same with the wider RSSM and heads of the 2026-12-16 (night) runs.
+    "pixel-check-wide": dict(
+        batch_size=16,
+        sequence_length=16,
+        imagination_horizon=15,
+        n_channels=9,
+        policy_kwargs=dict(
+            deter_size=128, stoch_size=24, rssm_hidden_size=128, hidden_size=128, cnn_depth=16, use_continuation=False
         ),
     ),
 }
@@ -150,7 +161,7 @@ def main() -> None:
     print(f"baseline: fp32 2048x2048 matmul = {peak:.1f} GFLOP/s (% of matmul below); each variant against float32")
     if any(VARIANTS[v].get("precision") == "bfloat16" for v in args.variants):
         print(f"          bf16 2048x2048 matmul = {matmul_gflops(device, th.bfloat16):.1f} GFLOP/s")
-    header = f"{'size':<12} {'algo':<8} {'variant':<31} {'first s':>8} {'s/step':>8} {'steps/s':>8} {'speed-up':>9}"
+    header = f"{'size':<16} {'algo':<8} {'variant':<31} {'first s':>8} {'s/step':>8} {'steps/s':>8} {'speed-up':>9}"
     print(f"{header} {'GFLOP/step':>11} {'GFLOP/s':>8} {'% of matmul':>12}")
     for size_name in args.sizes:
         for algo_name in args.algos:
@@ -163,7 +174,7 @@ def main() -> None:
             for variant in variants:
                 achieved = flops / seconds[variant] / 1e9
                 print(
-                    f"{size_name:<12} {algo_name:<8} {variant:<31} {first[variant]:>8.1f} {seconds[variant]:>8.3f} "
+                    f"{size_name:<16} {algo_name:<8} {variant:<31} {first[variant]:>8.1f} {seconds[variant]:>8.3f} "
                     f"{1 / seconds[variant]:>8.2f} {seconds['float32'] / seconds[variant]:>8.2f}x {flops / 1e9:>11.1f} "
                     f"{achieved:>8.1f} {100 * achieved / peak:>11.1f}%",
                     flush=True,
