@@ -5,9 +5,11 @@ space by a factor (``--scales``; 1 is the policy as it is, 0 the policy that nev
 uniformly random policy shrunk by the same factors as the baseline. The model's latent is given the action that was
 taken, so its filter stays consistent with what the env saw.
 
-If shrinking the pushes lifts the return toward that of the zero action, the policy pushes in the right direction
-but too hard; if it does not, the pushes are wrong in direction. On cartpole-balance the zero action keeps the pole up
-longer than random pushes do, so this tells which of the two a policy below the zero action's return suffers from.
+Compare each row with the random policy's row of the same push size (the ``push`` columns). A policy that pushes
+the right way beats random pushes of its size, and one that only pushes too hard gains when shrunk beyond what the
+random policy gains. A policy no better than random pushes of its size has not learned which way to push. On
+cartpole-balance the zero action keeps the pole up longer than random pushes do, so this tells which of the two a
+policy below the zero action's return suffers from.
 
 Usage::
 
