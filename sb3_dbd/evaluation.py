@@ -19,6 +19,7 @@ from typing import Any, NamedTuple
 import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.preprocessing import is_image_space, is_image_space_channels_first
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_dbd.metrics import linear_probe_r2, order_distance, rank_correlation
@@ -88,6 +89,26 @@ class _Step(NamedTuple):
     infos: list[dict[str, Any]]  # info dicts that describe the current observations (reset or step infos)
     rewards: np.ndarray  # [n_envs]
     dones: np.ndarray  # [n_envs]
+
+
+def frames_stacked(model_space: gym.Space, env_space: gym.Space) -> int:
+    """
+    :return: How many of the env's observations the model takes at once (``VecFrameStack`` on the channel axis, as
+        rl_zoo3's ``frame_stack`` and ``scripts/benchmark_learning.py --frame-stack`` stack them): the ratio of the
+        channels of the model's images to those of the env's, 1 for vector observations.
+    """
+    if not is_image_space(env_space, check_channels=False):
+        return 1
+
+    def channels(space: gym.Space) -> int:
+        return space.shape[0] if is_image_space_channels_first(space) else space.shape[-1]
+
+    model_channels, env_channels = channels(model_space), channels(env_space)
+    if model_channels % env_channels:
+        raise ValueError(
+            f"The model takes images of shape {model_space.shape}, which are not a stack of the env's {env_space.shape}"
+        )
+    return model_channels // env_channels
 
 
 def latent_features(state: tuple[np.ndarray, ...], feature: str = "stoch") -> np.ndarray:

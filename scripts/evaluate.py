@@ -2,24 +2,29 @@
 
 Usage::
 
-    python scripts/evaluate.py MODEL.zip [--env ENV_ID] [-n 100] [--seed 0] [--out results.json]
+    python scripts/evaluate.py MODEL.zip [--env ENV_ID] [--env-kwargs "{'action_repeat': 8}"] [-n 100] [--seed 0]
+        [--out results.json]
 
 The env defaults to the held-out (``-video-test-``) counterpart of the env the model was trained on, read from
 ``run.json`` (written by ``python -m sb3_dbd.zoo train``) or rl_zoo3's ``args.yml`` next to the model. Actions are
-deterministic (posterior mean and actor mode) unless ``--stochastic``. The discounted return uses the model's
+deterministic (posterior mean and actor mode) unless ``--stochastic``. Frames are stacked as the model was
+trained on them (rl_zoo3's ``frame_stack``, ``scripts/benchmark_learning.py --frame-stack``), found from its image
+channels. The discounted return uses the model's
 ``gamma`` unless ``--gamma`` is given; it is the evaluation metric of the DBD paper (100 episodes).
 
 The JSON (default: ``evaluation_<env>.json`` next to the model) holds the settings, ``discounted_return`` and
-``return`` as ``{"mean", "std"}`` (std with ``ddof=0``), ``ep_length``, and the per-episode values.
+``return`` as ``{"mean", "std"}`` (std with ``ddof=0``), ``ep_length``, ``frame_stack``, and the per-episode values.
 """
 
 from __future__ import annotations
 
 import argparse
+import ast
 import json
 import sys
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import yaml
 
@@ -29,10 +34,10 @@ except ImportError:  # running from a checkout without the package installed
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     import sb3_dbd  # noqa: F401
 from stable_baselines3.common.env_util import make_vec_env
-from stable_baselines3.common.vec_env import VecEnv, VecNormalize
+from stable_baselines3.common.vec_env import VecEnv, VecFrameStack, VecNormalize
 
 from sb3_dbd import DBD, Dreamer
-from sb3_dbd.evaluation import evaluate_returns, heldout_env_id
+from sb3_dbd.evaluation import evaluate_returns, frames_stacked, heldout_env_id
 
 ALGOS = {"dbd": DBD, "dreamer": Dreamer, "hybrid": Dreamer}
 
@@ -41,6 +46,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("model", type=Path, help="path of the saved model (.zip)")
     parser.add_argument("--env", default=None, help="env id (default: held-out counterpart of the training env)")
+    parser.add_argument(
+        "--env-kwargs", type=ast.literal_eval, default={}, help="gym.make arguments, a dict literal (e.g. action_repeat)"
+    )
     parser.add_argument("--algo", default=None, choices=sorted(ALGOS), help="algorithm (default: from run.json, else dbd)")
     parser.add_argument("-n", "--n-episodes", type=int, default=100, help="number of episodes (default 100)")
     parser.add_argument("--n-envs", type=int, default=1, help="parallel evaluation envs")
@@ -66,13 +74,17 @@ def training_info(model_path: Path) -> dict:
     return {}
 
 
-def make_env(env_id: str, n_envs: int, seed: int, model_path: Path) -> VecEnv:
-    env = make_vec_env(env_id, n_envs=n_envs, seed=seed)
+def make_env(
+    env_id: str, n_envs: int, seed: int, model_path: Path, model_space: gym.Space, env_kwargs: dict | None = None
+) -> VecEnv:
+    """The evaluation env: normalised with the run's saved statistics if any, then frames stacked as the model takes them."""
+    env = make_vec_env(env_id, n_envs=n_envs, seed=seed, env_kwargs=env_kwargs)
     for stats in sorted(model_path.parent.glob("*/vecnormalize.pkl")):  # rl_zoo3 saves it for normalize: true
         env = VecNormalize.load(str(stats), env)
         env.training, env.norm_reward = False, False
         break
-    return env
+    frame_stack = frames_stacked(model_space, env.observation_space)
+    return VecFrameStack(env, frame_stack) if frame_stack > 1 else env
 
 
 def summary(values: np.ndarray) -> dict[str, float]:
@@ -91,7 +103,8 @@ def main(argv: list[str] | None = None) -> dict:
         env_id = heldout_env_id(info["env_id"])
     algo = args.algo or (info.get("algo") if info.get("algo") in ALGOS else "dbd")
     model = ALGOS[algo].load(args.model, device=args.device)
-    env = make_env(env_id, args.n_envs, args.seed, args.model)
+    env = make_env(env_id, args.n_envs, args.seed, args.model, model.observation_space, args.env_kwargs)
+    frame_stack = env.stacked_obs.n_stack if isinstance(env, VecFrameStack) else 1
     gamma = float(model.gamma if args.gamma is None else args.gamma)
     results = evaluate_returns(model, env, args.n_episodes, gamma=gamma, deterministic=not args.stochastic)
     env.close()
@@ -100,6 +113,8 @@ def main(argv: list[str] | None = None) -> dict:
         "algo": algo,
         "train_env_id": info.get("env_id"),
         "env_id": env_id,
+        "env_kwargs": args.env_kwargs,
+        "frame_stack": frame_stack,
         "n_episodes": len(results.returns),
         "deterministic": not args.stochastic,
         "seed": args.seed,

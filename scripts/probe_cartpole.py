@@ -31,12 +31,11 @@ import pathlib
 import gymnasium as gym
 import numpy as np
 import torch as th
-from stable_baselines3.common.preprocessing import is_image_space, is_image_space_channels_first
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecFrameStack
 
 import sb3_dbd  # noqa: F401  (registers the pixel env ids)
 from sb3_dbd import DBD, Dreamer
-from sb3_dbd.evaluation import collect_latents
+from sb3_dbd.evaluation import collect_latents, frames_stacked
 from sb3_dbd.metrics import linear_probe_r2
 
 UPRIGHT_COS = 0.7  # cos θ above which a state counts as near upright (|θ| < 45.6°)
@@ -104,25 +103,6 @@ def probe_table(latents: np.ndarray, states: np.ndarray) -> tuple[dict[str, tupl
 
     every = np.ones(len(latents), dtype=bool)
     return {name: (r2(values, every), r2(values, upright)) for name, values in quantities.items()}, int(upright.sum())
-
-
-def frames_stacked(model_space: gym.Space, env_space: gym.Space) -> int:
-    """
-    :return: How many of the env's observations the model takes at once (``VecFrameStack`` on the channel axis):
-        the ratio of the channels of the model's images to those of the env's, 1 for vector observations.
-    """
-    if not is_image_space(env_space, check_channels=False):
-        return 1
-
-    def channels(space: gym.Space) -> int:
-        return space.shape[0] if is_image_space_channels_first(space) else space.shape[-1]
-
-    model_channels, env_channels = channels(model_space), channels(env_space)
-    if model_channels % env_channels:
-        raise ValueError(
-            f"The model takes images of shape {model_space.shape}, which are not a stack of the env's {env_space.shape}"
-        )
-    return model_channels // env_channels
 
 
 def make_probe_env(env_id: str, env_kwargs: dict, model_space: gym.Space, seed: int) -> VecEnv:

@@ -17,7 +17,14 @@ from stable_baselines3.common.vec_env import VecFrameStack
 from conftest import TINY_ALGO_KWARGS
 from sb3_dbd import DBD
 from sb3_dbd.callbacks import HeldOutEvalCallback, _mirror_wrappers, ProgressCSVCallback, training_env_id, training_env_kwargs
-from sb3_dbd.evaluation import collect_latents, evaluate, evaluate_returns, heldout_env_id, representation_metrics
+from sb3_dbd.evaluation import (
+    collect_latents,
+    evaluate,
+    evaluate_returns,
+    frames_stacked,
+    heldout_env_id,
+    representation_metrics,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 EPISODE_LENGTH = 7
@@ -206,6 +213,16 @@ def test_heldout_callback_needs_a_counterpart():
         model.learn(10, callback=HeldOutEvalCallback(verbose=0))
 
 
+def test_frames_stacked_from_the_model_channels():
+    image = spaces.Box(0, 255, (64, 64, 3), np.uint8)
+    stacked = spaces.Box(0, 255, (9, 64, 64), np.uint8)  # three frames, transposed as SB3 stores them
+    assert frames_stacked(stacked, image) == 3
+    assert frames_stacked(spaces.Box(0, 255, (3, 64, 64), np.uint8), image) == 1
+    assert frames_stacked(spaces.Box(-1, 1, (5,)), spaces.Box(-1, 1, (5,))) == 1
+    with pytest.raises(ValueError, match="not a stack"):
+        frames_stacked(spaces.Box(0, 255, (4, 64, 64), np.uint8), image)
+
+
 def test_evaluate_script_writes_json(tmp_path, monkeypatch, capsys):
     env = gym.make("sb3_dbd/cartpole-balance-video-train-v0", max_episode_steps=20)
     model = DBD("CnnPolicy", env, seed=0, **TINY_ALGO_KWARGS)
@@ -237,3 +254,18 @@ def test_evaluate_script_default_env_is_heldout(tmp_path):
     info = evaluate_script.training_info(tmp_path / "model.zip")
     assert heldout_env_id(info["env_id"]) == "sb3_dbd/walker-walk-video-test-v0"
     assert evaluate_script.training_info(tmp_path / "sub" / "nothing" / "model.zip") == {}
+
+
+def test_evaluate_script_stacks_frames_and_passes_env_kwargs(tmp_path, monkeypatch):
+    """A model trained on 2 stacked frames is evaluated on 2 stacked frames, in the env made with ``--env-kwargs``."""
+    env = VecFrameStack(make_vec_env(PIXEL_TEST_ID, n_envs=1, env_kwargs=dict(max_episode_steps=10)), 2)
+    model_path = tmp_path / "model.zip"
+    DBD("CnnPolicy", env, seed=0, **TINY_ALGO_KWARGS).save(model_path)
+    argv = ["evaluate.py", str(model_path), "-n", "2", "--env", PIXEL_TEST_ID]
+    monkeypatch.setattr(sys, "argv", [*argv, "--env-kwargs", "{'max_episode_steps': 10, 'action_repeat': 8}"])
+    runpy.run_path(str(REPO / "scripts" / "evaluate.py"), run_name="__main__")
+    report = json.loads((tmp_path / "evaluation_sb3_dbd-cartpole-balance-video-test-v0.json").read_text())
+    assert report["frame_stack"] == 2 and report["env_kwargs"] == {"max_episode_steps": 10, "action_repeat": 8}
+    assert report["ep_length"]["mean"] == 10
+    # At most 1 per physics step: above 2 per agent step the action repeat was 8, not the default 2.
+    assert 20 < min(report["returns"]) <= 80 + 1e-6

@@ -93,16 +93,6 @@ def test_state_vector_observations_give_the_physical_state(probe):
         probe["StateFromObservation"](gym.make("Pendulum-v1"))
 
 
-def test_frames_stacked_from_the_model_channels(probe):
-    image = spaces.Box(0, 255, (64, 64, 3), np.uint8)
-    stacked = spaces.Box(0, 255, (9, 64, 64), np.uint8)  # three frames, transposed as SB3 stores them
-    assert probe["frames_stacked"](stacked, image) == 3
-    assert probe["frames_stacked"](spaces.Box(0, 255, (3, 64, 64), np.uint8), image) == 1
-    assert probe["frames_stacked"](spaces.Box(-1, 1, (5,)), spaces.Box(-1, 1, (5,))) == 1
-    with pytest.raises(ValueError, match="not a stack"):
-        probe["frames_stacked"](spaces.Box(0, 255, (4, 64, 64), np.uint8), image)
-
-
 def test_script_stacks_frames_as_the_model_was_trained(tmp_path, monkeypatch, capsys):
     env = VecFrameStack(DummyVecEnv([lambda: gym.make(PIXEL_ID, max_episode_steps=20)]), 2)
     DBD("CnnPolicy", env, seed=0, **TINY_ALGO_KWARGS).save(tmp_path / "model.zip")
