@@ -19,13 +19,12 @@ Usage::
 
 import argparse
 import copy
-import time
-from collections.abc import Callable
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
 
+from benchmark_timing import median_ms, take_turns
 from sb3_dbd.torch_layers import ConvEncoder
 
 
@@ -35,16 +34,6 @@ def centred_then_layers(encoder: ConvEncoder, images: th.Tensor) -> th.Tensor:
     for layer in encoder.cnn:
         features = layer(features)
     return features
-
-
-def median_ms(function: Callable[[], None], repeats: int) -> float:
-    function()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        function()
-        times.append(time.perf_counter() - start)
-    return 1e3 * float(np.median(times))
 
 
 def gradient_errors(encoder: ConvEncoder, images: th.Tensor) -> tuple[float, float]:
@@ -94,11 +83,11 @@ def main() -> None:
         def ours(encoder=encoder, images=images) -> None:
             encoder(images).sum().backward()
 
-        times: dict[str, list[float]] = {"baseline": [], "ours": []}
-        for _ in range(args.rounds):
-            times["baseline"].append(median_ms(baseline, args.repeats))
-            times["ours"].append(median_ms(ours, args.repeats))
-        base, fast = (float(np.median(times[name])) for name in ("baseline", "ours"))
+        medians = take_turns(
+            {"baseline": lambda: median_ms(baseline, args.repeats), "ours": lambda: median_ms(ours, args.repeats)},
+            args.rounds,
+        )
+        base, fast = medians["baseline"], medians["ours"]
         name = "channels_last" if channels_last else "contiguous"
         errors = f"{ours_error:.1e} / {baseline_error:.1e}"
         print(f"{name:<15} {base:>12.1f} {fast:>15.1f} {base / fast:>8.2f}x {errors:>30}", flush=True)

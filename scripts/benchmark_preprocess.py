@@ -17,25 +17,13 @@ Usage::
 """
 
 import argparse
-import time
-from collections.abc import Callable
 
-import numpy as np
 import torch as th
 from stable_baselines3.common.envs import FakeImageEnv
 from stable_baselines3.common.preprocessing import preprocess_obs
 
+from benchmark_timing import median_ms, take_turns
 from sb3_dbd import DBD
-
-
-def median_ms(function: Callable[[], th.Tensor], repeats: int) -> float:
-    function()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        function()
-        times.append(time.perf_counter() - start)
-    return 1e3 * float(np.median(times))
 
 
 def main() -> None:
@@ -67,11 +55,11 @@ def main() -> None:
 
         if not th.equal(baseline(), ours()):
             raise RuntimeError("DBDPolicy.preprocess changed the values of SB3's preprocess_obs")
-        times: dict[str, list[float]] = {"baseline": [], "ours": []}
-        for _ in range(args.rounds):
-            times["baseline"].append(median_ms(baseline, args.repeats))
-            times["ours"].append(median_ms(ours, args.repeats))
-        base, fast = (float(np.median(times[name])) for name in ("baseline", "ours"))
+        medians = take_turns(
+            {"baseline": lambda: median_ms(baseline, args.repeats), "ours": lambda: median_ms(ours, args.repeats)},
+            args.rounds,
+        )
+        base, fast = medians["baseline"], medians["ours"]
         name = "channels_last" if channels_last else "contiguous"
         print(f"{name:<15} {base:>12.1f} {fast:>24.1f} {base / fast:>8.2f}x", flush=True)
 

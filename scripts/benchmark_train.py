@@ -21,12 +21,14 @@ Usage::
 
 import argparse
 import time
+from functools import partial
 
 import numpy as np
 import torch as th
 from stable_baselines3.common.envs import FakeImageEnv
 from torch.utils.flop_counter import FlopCounterMode
 
+from benchmark_timing import take_turns
 from sb3_dbd import DBD, Dreamer
 
 SIZES = {
@@ -47,17 +49,14 @@ SIZES = {
             deter_size=64, stoch_size=16, rssm_hidden_size=64, hidden_size=64, cnn_depth=16, use_continuation=False
         ),
     ),
-    # The same with the wider RSSM and heads of the 2026-12-16 (night) runs.
-    "pixel-check-wide": dict(
-        batch_size=16,
-        sequence_length=16,
-        imagination_horizon=15,
-        n_channels=9,
-        policy_kwargs=dict(
-            deter_size=128, stoch_size=24, rssm_hidden_size=128, hidden_size=128, cnn_depth=16, use_continuation=False
-        ),
-    ),
 }
+# The pixel checks with the wider RSSM and heads of the 2026-12-16 (night) runs.
+SIZES["pixel-check-wide"] = dict(
+    SIZES["pixel-check"],
+    policy_kwargs=dict(
+        SIZES["pixel-check"]["policy_kwargs"], deter_size=128, stoch_size=24, rssm_hidden_size=128, hidden_size=128
+    ),
+)
 
 
 def synchronize(device: th.device) -> None:
@@ -132,18 +131,6 @@ def seconds_per_step(model: DBD, steps: int) -> float:
     return (time.perf_counter() - start) / steps
 
 
-def compare(models: dict[str, DBD], steps: int, rounds: int) -> dict[str, float]:
-    """
-    Median seconds per step of each model over ``rounds`` rounds of ``steps`` steps, the models taking turns within
-    each round, so that a change in the machine's load affects every variant alike.
-    """
-    times: dict[str, list[float]] = {name: [] for name in models}
-    for _ in range(rounds):
-        for name, model in models.items():
-            times[name].append(seconds_per_step(model, steps))
-    return {name: float(np.median(values)) for name, values in times.items()}
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", nargs="+", default=list(SIZES), choices=list(SIZES))
@@ -170,7 +157,7 @@ def main() -> None:
             models = {v: filled_model(algo, SIZES[size_name], args.device, **VARIANTS[v]) for v in variants}
             first = {v: warm_up(model) for v, model in models.items()}
             flops = step_flops(models["float32"])
-            seconds = compare(models, args.steps, args.rounds)
+            seconds = take_turns({v: partial(seconds_per_step, model, args.steps) for v, model in models.items()}, args.rounds)
             for variant in variants:
                 achieved = flops / seconds[variant] / 1e9
                 print(
