@@ -1,5 +1,7 @@
 """Encoders, decoders and MLP heads of the world model and the behaviour networks (Dreamer-v1 shapes)."""
 
+from itertools import islice
+
 import gymnasium as gym
 import torch as th
 from gymnasium import spaces
@@ -69,7 +71,9 @@ class ConvEncoder(BaseFeaturesExtractor):
         first = self.cnn[0]
         centred_bias = first.bias - 0.5 * first.weight.sum(dim=(1, 2, 3))
         features = F.conv2d(observations, first.weight, centred_bias, stride=first.stride)
-        return self.cnn[1:](features)
+        for layer in islice(self.cnn, 1, None):  # the other layers, without building a sliced Sequential per call
+            features = layer(features)
+        return features
 
 
 class MlpEncoder(BaseFeaturesExtractor):
