@@ -60,7 +60,7 @@ def run_episodes(
     if env.num_envs != 1:
         raise ValueError(f"run_episodes takes a single env, got {env.num_envs}")
     space = env.action_space
-    half_range = (space.high - space.low) / 2
+    centre, half_range = (space.high + space.low) / 2, (space.high - space.low) / 2
     rng = np.random.default_rng(seed)
     returns, pushes = [], []
     for _ in range(n_episodes):
@@ -73,7 +73,7 @@ def run_episodes(
             action = shrink(action, space, scale)
             if model is not None:  # the latent carries the action taken
                 state = (*state[:2], model.policy.scale_action(action).astype(np.float32))
-            pushes.append(float(np.mean(np.abs(action - (space.high + space.low) / 2) / half_range)))
+            pushes.append(float(np.mean(np.abs(action - centre) / half_range)))
             observation, reward, dones, _ = env.step(action)
             total += float(reward[0])
             episode_start, done = dones, bool(dones[0])
