@@ -8,6 +8,7 @@ so the RSSM latent is filtered along each episode exactly as during training and
 - :func:`collect_latents`: latents of the visited observations, aligned with the ground-truth ``info["state"]``.
 - :func:`evaluate`: both at once (used by :class:`~sb3_dbd.callbacks.HeldOutEvalCallback`).
 - :func:`representation_metrics`: ``rank_correlation``, ``order_distance`` and ``linear_probe_r2`` on a subsample.
+- :func:`frames_stacked` / :func:`stack_frames_as_trained`: the env's frames stacked as a saved model takes them.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.preprocessing import is_image_space, is_image_space_channels_first
-from stable_baselines3.common.vec_env import VecEnv
+from stable_baselines3.common.vec_env import VecEnv, VecFrameStack
 
 from sb3_dbd.metrics import linear_probe_r2, order_distance, rank_correlation
 
@@ -30,9 +31,11 @@ __all__ = [
     "collect_latents",
     "evaluate",
     "evaluate_returns",
+    "frames_stacked",
     "heldout_env_id",
     "latent_features",
     "representation_metrics",
+    "stack_frames_as_trained",
 ]
 
 #: ``"stoch"``: the posterior stochastic latent ``s_t``; ``"full"``: the model state ``[s_t, h_t]``.
@@ -109,6 +112,24 @@ def frames_stacked(model_space: gym.Space, env_space: gym.Space) -> int:
             f"The model takes images of shape {model_space.shape}, which are not a stack of the env's {env_space.shape}"
         )
     return model_channels // env_channels
+
+
+def stack_frames_as_trained(env: VecEnv, model_space: gym.Space, frame_stack: int | None = None) -> VecEnv:
+    """
+    The env with its frames stacked as the model takes them (:func:`frames_stacked`), unchanged where it takes one.
+
+    :param env: The env to act in, as the model's training env was before ``VecFrameStack``.
+    :param model_space: The model's ``observation_space``.
+    :param frame_stack: The number of frames the caller expects the model to take; ``None`` to find it from the
+        model. A number the model does not take raises ``ValueError``, which names the number it does take.
+    """
+    n_stack = frames_stacked(model_space, env.observation_space)
+    if frame_stack is not None and frame_stack != n_stack:
+        raise ValueError(
+            f"The model takes {n_stack} stacked frame(s) (images of shape {model_space.shape} from the env's "
+            f"{env.observation_space.shape}), not {frame_stack}: pass {n_stack} or leave the frame stack out"
+        )
+    return VecFrameStack(env, n_stack) if n_stack > 1 else env
 
 
 def latent_features(state: tuple[np.ndarray, ...], feature: str = "stoch") -> np.ndarray:

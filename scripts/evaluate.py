@@ -37,7 +37,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecEnv, VecFrameStack, VecNormalize
 
 from sb3_dbd import DBD, Dreamer
-from sb3_dbd.evaluation import evaluate_returns, frames_stacked, heldout_env_id
+from sb3_dbd.evaluation import evaluate_returns, heldout_env_id, stack_frames_as_trained
 
 ALGOS = {"dbd": DBD, "dreamer": Dreamer, "hybrid": Dreamer}
 
@@ -83,8 +83,7 @@ def make_env(
         env = VecNormalize.load(str(stats), env)
         env.training, env.norm_reward = False, False
         break
-    frame_stack = frames_stacked(model_space, env.observation_space)
-    return VecFrameStack(env, frame_stack) if frame_stack > 1 else env
+    return stack_frames_as_trained(env, model_space)
 
 
 def summary(values: np.ndarray) -> dict[str, float]:

@@ -8,8 +8,9 @@ reward spread (the error of predicting the average reward everywhere) and the pr
 relative to random pairs of states. Where the open-loop error reaches the spread, imagination knows no more about the
 reward than a constant does. The second line gives the posterior's latent signal-to-noise ratio
 (:func:`sb3_dbd.open_loop.latent_signal_to_noise`). ``--prior-mean`` rolls forward the prior's means instead of its
-samples, which separates the error of the prior's mean prediction from the noise of its samples; ``--frame-stack N``
-stacks frames as a model trained with ``VecFrameStack`` (``benchmark_learning.py --frame-stack``) takes them.
+samples, which separates the error of the prior's mean prediction from the noise of its samples. Frames are stacked as
+the model was trained on them (``VecFrameStack``, ``benchmark_learning.py --frame-stack``), found from its image
+channels; ``--frame-stack N`` checks that number against the model.
 
 Usage::
 
@@ -29,10 +30,11 @@ import pathlib
 import numpy as np
 import torch as th
 from stable_baselines3.common.env_util import make_vec_env
-from stable_baselines3.common.vec_env import VecEnv, VecFrameStack
+from stable_baselines3.common.vec_env import VecEnv
 
 import sb3_dbd  # noqa: F401  (registers the pixel env ids)
 from sb3_dbd import DBD, Dreamer
+from sb3_dbd.evaluation import stack_frames_as_trained
 from sb3_dbd.open_loop import open_loop_error
 
 
@@ -75,7 +77,9 @@ def main() -> None:
     parser.add_argument("--context", type=int, default=5, help="observations filtered before the open-loop rollout")
     parser.add_argument("--horizon", type=int, help="open-loop steps (default: the model's imagination_horizon)")
     parser.add_argument(
-        "--frame-stack", type=int, default=1, help="stack the last N observations, as the model was trained (VecFrameStack)"
+        "--frame-stack",
+        type=int,
+        help="frames the model takes (VecFrameStack); found from the model's image channels, an error where it differs",
     )
     parser.add_argument(
         "--prior-mean",
@@ -89,11 +93,13 @@ def main() -> None:
         importlib.import_module(package)
     th.manual_seed(args.seed)
     np.random.seed(args.seed)
+    model = {"dbd": DBD, "dreamer": Dreamer}[args.algo].load(args.model, device="cpu")
     env = make_vec_env(args.env, n_envs=1, seed=args.seed, env_kwargs=args.env_kwargs)
-    if args.frame_stack > 1:
-        env = VecFrameStack(env, args.frame_stack)
-    algo_class = {"dbd": DBD, "dreamer": Dreamer}[args.algo]
-    model = algo_class.load(args.model, env=env, device="cpu")  # wraps env as training did (image transposition)
+    try:
+        env = stack_frames_as_trained(env, model.observation_space, args.frame_stack)
+    except ValueError as error:
+        parser.error(str(error))
+    model.set_env(env)  # wraps env as training did (image transposition)
     collecting_env = model.get_env()
     assert collecting_env is not None
     collecting_env.action_space.seed(args.seed)

@@ -14,7 +14,10 @@ policy below the zero action's return suffers from.
 Usage::
 
     python scripts/probe_action_scale.py runs/os/cartpole-balance/RUN/model.zip \\
-        --env sb3_dbd/cartpole-balance-video-test-v0 --env-kwargs "{'action_repeat': 8}" --frame-stack 3
+        --env sb3_dbd/cartpole-balance-video-test-v0 --env-kwargs "{'action_repeat': 8}"
+
+Frames are stacked as the model was trained on them (``benchmark_learning.py --frame-stack``), found from its image
+channels.
 """
 
 import argparse
@@ -26,10 +29,11 @@ import gymnasium as gym
 import numpy as np
 import torch as th
 from stable_baselines3.common.base_class import BaseAlgorithm
-from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecFrameStack
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 import sb3_dbd  # noqa: F401  (registers the pixel env ids)
 from sb3_dbd import DBD, Dreamer
+from sb3_dbd.evaluation import stack_frames_as_trained
 
 
 @dataclass
@@ -86,7 +90,11 @@ def main() -> None:
     parser.add_argument("model", type=pathlib.Path, help="saved model (.zip)")
     parser.add_argument("--env", required=True, help="gymnasium id of the env to act in")
     parser.add_argument("--env-kwargs", type=ast.literal_eval, default={}, help="gym.make arguments, a dict literal")
-    parser.add_argument("--frame-stack", type=int, default=1, help="stack N frames as the model was trained on them")
+    parser.add_argument(
+        "--frame-stack",
+        type=int,
+        help="frames the model takes (VecFrameStack); found from the model's image channels, an error where it differs",
+    )
     parser.add_argument("--algo", choices=["dbd", "dreamer"], default="dbd")
     parser.add_argument("--scales", type=float, nargs="+", default=[1.0, 0.5, 0.25, 0.0])
     parser.add_argument("--episodes", type=int, default=5)
@@ -96,8 +104,10 @@ def main() -> None:
     th.manual_seed(args.seed)
     model = {"dbd": DBD, "dreamer": Dreamer}[args.algo].load(args.model, device="cpu")
     env: VecEnv = DummyVecEnv([lambda: gym.make(args.env, **args.env_kwargs)])
-    if args.frame_stack > 1:
-        env = VecFrameStack(env, args.frame_stack)
+    try:
+        env = stack_frames_as_trained(env, model.observation_space, args.frame_stack)
+    except ValueError as error:
+        parser.error(str(error))
     print(f"{args.model} on {args.env}, {args.episodes} episodes per row (deterministic policy; uniform random baseline)")
     print(f"{'scale':>6} {'policy return':>16} {'push':>6} {'random return':>16} {'push':>6}")
     for scale in args.scales:

@@ -31,11 +31,11 @@ import pathlib
 import gymnasium as gym
 import numpy as np
 import torch as th
-from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecFrameStack
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 import sb3_dbd  # noqa: F401  (registers the pixel env ids)
 from sb3_dbd import DBD, Dreamer
-from sb3_dbd.evaluation import collect_latents, frames_stacked
+from sb3_dbd.evaluation import collect_latents, stack_frames_as_trained
 from sb3_dbd.metrics import linear_probe_r2
 
 UPRIGHT_COS = 0.7  # cos θ above which a state counts as near upright (|θ| < 45.6°)
@@ -118,8 +118,7 @@ def make_probe_env(env_id: str, env_kwargs: dict, model_space: gym.Space, seed: 
 
     env = DummyVecEnv([make])
     env.seed(seed)
-    frame_stack = frames_stacked(model_space, env.observation_space)
-    return VecFrameStack(env, frame_stack) if frame_stack > 1 else env
+    return stack_frames_as_trained(env, model_space)
 
 
 def main() -> None:

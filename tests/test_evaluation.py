@@ -24,6 +24,7 @@ from sb3_dbd.evaluation import (
     frames_stacked,
     heldout_env_id,
     representation_metrics,
+    stack_frames_as_trained,
 )
 
 REPO = Path(__file__).resolve().parents[1]
@@ -221,6 +222,18 @@ def test_frames_stacked_from_the_model_channels():
     assert frames_stacked(spaces.Box(-1, 1, (5,)), spaces.Box(-1, 1, (5,))) == 1
     with pytest.raises(ValueError, match="not a stack"):
         frames_stacked(spaces.Box(0, 255, (4, 64, 64), np.uint8), image)
+
+
+def test_stack_frames_as_trained_wraps_only_where_the_model_takes_a_stack():
+    env = make_vec_env("sb3_dbd/cartpole-balance-video-train-v0", n_envs=1, env_kwargs={"max_episode_steps": 5})
+    stacked_space = spaces.Box(0, 255, (9, 64, 64), np.uint8)
+    stacked = stack_frames_as_trained(env, stacked_space)
+    assert isinstance(stacked, VecFrameStack) and stacked.observation_space.shape == (64, 64, 9)
+    assert stack_frames_as_trained(env, stacked_space, frame_stack=3).observation_space.shape == (64, 64, 9)
+    assert stack_frames_as_trained(env, spaces.Box(0, 255, (3, 64, 64), np.uint8)) is env
+    with pytest.raises(ValueError, match=r"takes 3 stacked frame\(s\) .* not 2: pass 3"):
+        stack_frames_as_trained(env, stacked_space, frame_stack=2)
+    env.close()
 
 
 def test_evaluate_script_writes_json(tmp_path, monkeypatch, capsys):

@@ -237,9 +237,15 @@ def test_open_loop_script_stacks_frames_and_rolls_prior_means(tmp_path, monkeypa
     assert model.observation_space.shape[0] == 6
     model.save(tmp_path / "model.zip")
     argv = ["open_loop.py", str(tmp_path / "model.zip"), "--env", PIXEL_ID, "--env-kwargs", "{'max_episode_steps': 20}"]
-    argv += ["--frame-stack", "2", "--prior-mean", "--steps", "60", "--windows", "8", "--context", "2", "--horizon", "3"]
-    monkeypatch.setattr(sys, "argv", argv)
+    argv += ["--prior-mean", "--steps", "60", "--windows", "8", "--context", "2", "--horizon", "3"]
+    monkeypatch.setattr(sys, "argv", argv)  # the stack of two is found from the model's 6 channels
     runpy.run_path(str(REPO / "scripts" / "open_loop.py"), run_name="__main__")
     lines = capsys.readouterr().out.strip().splitlines()
     assert lines[0].endswith("open loop on prior means")
     assert np.array([line.split() for line in lines[3:]], dtype=float).shape == (3, 5)
+
+    monkeypatch.setattr(sys, "argv", [*argv, "--frame-stack", "3"])
+    with pytest.raises(SystemExit):
+        runpy.run_path(str(REPO / "scripts" / "open_loop.py"), run_name="__main__")
+    error = capsys.readouterr().err
+    assert "takes 2 stacked frame(s)" in error and "not 3: pass 2" in error

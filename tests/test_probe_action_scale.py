@@ -1,13 +1,15 @@
 """scripts/probe_action_scale.py: returns with a policy's pushes shrunk toward the centre of the action space."""
 
 import runpy
+import sys
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium import spaces
-from stable_baselines3.common.vec_env import DummyVecEnv
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import DummyVecEnv, VecFrameStack
 
 from conftest import TINY_ALGO_KWARGS
 from sb3_dbd import DBD
@@ -101,3 +103,22 @@ def test_run_episodes_takes_a_single_env(probe):
     env = DummyVecEnv([_ActionRecordingEnv, _ActionRecordingEnv])
     with pytest.raises(ValueError, match="single env, got 2"):
         probe["run_episodes"](env, 1.0, n_episodes=1)
+
+
+def test_main_stacks_frames_as_the_model_was_trained(tmp_path, monkeypatch, capsys):
+    pixel_id, env_kwargs = "sb3_dbd/cartpole-balance-video-test-v0", {"max_episode_steps": 6}
+    model = DBD(
+        "CnnPolicy", VecFrameStack(make_vec_env(pixel_id, n_envs=1, env_kwargs=env_kwargs), 2), seed=0, **TINY_ALGO_KWARGS
+    )
+    model.save(tmp_path / "model.zip")
+    argv = ["probe_action_scale.py", str(tmp_path / "model.zip"), "--env", pixel_id, "--env-kwargs", repr(env_kwargs)]
+    monkeypatch.setattr(sys, "argv", [*argv, "--scales", "1", "0", "--episodes", "1"])
+    runpy.run_path(str(SCRIPT), run_name="__main__")  # the stack of two is found from the model's 6 channels
+    rows = [line.split() for line in capsys.readouterr().out.strip().splitlines()[2:]]
+    assert [row[0] for row in rows] == ["1.00", "0.00"]
+    assert float(rows[1][4]) == 0.0 and float(rows[1][8]) == 0.0  # at scale 0 neither policy pushes
+
+    monkeypatch.setattr(sys, "argv", [*argv, "--frame-stack", "1"])
+    with pytest.raises(SystemExit):
+        runpy.run_path(str(SCRIPT), run_name="__main__")
+    assert "takes 2 stacked frame(s)" in capsys.readouterr().err
