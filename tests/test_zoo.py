@@ -194,6 +194,24 @@ def test_cpu_config_has_a_pendulum_block(algo, tmp_path):
         assert model.bisim_coef == 0.05
 
 
+def test_cpu_cartpole_balance_block_is_the_measured_pixel_setting(tmp_path):
+    import rl_zoo3
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecFrameStack
+
+    path = REPO / "zoo_configs" / "dbd_cpu.yml"
+    for env_id in ("sb3_dbd/cartpole-balance-video-train-v0", "sb3_dbd/cartpole-balance-v0"):
+        manager, (hyperparams, _, callbacks, _) = zoo_hyperparameters(path, "dbd", env_id, tmp_path)
+        assert manager.frame_stack == 3 and manager.n_timesteps == 2.5e4 and len(callbacks) == 1
+    expected = dict(kl_free_nats=0.0, kl_balance=0.8, bisim_coef=2e-5, bisim_reward_scale=50.0, bisim_latent="mean")
+    expected.update(self_prediction_horizon=5, channels_last=True, train_freq=100, gradient_steps=25, batch_size=16)
+    assert {key: hyperparams[key] for key in expected} == expected
+    env = VecFrameStack(DummyVecEnv([lambda: gym.make(PIXEL_ID)]), 3)  # as rl_zoo3 wraps it for frame_stack: 3
+    model = rl_zoo3.ALGOS["dbd"](env=env, **hyperparams)
+    assert model.observation_space.shape == (9, 64, 64)
+    assert (model.policy.deter_size, model.policy.stoch_size, model.policy.hidden_size) == (128, 24, 128)
+    env.close()
+
+
 def test_hybrid_is_dreamer_with_bisimulation():
     import rl_zoo3
 

@@ -52,14 +52,31 @@ sb3_dbd/cartpole-swingup-video-test-v0:
 sb3_dbd/cartpole-swingup-v0:
   <<: *dbd-dmc-cpu
 
-sb3_dbd/cartpole-balance-video-train-v0:
+# cartpole-balance: the best pixel setting measured on the 2-core CPU (docs/benchmarks.md, "Learning checks",
+# 2026-12-16), which needs action repeat 8 on the command line (125 agent steps per episode, 2e5 frames in all):
+#
+#   python -m sb3_dbd.zoo train --algo dbd --env sb3_dbd/cartpole-balance-video-train-v0 \
+#       --conf-file zoo_configs/dbd_cpu.yml --env-kwargs action_repeat:8 --progress
+#
+# Three stacked frames (the pole's velocity), the KL and bisimulation settings of the Pendulum block with the reward
+# difference scaled by 50, a 5-step self-prediction of the encoder's embeddings, and 128-unit networks.
+sb3_dbd/cartpole-balance-video-train-v0: &dbd-cartpole-balance-cpu
   <<: *dbd-dmc-cpu
+  frame_stack: 3
+  kl_free_nats: 0.0                    # no free nats: the decoder-free posterior carries few nats
+  kl_balance: 0.8
+  bisim_coef: !!float 2e-5             # 0.05 / 50^2, with the reward term scaled by 50
+  bisim_reward_scale: 50.0
+  bisim_latent: mean
+  self_prediction_horizon: 5           # predict the encoder's embeddings 1..5 steps ahead from the prior
+  channels_last: true                  # 1.2-1.4x faster steps on the CPU at this size (docs/benchmarks.md)
+  policy_kwargs: "dict(deter_size=128, stoch_size=24, rssm_hidden_size=128, hidden_size=128, cnn_depth=16, activation_fn=nn.ELU, use_continuation=False)"
 
 sb3_dbd/cartpole-balance-video-test-v0:
-  <<: *dbd-dmc-cpu
+  <<: *dbd-cartpole-balance-cpu
 
 sb3_dbd/cartpole-balance-v0:
-  <<: *dbd-dmc-cpu
+  <<: *dbd-cartpole-balance-cpu
 
 sb3_dbd/walker-walk-video-train-v0:
   <<: *dbd-dmc-cpu
