@@ -1,0 +1,138 @@
+"""Plot the evaluation curves of ``scripts/benchmark_learning.py`` runs, with the baseline policies as lines.
+
+Each run folder (or its ``curve.csv``) gives one curve: the mean evaluation return at each evaluation, against agent
+steps or wall-clock minutes. Runs given the same label are one setting over several seeds: each seed is drawn thin,
+their mean thick. A ``--baseline NAME=VALUE`` (e.g. the random policy's return) is drawn as a horizontal line.
+
+Usage::
+
+    python scripts/plot_learning.py runs/os/cartpole-balance/dbd_A_s0 runs/os/cartpole-balance/dbd_A_s1 \\
+        --labels "setting A" "setting A" --baseline "random policy=252" --out docs/images/curves.png
+    python scripts/plot_learning.py RUN ... --x minutes   # against the run's wall-clock time
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Sequence
+from pathlib import Path
+
+import matplotlib
+import numpy as np
+import pandas as pd
+from matplotlib.figure import Figure
+
+matplotlib.use("Agg")  # figures are only written to files
+
+CURVE_FILE = "curve.csv"
+REQUIRED_COLUMNS = ("steps", "seconds", "mean")
+X_AXES = {"steps": ("steps", 1.0, "agent steps"), "minutes": ("seconds", 1 / 60, "wall-clock minutes")}
+
+
+def read_curve(path: Path) -> pd.DataFrame:
+    """
+    :param path: A run folder of ``benchmark_learning.py`` (holding ``curve.csv``) or the CSV file itself.
+    :return: Its rows, sorted by steps.
+    """
+    file = path / CURVE_FILE if path.is_dir() else path
+    if not file.is_file():
+        raise ValueError(f"{file}: no such file (pass a run folder of scripts/benchmark_learning.py or its {CURVE_FILE})")
+    try:
+        curve = pd.read_csv(file)
+    except (pd.errors.EmptyDataError, pd.errors.ParserError) as error:
+        raise ValueError(f"{file}: not a readable CSV file ({error})") from error
+    missing = [column for column in REQUIRED_COLUMNS if column not in curve.columns]
+    if missing:
+        raise ValueError(f"{file}: missing column(s) {missing}; a curve needs {list(REQUIRED_COLUMNS)}")
+    if curve.empty:
+        raise ValueError(f"{file}: no evaluations yet")
+    return curve.sort_values("steps", ignore_index=True)
+
+
+def parse_baseline(text: str) -> tuple[str, float]:
+    """``"random policy=252"`` → ``("random policy", 252.0)``."""
+    name, sep, value = text.rpartition("=")
+    try:
+        number = float(value)
+    except ValueError:
+        number = None
+    if not sep or not name or number is None:
+        raise ValueError(f"baseline {text!r}: expected NAME=VALUE, e.g. 'random policy=252'")
+    return name, number
+
+
+def seed_mean(curves: Sequence[pd.DataFrame], column: str) -> tuple[np.ndarray, np.ndarray]:
+    """Mean return over the curves at the evaluations they all reached (x: the mean of their ``column``)."""
+    n = min(len(curve) for curve in curves)
+    x = np.mean([curve[column].to_numpy()[:n] for curve in curves], axis=0)
+    return x, np.mean([curve["mean"].to_numpy()[:n] for curve in curves], axis=0)
+
+
+def plot_curves(
+    curves: Sequence[tuple[str, pd.DataFrame]],
+    baselines: Sequence[tuple[str, float]] = (),
+    x: str = "steps",
+    title: str = "",
+) -> Figure:
+    """
+    :param curves: ``(label, curve)`` pairs; curves of one label are seeds of one setting.
+    :param baselines: ``(name, return)`` pairs, drawn as dashed horizontal lines.
+    :param x: ``"steps"`` (agent steps) or ``"minutes"`` (wall-clock).
+    :return: The figure: per label, a thin line per seed and, for two or more seeds, their mean as a thick line.
+    """
+    if x not in X_AXES:
+        raise ValueError(f"x must be one of {sorted(X_AXES)}, got {x!r}")
+    column, factor, x_label = X_AXES[x]
+    figure = Figure(figsize=(7, 4.2), dpi=100)
+    ax = figure.add_subplot()
+    labels = list(dict.fromkeys(label for label, _ in curves))
+    colours = {label: f"C{i}" for i, label in enumerate(labels)}
+    for label in labels:
+        seeds = [curve for name, curve in curves if name == label]
+        alpha = 0.35 if len(seeds) > 1 else 1.0
+        for i, curve in enumerate(seeds):
+            line_label = label if len(seeds) == 1 else (f"{label}, each seed" if i == 0 else None)
+            ax.plot(curve[column] * factor, curve["mean"], color=colours[label], lw=1, alpha=alpha, label=line_label)
+        if len(seeds) > 1:
+            mean_x, mean_return = seed_mean(seeds, column)
+            ax.plot(mean_x * factor, mean_return, color=colours[label], lw=2.5, label=f"{label}, mean of {len(seeds)}")
+    for i, (name, value) in enumerate(baselines):
+        ax.axhline(value, color="0.3", ls=("--", ":", "-.")[i % 3], lw=1.2, label=name)
+    ax.set_xlabel(x_label)
+    ax.set_ylabel("evaluation return")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="best")
+    figure.tight_layout()
+    return figure
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("runs", type=Path, nargs="+", help="run folders of benchmark_learning.py, or their curve.csv")
+    parser.add_argument("--labels", nargs="+", help="one label per run (default: the folder names)")
+    parser.add_argument("--baseline", action="append", default=[], help="NAME=VALUE, a return drawn as a line")
+    parser.add_argument("--x", choices=sorted(X_AXES), default="steps")
+    parser.add_argument("--title", default="")
+    parser.add_argument("--out", type=Path, required=True, help="the PNG file to write")
+    return parser.parse_args(argv)
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    args = parse_args(argv)
+    labels = args.labels or [(run if run.is_dir() else run.parent).name for run in args.runs]
+    if len(labels) != len(args.runs):
+        raise SystemExit(f"plot_learning.py: error: {len(labels)} labels for {len(args.runs)} runs")
+    try:
+        curves = [(label, read_curve(run)) for label, run in zip(labels, args.runs, strict=True)]
+        baselines = [parse_baseline(text) for text in args.baseline]
+    except ValueError as error:
+        raise SystemExit(f"plot_learning.py: error: {error}") from error
+    figure = plot_curves(curves, baselines, x=args.x, title=args.title)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(args.out)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
