@@ -6,8 +6,9 @@
 # of 16 steps, 1 update per 4 agent steps, and 25k agent steps (50k frames, 50 episodes). Unlike the GPU configs the
 # actor has an entropy bonus and normalised returns, the critic predicts symlog values and bootstraps from a slow
 # target critic, and the actor/critic learning rates are faster: with Dreamer v1's actor the policy collapsed onto one
-# saturated action within a few thousand updates (docs/benchmarks.md, "Learning checks"). It does not learn
-# cartpole at this budget yet (docs/results/cartpole-balance-cpu). Not a replication of the paper's numbers: use
+# saturated action within a few thousand updates (docs/benchmarks.md, "Learning checks"). The shared block does not
+# learn cartpole at this budget (docs/results/cartpole-balance-cpu); the cartpole-balance blocks below beat a random
+# policy in four seeds of four. Not a replication of the paper's numbers: use
 # zoo_configs/dbd.yml on a GPU for that. The Pendulum-v1 block at the end is for vector observations.
 
 # Shared block (YAML anchor): every env id below merges it with `<<: *dbd-dmc-cpu`.
