@@ -14,6 +14,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -21,6 +22,12 @@ import matplotlib
 import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
+
+try:
+    from sb3_dbd.curves import aggregate_seeds
+except ImportError:  # running from a checkout without the package installed
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from sb3_dbd.curves import aggregate_seeds
 
 matplotlib.use("Agg")  # figures are only written to files
 
@@ -62,10 +69,16 @@ def parse_baseline(text: str) -> tuple[str, float]:
 
 
 def seed_mean(curves: Sequence[pd.DataFrame], column: str) -> tuple[np.ndarray, np.ndarray]:
-    """Mean return over the curves at the evaluations they all reached (x: the mean of their ``column``)."""
-    n = min(len(curve) for curve in curves)
-    x = np.mean([curve[column].to_numpy()[:n] for curve in curves], axis=0)
-    return x, np.mean([curve["mean"].to_numpy()[:n] for curve in curves], axis=0)
+    """
+    Mean return over the seeds on the steps they all cover (:func:`sb3_dbd.curves.aggregate_seeds`).
+
+    :return: ``(x, mean return)``: x is the steps, or the seeds' mean of ``column`` at those steps (e.g. seconds).
+    """
+    steps, mean_return, _, _ = aggregate_seeds([(curve["steps"], curve["mean"]) for curve in curves])
+    if column == "steps":
+        return steps, mean_return
+    _, mean_x, _, _ = aggregate_seeds([(curve["steps"], curve[column]) for curve in curves])
+    return mean_x, mean_return
 
 
 def plot_curves(

@@ -35,9 +35,11 @@ import pandas as pd
 from matplotlib.figure import Figure
 
 try:
+    from sb3_dbd.curves import Curve, aggregate_seeds
     from sb3_dbd.metrics import linear_probe_r2, order_distance, rank_correlation
 except ImportError:  # running from a checkout without the package installed
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from sb3_dbd.curves import Curve, aggregate_seeds
     from sb3_dbd.metrics import linear_probe_r2, order_distance, rank_correlation
 
 matplotlib.use("Agg")  # figures are only written to files
@@ -45,8 +47,6 @@ matplotlib.use("Agg")  # figures are only written to files
 STEP_COLUMN = "time/total_timesteps"
 MAX_LATENT_POINTS = 400  # samples drawn from latents.npz for the distance picture (all pairs are shown)
 DPI = 100
-
-Curve = tuple[np.ndarray, np.ndarray]
 
 
 @dataclass(frozen=True)
@@ -256,24 +256,6 @@ def final_step(run: Run) -> float | None:
     return max(candidates) if candidates else None
 
 
-def aggregate(curves: Sequence[Curve]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Mean, min and max over seeds on a shared step grid.
-
-    The grid is the union of all logged steps, restricted to the steps every seed covers (its first to
-    last logged step); each seed is linearly interpolated onto it. If the seeds share no step range, the
-    statistics at each step use the seeds that cover it.
-    """
-    grid = np.unique(np.concatenate([steps for steps, _ in curves]))
-    values = np.full((len(curves), len(grid)), np.nan)
-    for row, (steps, ys) in enumerate(curves):
-        inside = (grid >= steps.min()) & (grid <= steps.max())
-        values[row, inside] = np.interp(grid[inside], steps, ys)
-    covered = ~np.isnan(values)
-    keep = covered.all(axis=0) if covered.all(axis=0).any() else covered.any(axis=0)
-    grid, values = grid[keep], values[:, keep]
-    return grid, np.nanmean(values, axis=0), np.nanmin(values, axis=0), np.nanmax(values, axis=0)
-
-
 # --------------------------------------------------------------------------------------------- text helpers
 
 
@@ -354,7 +336,7 @@ def _plot_metric(ax, metric: Metric, groups: dict, colours: dict[str, str], acti
         curves = [curve for curve in (run_curve(run, metric) for run in runs) if curve is not None]
         if not curves:
             continue
-        steps, mean, low, high = aggregate(curves)
+        steps, mean, low, high = aggregate_seeds(curves)
         ax.plot(steps, mean, color=colours[algo], label=f"{algo} ({len(curves)} seed{'s' * (len(curves) != 1)})")
         ax.fill_between(steps, low, high, color=colours[algo], alpha=0.25, linewidth=0)
         drawn = True

@@ -181,12 +181,3 @@ def test_bad_run_json_is_reported(report, tmp_path, capsys):
     (tmp_path / "r" / "run.json").write_text(json.dumps({"seed": 0}))
     assert report.main([str(tmp_path)]) == 2
     assert "lacks the string keys 'algo' and 'env_id'" in capsys.readouterr().err
-
-
-def test_aggregate_interpolates_on_shared_steps(report):
-    curves = [(np.array([0.0, 10.0, 20.0]), np.array([0.0, 1.0, 2.0])), (np.array([5.0, 15.0]), np.array([4.0, 6.0]))]
-    steps, mean, low, high = report.aggregate(curves)
-    np.testing.assert_array_equal(steps, [5.0, 10.0, 15.0])  # union of steps, within both ranges
-    np.testing.assert_allclose(low, [0.5, 1.0, 1.5])
-    np.testing.assert_allclose(high, [4.0, 5.0, 6.0])
-    np.testing.assert_allclose(mean, [2.25, 3.0, 3.75])
