@@ -383,3 +383,28 @@ def test_mujoco_imported_before_sb3_dbd_gives_a_clear_rendering_error():
     assert result.returncode != 0
     assert "RuntimeError: MuJoCo could not create an OpenGL context with its 'glfw' backend" in result.stderr
     assert "Set MUJOCO_GL=egl (or osmesa) in the environment, or import sb3_dbd first" in result.stderr
+
+
+def test_import_leaves_mujoco_and_dm_control_until_a_pixel_env_is_made():
+    script = (
+        "import sys, gymnasium as gym, sb3_dbd, sb3_dbd.envs as envs\n"
+        "print(sorted(m for m in ('mujoco', 'dm_control') if m in sys.modules))\n"
+        "assert 'make_dmc_env' in dir(envs)\n"
+        "gym.make('sb3_dbd/cartpole-balance-v0').reset(seed=0)\n"
+        "print(sorted(m for m in ('mujoco', 'dm_control') if m in sys.modules))\n"
+        "from sb3_dbd.envs import make_dmc_env\n"
+        "from sb3_dbd.envs.pixel_env import make_dmc_env as defined\n"
+        "print(make_dmc_env is defined)\n"
+        "try:\n"
+        "    envs.make_dmc_environment\n"
+        "except AttributeError as error:\n"
+        "    print(error)\n"
+    )
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.splitlines() == [
+        "[]",
+        "['dm_control', 'mujoco']",
+        "True",
+        "module 'sb3_dbd.envs' has no attribute 'make_dmc_environment'",
+    ]
