@@ -34,6 +34,11 @@ Usage::
     python scripts/benchmark_learning.py pendulum --algos dbd sac
     python scripts/benchmark_learning.py cartpole-balance --algos dbd random --steps 30000
     python scripts/benchmark_learning.py cartpole-balance-state --algos dbd random
+    python scripts/benchmark_learning.py pendulum --algos dbd --zoo-config zoo_configs/dbd_cpu.yml  # a YAML block
+
+``--zoo-config FILE`` takes the DBD/Dreamer keyword arguments (and ``policy``, ``frame_stack``, ``n_timesteps``)
+from the block of the task's training env id in an rl-zoo YAML file, in place of the task's built-in ones;
+``--hyperparams``, ``--frame-stack`` and ``--steps`` still override them.
 """
 
 import argparse
@@ -51,6 +56,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecFrameStack
+from torch import nn
 
 import sb3_dbd  # noqa: F401  (registers the pixel env ids)
 from sb3_dbd import DBD, Dreamer
@@ -97,6 +103,34 @@ CARTPOLE_KWARGS = dict(
     policy_kwargs=dict(deter_size=64, stoch_size=16, rssm_hidden_size=64, hidden_size=64, cnn_depth=8),
 )
 STATE_ENV_ID = "benchmark/cartpole-balance-state-v0"
+
+
+#: Keys of an rl-zoo block that configure the experiment rather than the algorithm.
+ZOO_EXPERIMENT_KEYS = ("n_timesteps", "policy", "n_envs", "env_wrapper", "normalize", "callback", "frame_stack")
+
+
+def zoo_block(path: pathlib.Path, env_id: str) -> tuple[dict, dict]:
+    """
+    ``env_id``'s block of an rl-zoo YAML file, split into the algorithm's keyword arguments (``policy_kwargs``
+    evaluated as rl_zoo3 does, with ``nn`` in scope) and the experiment's keys (:data:`ZOO_EXPERIMENT_KEYS`, e.g.
+    ``n_timesteps``, ``policy``, ``frame_stack``).
+
+    :raises ValueError: If the file cannot be read as YAML or has no block for ``env_id``.
+    """
+    import yaml  # the zoo extra's PyYAML; only this option needs it
+
+    try:
+        blocks = yaml.safe_load(path.read_text())
+    except (OSError, yaml.YAMLError) as error:
+        raise ValueError(f"{path}: not a readable YAML file ({error})") from error
+    if not isinstance(blocks, dict) or not isinstance(blocks.get(env_id), dict):
+        known = ", ".join(sorted(map(str, blocks))) if isinstance(blocks, dict) else "none"
+        raise ValueError(f"{path}: no block for {env_id!r} (blocks: {known})")
+    kwargs = {key: value for key, value in blocks[env_id].items() if key not in ZOO_EXPERIMENT_KEYS}
+    experiment = {key: value for key, value in blocks[env_id].items() if key in ZOO_EXPERIMENT_KEYS}
+    if isinstance(kwargs.get("policy_kwargs"), str):
+        kwargs["policy_kwargs"] = eval(kwargs["policy_kwargs"], {"__builtins__": {"dict": dict}, "nn": nn})
+    return kwargs, experiment
 
 
 class ActionRepeat(gym.Wrapper):
@@ -349,7 +383,12 @@ def main() -> None:
         help="keyword arguments of gym.make for the training and evaluation envs, e.g. \"{'action_repeat': 8}\"",
     )
     parser.add_argument(
-        "--frame-stack", type=int, default=1, help="stack the last N observations on the channel axis (SB3's VecFrameStack)"
+        "--frame-stack", type=int, help="stack the last N observations on the channel axis (SB3's VecFrameStack; default 1)"
+    )
+    parser.add_argument(
+        "--zoo-config",
+        type=pathlib.Path,
+        help="rl-zoo YAML file whose block for the task's training env id replaces the task's built-in keyword arguments",
     )
     parser.add_argument("--tag", default="", help="suffix of the output folder (<out>/<task>/<algo><tag>/)")
     parser.add_argument("--threads", type=int, help="torch intra-op threads (use 1 when other processes share the cores)")
@@ -357,9 +396,18 @@ def main() -> None:
     if args.threads:
         th.set_num_threads(args.threads)
     task = TASKS[args.task]
+    frame_stack, steps = args.frame_stack, args.steps
+    if args.zoo_config is not None:
+        try:
+            kwargs, experiment = zoo_block(args.zoo_config, task["train_env"])
+        except ValueError as error:
+            parser.error(str(error))
+        task = {**task, "kwargs": kwargs, "policy": experiment.get("policy", task["policy"])}
+        frame_stack = int(experiment.get("frame_stack", 1)) if frame_stack is None else frame_stack
+        steps = int(experiment.get("n_timesteps", task["steps"])) if steps is None else steps
     for algo in args.algos:
         print(f"{args.task} / {algo}", flush=True)
-        steps = args.steps or task["steps"]
+        steps = steps or task["steps"]
         folder = args.out / args.task / f"{algo}{args.tag}"
         folder.mkdir(parents=True, exist_ok=True)
         rows = run(
@@ -372,7 +420,7 @@ def main() -> None:
             args.hyperparams,
             args.env_kwargs,
             save_path=folder / "model.zip",
-            frame_stack=args.frame_stack,
+            frame_stack=frame_stack or 1,
         )
         with open(folder / "curve.csv", "w", newline="") as file:
             writer = csv.DictWriter(file, fieldnames=list(rows[0]))
