@@ -46,6 +46,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from sb3_dbd import hyperparams_opt
 from sb3_dbd.callbacks import HeldOutEvalCallback, ProgressCSVCallback
 from sb3_dbd.dbd import DBD, Dreamer
+from sb3_dbd.zoo_keys import ZOO_KEYS
 
 __all__ = [
     "ALGOS",
@@ -66,19 +67,6 @@ ALGOS: dict[str, type[BaseAlgorithm]] = {"dbd": DBD, "dreamer": Dreamer, "hybrid
 #: Environment variable holding a JSON object merged into every ``run.json`` (used by ``scripts/run_grid.py``).
 RUN_INFO_ENV = "SB3_DBD_RUN_INFO"
 
-# Keys of a YAML block that rl_zoo3 consumes itself (the others go to the algorithm's constructor).
-ZOO_KEYS = (
-    "n_timesteps",
-    "policy",
-    "n_envs",
-    "normalize",
-    "frame_stack",
-    "env_wrapper",
-    "vec_env_wrapper",
-    "callback",
-    "env_kwargs",
-    "monitor_kwargs",
-)
 # Constructor arguments that rl_zoo3 fills from the command line.
 CLI_KEYS = {"tensorboard_log": "--tensorboard-log", "seed": "--seed", "verbose": "--verbose", "device": "--device"}
 # Keys rl_zoo3 turns into ``action_noise`` after the check.

@@ -61,6 +61,7 @@ from torch import nn
 import sb3_dbd  # noqa: F401  (registers the pixel env ids)
 from sb3_dbd import DBD, Dreamer
 from sb3_dbd.metrics import linear_probe_r2
+from sb3_dbd.zoo_keys import ZOO_KEYS
 from sb3_dbd.open_loop import open_loop_error, preserved_random_state
 
 # The keys of OpenLoopError.summary().
@@ -105,15 +106,11 @@ CARTPOLE_KWARGS = dict(
 STATE_ENV_ID = "benchmark/cartpole-balance-state-v0"
 
 
-#: Keys of an rl-zoo block that configure the experiment rather than the algorithm.
-ZOO_EXPERIMENT_KEYS = ("n_timesteps", "policy", "n_envs", "env_wrapper", "normalize", "callback", "frame_stack")
-
-
 def zoo_block(path: pathlib.Path, env_id: str) -> tuple[dict, dict]:
     """
     ``env_id``'s block of an rl-zoo YAML file, split into the algorithm's keyword arguments (``policy_kwargs``
-    evaluated as rl_zoo3 does, with ``nn`` in scope) and the experiment's keys (:data:`ZOO_EXPERIMENT_KEYS`, e.g.
-    ``n_timesteps``, ``policy``, ``frame_stack``).
+    evaluated as rl_zoo3 does, with ``nn`` in scope) and the keys rl_zoo3 consumes itself
+    (:data:`sb3_dbd.zoo_keys.ZOO_KEYS`, e.g. ``n_timesteps``, ``policy``, ``frame_stack``).
 
     :raises ValueError: If the file cannot be read as YAML or has no block for ``env_id``.
     """
@@ -126,8 +123,8 @@ def zoo_block(path: pathlib.Path, env_id: str) -> tuple[dict, dict]:
     if not isinstance(blocks, dict) or not isinstance(blocks.get(env_id), dict):
         known = ", ".join(sorted(map(str, blocks))) if isinstance(blocks, dict) else "none"
         raise ValueError(f"{path}: no block for {env_id!r} (blocks: {known})")
-    kwargs = {key: value for key, value in blocks[env_id].items() if key not in ZOO_EXPERIMENT_KEYS}
-    experiment = {key: value for key, value in blocks[env_id].items() if key in ZOO_EXPERIMENT_KEYS}
+    kwargs = {key: value for key, value in blocks[env_id].items() if key not in ZOO_KEYS}
+    experiment = {key: value for key, value in blocks[env_id].items() if key in ZOO_KEYS}
     if isinstance(kwargs.get("policy_kwargs"), str):
         kwargs["policy_kwargs"] = eval(kwargs["policy_kwargs"], {"__builtins__": {"dict": dict}, "nn": nn})
     return kwargs, experiment
@@ -396,18 +393,17 @@ def main() -> None:
     if args.threads:
         th.set_num_threads(args.threads)
     task = TASKS[args.task]
-    frame_stack, steps = args.frame_stack, args.steps
+    experiment: dict = {}
     if args.zoo_config is not None:
         try:
             kwargs, experiment = zoo_block(args.zoo_config, task["train_env"])
         except ValueError as error:
             parser.error(str(error))
         task = {**task, "kwargs": kwargs, "policy": experiment.get("policy", task["policy"])}
-        frame_stack = int(experiment.get("frame_stack", 1)) if frame_stack is None else frame_stack
-        steps = int(experiment.get("n_timesteps", task["steps"])) if steps is None else steps
+    steps = args.steps or int(experiment.get("n_timesteps", task["steps"]))
+    frame_stack = args.frame_stack if args.frame_stack is not None else int(experiment.get("frame_stack", 1))
     for algo in args.algos:
         print(f"{args.task} / {algo}", flush=True)
-        steps = steps or task["steps"]
         folder = args.out / args.task / f"{algo}{args.tag}"
         folder.mkdir(parents=True, exist_ok=True)
         rows = run(
@@ -420,7 +416,7 @@ def main() -> None:
             args.hyperparams,
             args.env_kwargs,
             save_path=folder / "model.zip",
-            frame_stack=frame_stack or 1,
+            frame_stack=frame_stack,
         )
         with open(folder / "curve.csv", "w", newline="") as file:
             writer = csv.DictWriter(file, fieldnames=list(rows[0]))

@@ -34,7 +34,7 @@ def test_zoo_block_resolves_merged_anchors_and_evaluates_policy_kwargs(learning)
     assert kwargs["train_freq"] == 100 and kwargs["gradient_steps"] == 25  # from the shared anchor
     assert kwargs["self_prediction_horizon"] == 5 and kwargs["bisim_coef"] == pytest.approx(2e-5)  # the block's own
     assert kwargs["policy_kwargs"]["activation_fn"] is nn.ELU and kwargs["policy_kwargs"]["deter_size"] == 128
-    assert not set(kwargs) & set(learning.ZOO_EXPERIMENT_KEYS)
+    assert not set(kwargs) & set(learning.ZOO_KEYS)
 
 
 def test_zoo_block_errors_name_the_file_and_the_missing_id(learning, tmp_path):
