@@ -351,8 +351,9 @@ class DBDPolicy(BasePolicy):
         :param deterministic: Posterior mean and actor mode instead of samples.
         :return: ``(actions, new_state)``: actions in ``[-1, 1]`` ``(n_envs, action_dim)`` and ``(h_t, s_t, a_t)``.
         """
-        keep = th.as_tensor(1.0 - np.asarray(episode_start, dtype=np.float32), device=self.device).view(-1, 1)
-        deter, stoch, action = (th.as_tensor(np.asarray(x, dtype=np.float32), device=self.device) * keep for x in state)
+        device = self.device  # SB3 looks it up from the parameters on every access
+        keep = th.as_tensor(1.0 - np.asarray(episode_start, dtype=np.float32), device=device).view(-1, 1)
+        deter, stoch, action = (th.as_tensor(np.asarray(x, dtype=np.float32), device=device) * keep for x in state)
         embed = self.world_model.encoder(self.preprocess(observation))
         posterior = self.world_model.rssm.filter_step(deter, stoch, action, embed, deterministic=deterministic)
         actions = self.actor(WorldModel.features(posterior), deterministic=deterministic)
@@ -380,7 +381,8 @@ class DBDPolicy(BasePolicy):
         :return: ``(actions, state)``: env-scale actions ``(n_envs, *action_shape)`` (no batch dimension for a
             single non-vectorised observation) and the new latent.
         """
-        self.set_training_mode(False)
+        if self.training:  # set_training_mode walks every submodule, a large part of one acting step
+            self.set_training_mode(False)
         obs_tensor, vectorized = self.obs_to_tensor(observation)
         n_envs = obs_tensor.shape[0]  # type: ignore[union-attr]
         if state is None:

@@ -46,6 +46,19 @@ def test_predict_is_pure(model):
         np.testing.assert_array_equal(original, copy)
 
 
+def test_predict_acts_in_eval_mode_and_switches_only_once(model, monkeypatch):
+    model.policy.set_training_mode(True)  # as train() leaves it
+    switches = []
+    set_training_mode = model.policy.set_training_mode
+    monkeypatch.setattr(model.policy, "set_training_mode", lambda mode: switches.append(mode) or set_training_mode(mode))
+    obs = np.zeros((1, 3), np.float32)
+    first, _ = model.predict(obs, deterministic=True)
+    assert not any(module.training for module in model.policy.modules())
+    second, _ = model.predict(obs, deterministic=True)
+    assert switches == [False]  # the second call finds every module in eval mode already
+    np.testing.assert_array_equal(first, second)
+
+
 def test_bad_state_raises(model):
     with pytest.raises(ValueError, match="shapes"):
         model.predict(np.zeros((2, 3), np.float32), state=model.policy.initial_state(1))

@@ -3,6 +3,7 @@
 import argparse
 import json
 import os
+import shlex
 import subprocess
 import sys
 from pathlib import Path
@@ -210,6 +211,30 @@ def test_cpu_cartpole_balance_block_is_the_measured_pixel_setting(tmp_path):
     assert model.observation_space.shape == (9, 64, 64)
     assert (model.policy.deter_size, model.policy.stoch_size, model.policy.hidden_size) == (128, 24, 128)
     env.close()
+
+
+def readme_main_command() -> list[str]:
+    """The arguments of the training command in the README's first code block (the newcomer's main job)."""
+    block = (REPO / "README.md").read_text().split("```bash\n", 1)[1].split("```", 1)[0]
+    prefix = "python -m sb3_dbd.zoo train"
+    assert prefix in block, f"the README's first code block does not run {prefix!r}"
+    return shlex.split(block.split(prefix, 1)[1])
+
+
+def test_readme_main_command_trains_on_distracted_cartpole(tmp_path):
+    arguments = readme_main_command()
+    options = dict(zip(arguments[::2], arguments[1::2], strict=False))
+    assert options["--env"].endswith("-video-train-v0") and options["--device"] == "cpu" and "--progress" in arguments
+    arguments[arguments.index("--conf-file") + 1] = str(REPO / options["--conf-file"])
+    # The same run, cut to 200 steps with one update of the config's networks.
+    short = ["-n", "200", "--num-threads", "1", "-params", "learning_starts:100", "train_freq:100", "gradient_steps:1"]
+    run([sys.executable, "-m", "sb3_dbd.zoo", "train", *arguments, *short], cwd=tmp_path)
+    run_dir = tmp_path / "logs" / "dbd" / f"{options['--env'].replace('/', '-')}_1"
+    info = json.loads((run_dir / "run.json").read_text())
+    assert info["action_repeat"] == 8 and info["n_timesteps"] == 200
+    model = DBD.load(run_dir / f"{options['--env'].replace('/', '-')}.zip")
+    assert model.num_timesteps == 200 and model._n_updates == 1 and model.policy.deter_size == 128
+    assert any((tmp_path / "logs" / "tensorboard").rglob("events.out.tfevents.*"))
 
 
 def test_hybrid_is_dreamer_with_bisimulation():
