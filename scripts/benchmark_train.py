@@ -81,6 +81,7 @@ VARIANTS = {
     "float32": {},
     "channels_last": dict(channels_last=True),
     "compile": dict(torch_compile=True),
+    "channels_last+compile": dict(channels_last=True, torch_compile=True),
     "bfloat16": dict(precision="bfloat16"),
     "bfloat16+channels_last": dict(precision="bfloat16", channels_last=True),
     "bfloat16+channels_last+compile": dict(precision="bfloat16", channels_last=True, torch_compile=True),

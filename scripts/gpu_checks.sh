@@ -22,7 +22,7 @@ print(f"torch {torch.__version__}, {torch.cuda.get_device_name(0)}")
 PY
 
 python scripts/benchmark_train.py --device cuda --sizes dreamer-v1 small --steps 20 --rounds 3 \
-    --variants float32 channels_last compile bfloat16 bfloat16+channels_last bfloat16+channels_last+compile \
+    --variants float32 channels_last compile channels_last+compile bfloat16 bfloat16+channels_last bfloat16+channels_last+compile \
     2>&1 | tee "$out/benchmark_train.txt"
 
 python scripts/benchmark_learning.py pendulum --algos dbd --zoo-config zoo_configs/dbd_cpu.yml --out "$out/learning" \
