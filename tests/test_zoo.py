@@ -235,6 +235,10 @@ def test_readme_main_command_trains_on_distracted_cartpole(tmp_path):
     model = DBD.load(run_dir / f"{options['--env'].replace('/', '-')}.zip")
     assert model.num_timesteps == 200 and model._n_updates == 1 and model.policy.deter_size == 128
     assert any((tmp_path / "logs" / "tensorboard").rglob("events.out.tfevents.*"))
+    # The held-out evaluation of the YAML block ran at the end, at the training action repeat (1000 frames / 8).
+    with np.load(run_dir / "heldout_evaluations.npz") as data:
+        assert data["timesteps"].tolist() == [200] and np.all(data["ep_lengths"] == 125)
+        assert np.all((data["results"] > 0) & (data["results"] <= 1000))
 
 
 def test_hybrid_is_dreamer_with_bisimulation():
