@@ -18,6 +18,8 @@ rl_zoo3's own ``train`` / ``enjoy`` / ``record_video`` entry points unchanged, s
 - gives each run its own numbered folder even when several start at once with the same ``-f`` (rl_zoo3 would give
   them the same one);
 - points :class:`~sb3_dbd.callbacks.HeldOutEvalCallback` entries of the YAML without a ``log_path`` at the run folder;
+- evaluates on the ``env_kwargs`` of the YAML block (rl_zoo3 uses them for training only, unless ``--env-kwargs`` is
+  given too, which replaces them for both);
 - merges sampled or ``--trial-id`` ``policy_kwargs`` (model sizes) into the YAML's ``policy_kwargs``.
 """
 
@@ -201,7 +203,12 @@ class ExperimentManager(zoo_exp_manager.ExperimentManager):
         return params
 
     def _preprocess_hyperparams(self, hyperparams: dict[str, Any]):
+        block_sets_env_kwargs = "env_kwargs" in hyperparams
         hyperparams, env_wrapper, callbacks, vec_env_wrapper = super()._preprocess_hyperparams(hyperparams)
+        if block_sets_env_kwargs and self._eval_env_kwargs_args is None:
+            # rl_zoo3 passes a block's env_kwargs on to its evaluation env only when --env-kwargs is given too:
+            # evaluate on the env that is trained on (e.g. at the block's action repeat).
+            self.eval_env_kwargs = dict(self.env_kwargs)
         if self._trial_policy_kwargs is not None:
             hyperparams["policy_kwargs"] = {**(hyperparams.get("policy_kwargs") or {}), **self._trial_policy_kwargs}
         check_hyperparameters(rl_zoo3.ALGOS[self.algo], {k: v for k, v in hyperparams.items() if k != "policy"}, self._where())

@@ -36,9 +36,9 @@ Usage::
     python scripts/benchmark_learning.py cartpole-balance-state --algos dbd random
     python scripts/benchmark_learning.py pendulum --algos dbd --zoo-config zoo_configs/dbd_cpu.yml  # a YAML block
 
-``--zoo-config FILE`` takes the DBD/Dreamer keyword arguments (and ``policy``, ``frame_stack``, ``n_timesteps``)
-from the block of the task's training env id in an rl-zoo YAML file, in place of the task's built-in ones;
-``--hyperparams``, ``--frame-stack`` and ``--steps`` still override them.
+``--zoo-config FILE`` takes the DBD/Dreamer keyword arguments (and ``policy``, ``frame_stack``, ``n_timesteps``,
+``env_kwargs``) from the block of the task's training env id in an rl-zoo YAML file, in place of the task's built-in
+ones; ``--hyperparams``, ``--frame-stack``, ``--steps`` and ``--env-kwargs`` still override them.
 """
 
 import argparse
@@ -376,8 +376,8 @@ def main() -> None:
     parser.add_argument(
         "--env-kwargs",
         type=ast.literal_eval,
-        default={},
-        help="keyword arguments of gym.make for the training and evaluation envs, e.g. \"{'action_repeat': 8}\"",
+        help="keyword arguments of gym.make for the training and evaluation envs, e.g. \"{'action_repeat': 8}\" "
+        "(replaces the env_kwargs of a --zoo-config block, as rl_zoo3's --env-kwargs does)",
     )
     parser.add_argument(
         "--frame-stack", type=int, help="stack the last N observations on the channel axis (SB3's VecFrameStack; default 1)"
@@ -402,6 +402,7 @@ def main() -> None:
         task = {**task, "kwargs": kwargs, "policy": experiment.get("policy", task["policy"])}
     steps = args.steps or int(experiment.get("n_timesteps", task["steps"]))
     frame_stack = args.frame_stack if args.frame_stack is not None else int(experiment.get("frame_stack", 1))
+    env_kwargs = args.env_kwargs if args.env_kwargs is not None else dict(experiment.get("env_kwargs") or {})
     for algo in args.algos:
         print(f"{args.task} / {algo}", flush=True)
         folder = args.out / args.task / f"{algo}{args.tag}"
@@ -414,7 +415,7 @@ def main() -> None:
             args.eval_episodes,
             args.seed,
             args.hyperparams,
-            args.env_kwargs,
+            env_kwargs,
             save_path=folder / "model.zip",
             frame_stack=frame_stack,
         )

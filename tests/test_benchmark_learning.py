@@ -52,7 +52,7 @@ def test_main_runs_the_block_with_command_line_overrides(learning, tmp_path, mon
     calls = []
 
     def fake_run(task, algo, steps, *args, frame_stack, **kwargs):
-        calls.append(dict(task=task, algo=algo, steps=steps, hyperparams=args[3], frame_stack=frame_stack))
+        calls.append(dict(task=task, algo=algo, steps=steps, hyperparams=args[3], env_kwargs=args[4], frame_stack=frame_stack))
         return [dict(steps=steps, seconds=1.0, mean=0.0, std=0.0)]
 
     monkeypatch.setattr(learning, "run", fake_run)
@@ -61,10 +61,17 @@ def test_main_runs_the_block_with_command_line_overrides(learning, tmp_path, mon
     learning.main()
     (call,) = calls
     assert call["steps"] == 25_000 and call["frame_stack"] == 3  # the block's n_timesteps and frame_stack
+    assert call["env_kwargs"] == {"action_repeat": 8}  # and its env_kwargs
     assert call["task"]["kwargs"]["self_prediction_horizon"] == 5 and call["hyperparams"] == {"batch_size": 8}
     monkeypatch.setattr(sys, "argv", [*argv, "--zoo-config", str(CPU_CONFIG), "--steps", "500", "--frame-stack", "1"])
     learning.main()
     assert calls[-1]["steps"] == 500 and calls[-1]["frame_stack"] == 1
+    monkeypatch.setattr(sys, "argv", [*argv, "--zoo-config", str(CPU_CONFIG), "--env-kwargs", "{'action_repeat': 4}"])
+    learning.main()
+    assert calls[-1]["env_kwargs"] == {"action_repeat": 4}  # replaced, as rl_zoo3's --env-kwargs replaces them
+    monkeypatch.setattr(sys, "argv", argv)
+    learning.main()
+    assert calls[-1]["env_kwargs"] == {} and calls[-1]["task"]["kwargs"] == learning.TASKS["cartpole-balance"]["kwargs"]
     monkeypatch.setattr(sys, "argv", [*argv, "--zoo-config", str(tmp_path / "none.yml")])
     with pytest.raises(SystemExit):
         learning.main()

@@ -203,6 +203,7 @@ def test_cpu_cartpole_balance_block_is_the_measured_pixel_setting(tmp_path):
     for env_id in ("sb3_dbd/cartpole-balance-video-train-v0", "sb3_dbd/cartpole-balance-v0"):
         manager, (hyperparams, _, callbacks, _) = zoo_hyperparameters(path, "dbd", env_id, tmp_path)
         assert manager.frame_stack == 3 and manager.n_timesteps == 2.5e4 and len(callbacks) == 1
+        assert manager.env_kwargs == manager.eval_env_kwargs == {"action_repeat": 8}  # rl_zoo3's evaluation too
     expected = dict(kl_free_nats=0.0, kl_balance=0.8, bisim_coef=2e-5, bisim_reward_scale=50.0, bisim_latent="mean")
     expected.update(self_prediction_horizon=5, channels_last=True, train_freq=100, gradient_steps=25, batch_size=16)
     assert {key: hyperparams[key] for key in expected} == expected
@@ -211,6 +212,23 @@ def test_cpu_cartpole_balance_block_is_the_measured_pixel_setting(tmp_path):
     assert model.observation_space.shape == (9, 64, 64)
     assert (model.policy.deter_size, model.policy.stoch_size, model.policy.hidden_size) == (128, 24, 128)
     env.close()
+
+
+@pytest.mark.parametrize(
+    ("command_line", "train", "evaluate"),
+    [
+        ({}, {"action_repeat": 4}, {"action_repeat": 4}),  # rl_zoo3 alone would evaluate with {}
+        ({"env_kwargs": {"action_repeat": 2}}, {"action_repeat": 2}, {"action_repeat": 2}),  # --env-kwargs replaces
+        ({"eval_env_kwargs": {"action_repeat": 1}}, {"action_repeat": 4}, {"action_repeat": 1}),
+    ],
+)
+def test_block_env_kwargs_reach_the_evaluation_env(tmp_path, command_line, train, evaluate):
+    config = write_config(tmp_path / "tiny.yml", PIXEL_ID, env_kwargs={"action_repeat": 4})
+    register()
+    manager = ExperimentManager(argparse.Namespace(), "dbd", PIXEL_ID, str(tmp_path), config=str(config), **command_line)
+    hyperparams, _ = manager.read_hyperparameters()
+    manager._preprocess_hyperparams(hyperparams)
+    assert manager.env_kwargs == train and manager.eval_env_kwargs == evaluate
 
 
 def readme_main_command() -> list[str]:

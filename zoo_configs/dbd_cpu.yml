@@ -54,15 +54,18 @@ sb3_dbd/cartpole-swingup-v0:
   <<: *dbd-dmc-cpu
 
 # cartpole-balance: the best pixel setting measured on the 2-core CPU (docs/benchmarks.md, "Learning checks",
-# 2026-12-16), which needs action repeat 8 on the command line (125 agent steps per episode, 2e5 frames in all):
+# 2026-12-16), at action repeat 8 (125 agent steps per episode, 2e5 frames in all; `env_kwargs` below: an
+# `--env-kwargs` on the command line replaces them, so repeat `action_repeat:8` there):
 #
 #   python -m sb3_dbd.zoo train --algo dbd --env sb3_dbd/cartpole-balance-video-train-v0 \
-#       --conf-file zoo_configs/dbd_cpu.yml --env-kwargs action_repeat:8 --progress
+#       --conf-file zoo_configs/dbd_cpu.yml --progress
 #
 # Three stacked frames (the pole's velocity), the KL and bisimulation settings of the Pendulum block with the reward
 # difference scaled by 50, a 5-step self-prediction of the encoder's embeddings, and 128-unit networks.
 sb3_dbd/cartpole-balance-video-train-v0: &dbd-cartpole-balance-cpu
   <<: *dbd-dmc-cpu
+  env_kwargs:
+    action_repeat: 8                   # also for rl_zoo3's evaluation, the held-out callback and enjoy
   frame_stack: 3
   kl_free_nats: 0.0                    # no free nats: the decoder-free posterior carries few nats
   kl_balance: 0.8
