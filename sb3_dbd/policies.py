@@ -381,7 +381,7 @@ class DBDPolicy(BasePolicy):
         :return: ``(actions, state)``: env-scale actions ``(n_envs, *action_shape)`` (no batch dimension for a
             single non-vectorised observation) and the new latent.
         """
-        if self.training:  # set_training_mode walks every submodule, a large part of one acting step
+        if self.training:  # set_training_mode walks every submodule: ~1 ms of a pixel step (scripts/benchmark_predict.py)
             self.set_training_mode(False)
         obs_tensor, vectorized = self.obs_to_tensor(observation)
         n_envs = obs_tensor.shape[0]  # type: ignore[union-attr]

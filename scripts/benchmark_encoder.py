@@ -24,7 +24,7 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 
-from benchmark_timing import median_ms, take_turns
+from benchmark_timing import add_timing_arguments, compare_ms
 from sb3_dbd.torch_layers import ConvEncoder
 
 
@@ -59,9 +59,7 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=256, help="frames per batch (batch size × sequence length)")
     parser.add_argument("--channels", type=int, default=9, help="image channels (3 per stacked RGB frame)")
     parser.add_argument("--cnn-depth", type=int, default=16)
-    parser.add_argument("--repeats", type=int, default=5, help="timed calls per round")
-    parser.add_argument("--rounds", type=int, default=3)
-    parser.add_argument("--threads", type=int, default=th.get_num_threads())
+    add_timing_arguments(parser, repeats=5, rounds=3)
     args = parser.parse_args()
 
     th.set_num_threads(args.threads)
@@ -83,11 +81,7 @@ def main() -> None:
         def ours(encoder=encoder, images=images) -> None:
             encoder(images).sum().backward()
 
-        medians = take_turns(
-            {"baseline": lambda: median_ms(baseline, args.repeats), "ours": lambda: median_ms(ours, args.repeats)},
-            args.rounds,
-        )
-        base, fast = medians["baseline"], medians["ours"]
+        base, fast = compare_ms(baseline, ours, args.repeats, args.rounds)
         name = "channels_last" if channels_last else "contiguous"
         errors = f"{ours_error:.1e} / {baseline_error:.1e}"
         print(f"{name:<15} {base:>12.1f} {fast:>15.1f} {base / fast:>8.2f}x {errors:>30}", flush=True)

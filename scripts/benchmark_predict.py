@@ -21,7 +21,7 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.envs import FakeImageEnv
 
-from benchmark_timing import median_ms, take_turns
+from benchmark_timing import add_timing_arguments, compare_ms
 from sb3_dbd import DBD
 
 
@@ -29,9 +29,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--channels", type=int, default=9, help="image channels (3 per stacked RGB frame)")
     parser.add_argument("--width", type=int, default=128, help="deter_size, rssm_hidden_size and hidden_size")
-    parser.add_argument("--repeats", type=int, default=200, help="timed calls per round")
-    parser.add_argument("--rounds", type=int, default=5)
-    parser.add_argument("--threads", type=int, default=th.get_num_threads())
+    add_timing_arguments(parser, repeats=200, rounds=5)
     args = parser.parse_args()
 
     th.set_num_threads(args.threads)
@@ -55,11 +53,7 @@ def main() -> None:
     (base_action, base_state), (our_action, our_state) = baseline(), ours()
     if not (np.array_equal(base_action, our_action) and all(map(np.array_equal, base_state, our_state))):
         raise RuntimeError("DBDPolicy.predict changed the actions or the latent of the baseline")
-    medians = take_turns(
-        {"baseline": lambda: median_ms(baseline, args.repeats), "ours": lambda: median_ms(ours, args.repeats)},
-        args.rounds,
-    )
-    base, fast = medians["baseline"], medians["ours"]
+    base, fast = compare_ms(baseline, ours, args.repeats, args.rounds)
     print(f"CPU, {th.get_num_threads()} threads; torch {th.__version__}; observation {observation.shape}, width {args.width}")
     print(f"{'baseline ms':>12} {'DBDPolicy.predict ms':>21} {'speed-up':>9}")
     print(f"{base:>12.2f} {fast:>21.2f} {base / fast:>8.2f}x", flush=True)

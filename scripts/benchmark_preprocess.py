@@ -22,7 +22,7 @@ import torch as th
 from stable_baselines3.common.envs import FakeImageEnv
 from stable_baselines3.common.preprocessing import preprocess_obs
 
-from benchmark_timing import median_ms, take_turns
+from benchmark_timing import add_timing_arguments, compare_ms
 from sb3_dbd import DBD
 
 
@@ -31,9 +31,7 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=16)
     parser.add_argument("--sequence-length", type=int, default=16)
     parser.add_argument("--channels", type=int, default=9, help="image channels (3 per stacked RGB frame)")
-    parser.add_argument("--repeats", type=int, default=5, help="timed calls per round")
-    parser.add_argument("--rounds", type=int, default=3)
-    parser.add_argument("--threads", type=int, default=th.get_num_threads())
+    add_timing_arguments(parser, repeats=5, rounds=3)
     args = parser.parse_args()
 
     th.set_num_threads(args.threads)
@@ -55,11 +53,7 @@ def main() -> None:
 
         if not th.equal(baseline(), ours()):
             raise RuntimeError("DBDPolicy.preprocess changed the values of SB3's preprocess_obs")
-        medians = take_turns(
-            {"baseline": lambda: median_ms(baseline, args.repeats), "ours": lambda: median_ms(ours, args.repeats)},
-            args.rounds,
-        )
-        base, fast = medians["baseline"], medians["ours"]
+        base, fast = compare_ms(baseline, ours, args.repeats, args.rounds)
         name = "channels_last" if channels_last else "contiguous"
         print(f"{name:<15} {base:>12.1f} {fast:>24.1f} {base / fast:>8.2f}x", flush=True)
 

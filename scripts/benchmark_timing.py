@@ -1,9 +1,11 @@
 """Timing shared by the ``scripts/benchmark_*.py`` comparisons: medians, with the compared paths taking turns."""
 
+import argparse
 import time
 from collections.abc import Callable
 
 import numpy as np
+import torch as th
 
 
 def median_ms(function: Callable[[], object], repeats: int) -> float:
@@ -30,3 +32,20 @@ def take_turns(measurements: dict[str, Callable[[], float]], rounds: int) -> dic
         for name, measure in measurements.items():
             figures[name].append(measure())
     return {name: float(np.median(values)) for name, values in figures.items()}
+
+
+def add_timing_arguments(parser: argparse.ArgumentParser, repeats: int, rounds: int) -> None:
+    """Add ``--repeats`` (timed calls per round), ``--rounds`` and ``--threads`` (torch intra-op threads) to ``parser``."""
+    parser.add_argument("--repeats", type=int, default=repeats, help="timed calls per round")
+    parser.add_argument("--rounds", type=int, default=rounds)
+    parser.add_argument("--threads", type=int, default=th.get_num_threads())
+
+
+def compare_ms(baseline: Callable[[], object], ours: Callable[[], object], repeats: int, rounds: int) -> tuple[float, float]:
+    """
+    Median milliseconds of ``baseline`` and of ``ours``, taking turns in ``rounds`` rounds of ``repeats`` calls each.
+
+    :return: ``(baseline_ms, ours_ms)``
+    """
+    medians = take_turns({"baseline": lambda: median_ms(baseline, repeats), "ours": lambda: median_ms(ours, repeats)}, rounds)
+    return medians["baseline"], medians["ours"]

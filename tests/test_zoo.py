@@ -247,10 +247,11 @@ def test_readme_main_command_trains_on_distracted_cartpole(tmp_path):
     # The same run, cut to 200 steps with one update of the config's networks.
     short = ["-n", "200", "--num-threads", "1", "-params", "learning_starts:100", "train_freq:100", "gradient_steps:1"]
     run([sys.executable, "-m", "sb3_dbd.zoo", "train", *arguments, *short], cwd=tmp_path)
-    run_dir = tmp_path / "logs" / "dbd" / f"{options['--env'].replace('/', '-')}_1"
+    run_name = options["--env"].replace("/", "-")
+    run_dir = tmp_path / "logs" / "dbd" / f"{run_name}_1"
     info = json.loads((run_dir / "run.json").read_text())
     assert info["action_repeat"] == 8 and info["n_timesteps"] == 200
-    model = DBD.load(run_dir / f"{options['--env'].replace('/', '-')}.zip")
+    model = DBD.load(run_dir / f"{run_name}.zip")
     assert model.num_timesteps == 200 and model._n_updates == 1 and model.policy.deter_size == 128
     assert any((tmp_path / "logs" / "tensorboard").rglob("events.out.tfevents.*"))
     # The held-out evaluation of the YAML block ran at the end, at the training action repeat (1000 frames / 8).
