@@ -22,6 +22,7 @@ from stable_baselines3.common.utils import polyak_update, update_learning_rate
 from torch import nn
 from torch.nn import functional as F
 
+from sb3_dbd import memory
 from sb3_dbd.augmentation import random_shift
 from sb3_dbd.buffers import SequenceReplayBuffer
 from sb3_dbd.losses import (
@@ -213,6 +214,10 @@ class DBD(OffPolicyAlgorithm):
         (:meth:`~sb3_dbd.world_model.WorldModel.compile_for_training`): graphs are built during the first updates
         (tens of seconds on a CPU), later updates run the fused kernels. ``True`` uses the default options; a dict is
         passed to ``torch.compile`` (e.g. ``{"mode": "max-autotune"}``).
+    :param keep_freed_memory: Make glibc's ``malloc`` keep freed memory for reuse (:func:`sb3_dbd.memory.keep_freed_memory`,
+        applied to the whole process when the model is set up), so that the large tensors of each update reuse mapped
+        pages instead of page-faulting in new ones; values are unchanged. 1.1-1.2x faster updates at the size of the
+        pixel CPU configs (docs/benchmarks.md). Warns and has no effect where the C library is not glibc.
     :param replay_buffer_class: Replay buffer class (default :class:`SequenceReplayBuffer`).
     :param replay_buffer_kwargs: Extra replay buffer keyword arguments.
     :param policy_kwargs: Architecture: ``deter_size`` (200), ``stoch_size`` (30), ``rssm_hidden_size`` (200),
@@ -283,6 +288,7 @@ class DBD(OffPolicyAlgorithm):
         precision: str = "float32",
         channels_last: bool = False,
         torch_compile: bool | dict[str, Any] = False,
+        keep_freed_memory: bool = False,
         replay_buffer_class: type[ReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -354,6 +360,7 @@ class DBD(OffPolicyAlgorithm):
         self.precision = precision
         self.channels_last = channels_last
         self.torch_compile = torch_compile
+        self.keep_freed_memory = keep_freed_memory
         self._last_latent: LatentState | None = None
         if _init_setup_model:
             self._setup_model()
@@ -474,6 +481,8 @@ class DBD(OffPolicyAlgorithm):
         self._check_hyperparameters()
         self._setup_lr_schedule()
         self.set_random_seed(self.seed)
+        if self.keep_freed_memory and not memory.keep_freed_memory():
+            warnings.warn("keep_freed_memory=True has no effect here: the C library is not glibc", stacklevel=2)
         if self.replay_buffer is None:
             self._make_replay_buffer()
         self.policy = self.policy_class(  # type: ignore[assignment]

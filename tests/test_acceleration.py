@@ -1,4 +1,11 @@
-"""bfloat16 autocast, channels-last convolutions and torch.compile: same losses and updates as the plain float32 step."""
+"""
+bfloat16 autocast, channels-last convolutions and torch.compile: same losses and updates as the plain float32 step; the
+reuse of freed memory.
+"""
+
+import platform
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -7,7 +14,7 @@ from stable_baselines3.common.envs import FakeImageEnv
 from stable_baselines3.common.preprocessing import preprocess_obs
 
 from conftest import TINY_ALGO_KWARGS
-from sb3_dbd import DBD, Dreamer
+from sb3_dbd import DBD, Dreamer, memory
 
 LOSSES = ["reward_loss", "kl_loss", "bisim_loss", "reconstruction_loss", "world_model_loss", "actor_loss", "value_loss"]
 
@@ -151,3 +158,54 @@ def test_options_survive_save_and_load(tmp_path):
 def test_bad_options_raise(options, message):
     with pytest.raises(ValueError, match=message):
         DBD("MlpPolicy", "Pendulum-v1", **TINY_ALGO_KWARGS, **options)
+
+
+FAULTS_SCRIPT = """
+import resource, sys
+import torch as th
+from sb3_dbd.memory import keep_freed_memory
+
+applied = [keep_freed_memory(keep == "keep") for keep in sys.argv[1:]]
+for _ in range(3):
+    th.ones(2**24)  # 64 MiB, freed at once: the heap settles into reusing two blocks
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(5):
+    th.ones(2**24)  # written: 16,384 pages of 4 KiB each
+print(all(applied), resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+
+
+def page_faults_of_large_tensors(*settings: str) -> tuple[bool, int]:
+    """Minor page faults of five 64 MiB tensors in a fresh process after ``keep_freed_memory`` calls (``keep``/``default``)."""
+    output = subprocess.run([sys.executable, "-c", FAULTS_SCRIPT, *settings], capture_output=True, text=True, check=True)
+    applied, faults = output.stdout.split()
+    return applied == "True", int(faults)
+
+
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="keep_freed_memory needs glibc")
+def test_keep_freed_memory_reuses_the_pages_of_freed_tensors():
+    _, default_faults = page_faults_of_large_tensors()
+    applied, kept_faults = page_faults_of_large_tensors("keep")
+    restored, restored_faults = page_faults_of_large_tensors("keep", "default")
+    assert applied and restored
+    assert default_faults > 4 * 16_384  # glibc maps fresh pages for every large tensor
+    assert kept_faults < 1_000  # the freed pages are reused
+    assert restored_faults > 4 * 16_384
+
+
+def test_keep_freed_memory_option_applies_it_once_per_setup_and_is_saved(tmp_path, monkeypatch):
+    calls = []
+    monkeypatch.setattr(memory, "keep_freed_memory", lambda: calls.append("keep") or True)
+    model = DBD("MlpPolicy", "Pendulum-v1", keep_freed_memory=True, **TINY_ALGO_KWARGS)
+    assert calls == ["keep"]
+    DBD("MlpPolicy", "Pendulum-v1", **TINY_ALGO_KWARGS)
+    assert calls == ["keep"]  # off by default
+    model.save(tmp_path / "model.zip")
+    assert DBD.load(tmp_path / "model.zip").keep_freed_memory is True
+    assert calls == ["keep", "keep"]
+
+
+def test_keep_freed_memory_warns_where_it_cannot_apply(monkeypatch):
+    monkeypatch.setattr(memory, "_glibc", lambda: None)
+    with pytest.warns(UserWarning, match="keep_freed_memory=True has no effect here: the C library is not glibc"):
+        DBD("MlpPolicy", "Pendulum-v1", keep_freed_memory=True, **TINY_ALGO_KWARGS)
