@@ -11,6 +11,8 @@ Usage::
 
     python scripts/benchmark_allocator.py --threads 2
     python scripts/benchmark_allocator.py --conf-file zoo_configs/dbd_cpu.yml --env sb3_dbd/cartpole-balance-video-train-v0
+    python scripts/benchmark_allocator.py --algo dreamer --conf-file zoo_configs/dreamer_cpu.yml \
+        --env sb3_dbd/cartpole-swingup-video-train-v0
 """
 
 import argparse
@@ -20,31 +22,25 @@ import time
 
 import numpy as np
 import torch as th
-from stable_baselines3.common.envs import FakeImageEnv
 
 from benchmark_learning import zoo_block
+from benchmark_train import filled_model
 from sb3_dbd import DBD
 from sb3_dbd.memory import keep_freed_memory
+from sb3_dbd.zoo import ALGOS
 
 # Block keys about data collection: the benchmark only takes gradient steps on a filled buffer.
 COLLECTION_KEYS = ("buffer_size", "learning_starts", "train_freq", "gradient_steps", "keep_freed_memory")
 
 
-def block_model(conf_file: pathlib.Path, env_id: str) -> DBD:
-    """The block's model on random 64×64 frames (3 channels per stacked frame), its buffer filled with 600 steps."""
+def block_model(algo: type[DBD], conf_file: pathlib.Path, env_id: str) -> DBD:
+    """
+    ``algo`` with the block's arguments on random 64×64 frames (3 channels per stacked frame), its buffer filled with
+    600 steps (:func:`benchmark_train.filled_model`).
+    """
     kwargs, experiment = zoo_block(conf_file, env_id)
-    kwargs = {key: value for key, value in kwargs.items() if key not in COLLECTION_KEYS}
-    n_channels = 3 * int(experiment.get("frame_stack", 1))
-    env = FakeImageEnv(screen_height=64, screen_width=64, n_channels=n_channels, discrete=False)
-    model = DBD("CnnPolicy", env, buffer_size=1000, learning_starts=0, device="cpu", seed=0, **kwargs)
-    rng = np.random.default_rng(0)
-    for step in range(600):
-        obs = rng.integers(0, 256, (1, n_channels, 64, 64), dtype=np.uint8)
-        done = np.array([step % 250 == 249])
-        action = rng.uniform(-1, 1, (1, model.replay_buffer.action_dim))
-        model.replay_buffer.add(obs, obs, action, rng.normal(size=1), done, [{}])
-    model.policy.set_training_mode(True)
-    return model
+    size = {key: value for key, value in kwargs.items() if key not in COLLECTION_KEYS}
+    return filled_model(algo, dict(size, n_channels=3 * int(experiment.get("frame_stack", 1))), "cpu")
 
 
 def measure(model: DBD, steps: int) -> tuple[float, float]:
@@ -60,6 +56,7 @@ def measure(model: DBD, steps: int) -> tuple[float, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--algo", default="dbd", choices=list(ALGOS))
     parser.add_argument("--conf-file", type=pathlib.Path, default=pathlib.Path("zoo_configs/dbd_cpu.yml"))
     parser.add_argument("--env", default="sb3_dbd/cartpole-balance-video-train-v0", help="the block's env id")
     parser.add_argument("--steps", type=int, default=5, help="timed gradient steps per setting and round")
@@ -68,8 +65,8 @@ def main() -> None:
     args = parser.parse_args()
     th.set_num_threads(args.threads)
 
-    model = block_model(args.conf_file, args.env)
-    print(f"CPU, {th.get_num_threads()} threads; torch {th.__version__}; {args.env} block of {args.conf_file}")
+    model = block_model(ALGOS[args.algo], args.conf_file, args.env)
+    print(f"CPU, {th.get_num_threads()} threads; torch {th.__version__}; {args.algo}, {args.env} block of {args.conf_file}")
     settings = {"glibc default (baseline)": False, "keep_freed_memory": True}
     seconds: dict[str, list[float]] = {name: [] for name in settings}
     faults: dict[str, list[float]] = {name: [] for name in settings}
