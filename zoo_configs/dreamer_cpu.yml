@@ -29,6 +29,7 @@ sb3_dbd/cartpole-swingup-video-train-v0: &dreamer-dmc-cpu
   bisim_coef: 0.0
   exploration_noise: 0.3
   max_grad_norm: 100.0
+  keep_freed_memory: true             # malloc reuses freed pages: 1.3x faster Dreamer updates, same values (docs/benchmarks.md)
   policy_kwargs: "dict(deter_size=64, stoch_size=16, rssm_hidden_size=64, hidden_size=64, cnn_depth=8, activation_fn=nn.ELU, use_continuation=False)"
   callback:
     - sb3_dbd.callbacks.HeldOutEvalCallback:
