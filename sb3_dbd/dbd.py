@@ -216,8 +216,9 @@ class DBD(OffPolicyAlgorithm):
         passed to ``torch.compile`` (e.g. ``{"mode": "max-autotune"}``).
     :param keep_freed_memory: Make glibc's ``malloc`` keep freed memory for reuse (:func:`sb3_dbd.memory.keep_freed_memory`,
         applied to the whole process when the model is set up), so that the large tensors of each update reuse mapped
-        pages instead of page-faulting in new ones; values are unchanged. 1.1-1.2x faster updates at the size of the
-        pixel CPU configs (docs/benchmarks.md). Warns and has no effect where the C library is not glibc.
+        pages instead of page-faulting in new ones; values are unchanged. 1.2-1.3x faster updates at the size of the
+        pixel CPU configs (``scripts/benchmark_allocator.py``, docs/benchmarks.md). Warns and has no effect where the C
+        library is not glibc.
     :param replay_buffer_class: Replay buffer class (default :class:`SequenceReplayBuffer`).
     :param replay_buffer_kwargs: Extra replay buffer keyword arguments.
     :param policy_kwargs: Architecture: ``deter_size`` (200), ``stoch_size`` (30), ``rssm_hidden_size`` (200),

@@ -30,7 +30,7 @@ sb3_dbd/cartpole-swingup-video-train-v0: &hybrid-dmc-cpu
   bisim_pairing: same_action
   exploration_noise: 0.3
   max_grad_norm: 100.0
-  keep_freed_memory: true             # malloc reuses freed pages: 1.3x faster Dreamer updates, same values (docs/benchmarks.md)
+  keep_freed_memory: true             # malloc reuses freed pages: same values; 1.3x faster at the Dreamer block (docs/benchmarks.md)
   policy_kwargs: "dict(deter_size=64, stoch_size=16, rssm_hidden_size=64, hidden_size=64, cnn_depth=8, activation_fn=nn.ELU, use_continuation=False)"
   callback:
     - sb3_dbd.callbacks.HeldOutEvalCallback:
