@@ -8,7 +8,8 @@
 # target critic, and the actor/critic learning rates are faster: with Dreamer v1's actor the policy collapsed onto one
 # saturated action within a few thousand updates (docs/benchmarks.md, "Learning checks"). The shared block does not
 # learn cartpole at this budget (docs/results/cartpole-balance-cpu); the cartpole-balance blocks below beat a random
-# policy in five seeds of six after 25k steps, about an hour alone on 2 cores. Not a replication of the paper's numbers: use
+# policy on average after 25k steps, about an hour alone on 2 cores (368 against 252 over eight seeds; four clearly,
+# three slightly, one not). Not a replication of the paper's numbers: use
 # zoo_configs/dbd.yml on a GPU for that. The Pendulum-v1 block at the end is for vector observations.
 
 # Shared block (YAML anchor): every env id below merges it with `<<: *dbd-dmc-cpu`.
