@@ -8,6 +8,10 @@
 #
 # Usage: bash scripts/gpu_checks.sh [OUT_DIR]     (default runs/gpu; the logs, curve.csv and model.zip go there)
 set -euo pipefail
+if [[ "${1:-}" == "-h" || "${1:-}" == "--help" ]]; then
+    sed -n '2,9p' "$0" | sed 's/^# \{0,1\}//'
+    exit 0
+fi
 out=${1:-runs/gpu}
 mkdir -p "$out"
 export PYTHONUNBUFFERED=1
