@@ -1,0 +1,188 @@
+"""scripts/: every script answers ``--help``, the index lists each one, and the scripts without a test of their own run
+at tiny sizes. The others (evaluate, open_loop, plot_learning, probe_*, report, run_grid, benchmark_learning) are
+tested in their own files."""
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch as th
+from PIL import Image
+
+REPO = Path(__file__).resolve().parents[1]
+SCRIPTS = REPO / "scripts"
+#: Imported by the benchmarks; not a command.
+MODULES = {"benchmark_timing.py"}
+COMMANDS = sorted(p.name for p in SCRIPTS.iterdir() if p.suffix in {".py", ".sh"} and p.name not in MODULES)
+KINDS = {"user-facing", "diagnostic", "benchmark", "shared module"}
+
+
+def run(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    """Run ``args`` from the repository root, with this interpreter first on ``PATH`` and the repository importable."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH")]))
+    env["PATH"] = os.pathsep.join([str(Path(sys.executable).parent), env.get("PATH", "")])
+    env.setdefault("MUJOCO_GL", "egl")
+    env["OMP_NUM_THREADS"] = "1"  # one torch thread unless a script's --threads says otherwise: tests share the cores
+    return subprocess.run(args, cwd=REPO, env=env, capture_output=True, text=True, timeout=timeout)
+
+
+def run_script(name: str, *args: str) -> str:
+    """:return: the stdout of ``scripts/name`` run with ``args``; fails the test with its stderr if it exits non-zero."""
+    result = run(sys.executable, str(SCRIPTS / name), *args)
+    assert result.returncode == 0, f"{name} {' '.join(args)} exited {result.returncode}:\n{result.stderr[-3000:]}"
+    return result.stdout
+
+
+def table_row(output: str, *first_cells: str) -> list[str]:
+    """:return: the whitespace-separated cells after ``first_cells`` of the one output line that starts with them."""
+    start = " ".join(first_cells)
+    rows = [line.split() for line in output.splitlines() if " ".join(line.split()).startswith(start + " ")]
+    assert len(rows) == 1, f"expected one line starting with {start!r} in:\n{output}"
+    return rows[0][len(start.split()) :]
+
+
+@pytest.mark.parametrize("name", COMMANDS)
+def test_every_script_answers_help(name):
+    command = ["bash"] if name.endswith(".sh") else [sys.executable]
+    result = run(*command, str(SCRIPTS / name), "--help")
+    assert result.returncode == 0, result.stderr[-3000:]
+    if name.endswith(".py"):
+        assert result.stdout.startswith(f"usage: {name}")
+        assert "-h, --help" in result.stdout
+    else:
+        assert f"Usage: bash scripts/{name}" in result.stdout
+
+
+def test_the_index_lists_every_script_once_with_its_kind():
+    rows = re.findall(r"^\| `([^`]+)` \| ([^|]+?) \|", (SCRIPTS / "README.md").read_text(), flags=re.MULTILINE)
+    names = [name for name, _ in rows]
+    assert sorted(names) == sorted(p.name for p in SCRIPTS.iterdir() if p.name != "README.md" and p.is_file())
+    assert len(names) == len(set(names))
+    assert {kind for _, kind in rows} <= KINDS
+    assert dict(rows)["benchmark_timing.py"] == "shared module"
+
+
+def test_the_docs_and_configs_name_only_scripts_that_exist():
+    # docs/lab/ is the dated history and may name a script that has since been removed.
+    files = [REPO / "README.md", *REPO.glob("docs/*.md"), *REPO.glob("docs/results/**/*.md"), *REPO.glob("zoo_configs/*")]
+    files += [*REPO.glob("sb3_dbd/**/*.py"), *REPO.glob("tests/*.py"), *SCRIPTS.iterdir()]
+    named = {
+        (path.relative_to(REPO).as_posix(), script)
+        for path in files
+        if path.is_file()
+        for script in re.findall(r"scripts/(\w+\.(?:py|sh))", path.read_text(encoding="utf-8"))
+    }
+    missing = sorted((where, script) for where, script in named if not (SCRIPTS / script).exists())
+    assert not missing, f"these files name scripts that do not exist: {missing}"
+
+
+def test_benchmark_timing_takes_turns_and_reports_medians():
+    sys.path.insert(0, str(SCRIPTS))
+    try:
+        from benchmark_timing import median_ms, take_turns
+    finally:
+        sys.path.remove(str(SCRIPTS))
+    calls = []
+    figures = {"a": iter([3.0, 1.0, 2.0]), "b": iter([10.0, 30.0, 20.0])}
+
+    def measure(name):
+        calls.append(name)
+        return next(figures[name])
+
+    medians = take_turns({"a": lambda: measure("a"), "b": lambda: measure("b")}, rounds=3)
+    assert medians == {"a": 2.0, "b": 20.0}
+    assert calls == ["a", "b", "a", "b", "a", "b"]  # one of each per round, so load changes hit both alike
+
+    counted = []
+    assert median_ms(lambda: counted.append(1), repeats=4) >= 0.0
+    assert len(counted) == 5  # one untimed warm-up call, then the timed ones
+
+
+def test_benchmark_buffer_stores_each_observation_about_once():
+    output = run_script("benchmark_buffer.py", "--steps", "600")
+    ours = re.search(r"SequenceReplayBuffer: .* = ([\d.]+) observations/step", output)
+    sb3 = re.search(r"SB3 ReplayBuffer: .* = ([\d.]+) observations/step", output)
+    assert 1.0 <= float(ours.group(1)) <= 1.05
+    assert 2.0 <= float(sb3.group(1)) < 2.01  # observations and next_observations, plus a few bytes per step
+    assert "sampling a 50 x 50 sequence batch" in output
+
+
+def test_benchmark_env_steps_the_same_physics_as_dm_control():
+    output = run_script("benchmark_env.py", "--steps", "12", "--baseline-steps", "6", "--rounds", "1", "--size", "32")
+    assert "identical physics over 6 steps: True (max |state difference| = 0)" in output
+    ours = table_row(output, "sb3_dbd (reused mujoco.Renderer, fast flags)")
+    assert float(ours[0]) > 0 and ours[-1] == "1.0x"
+    assert len([line for line in output.splitlines() if line.startswith("baseline: physics.render")]) == 2
+
+
+def test_benchmark_predict_keeps_the_actions_and_reports_a_speed_up():
+    output = run_script("benchmark_predict.py", "--width", "16", "--repeats", "2", "--rounds", "1", "--threads", "1")
+    assert "observation (1, 9, 64, 64), width 16" in output
+    baseline_ms, ours_ms, speed_up = output.strip().splitlines()[-1].split()
+    assert float(baseline_ms) > 0 and float(ours_ms) > 0
+    assert speed_up.endswith("x") and float(speed_up[:-1]) > 0
+
+
+def test_benchmark_preprocess_matches_sb3_in_both_layouts():
+    args = ["--batch-size", "2", "--sequence-length", "2", "--channels", "3", "--repeats", "1", "--rounds", "1"]
+    output = run_script("benchmark_preprocess.py", *args, "--threads", "1")
+    assert "uint8 images of shape (2, 2, 3, 64, 64)" in output
+    for layout in ("contiguous", "channels_last"):
+        baseline_ms, ours_ms, speed_up = table_row(output, layout)
+        assert float(baseline_ms) > 0 and float(ours_ms) > 0 and speed_up.endswith("x")
+
+
+def test_benchmark_encoder_reports_the_folded_centring_gradient_error():
+    args = ["--frames", "4", "--channels", "3", "--cnn-depth", "4", "--repeats", "1", "--rounds", "1", "--threads", "1"]
+    output = run_script("benchmark_encoder.py", *args)
+    for layout in ("contiguous", "channels_last"):
+        cells = table_row(output, layout)
+        ours_error, baseline_error = float(cells[3]), float(cells[5])
+        assert 0 <= ours_error < 1e-3 and 0 <= baseline_error < 1e-3  # float32 rounding against the float64 gradient
+
+
+def test_benchmark_train_times_a_small_step_against_float32():
+    args = ["--sizes", "small", "--variants", "float32", "channels_last", "--steps", "1", "--rounds", "1"]
+    output = run_script("benchmark_train.py", *args, "--device", "cpu")
+    assert re.search(r"fp32 2048x2048 matmul = [\d.]+ GFLOP/s", output)
+    baseline, channels_last = table_row(output, "small", "dbd", "float32"), table_row(output, "small", "dbd", "channels_last")
+    assert baseline[3] == "1.00x" and channels_last[3].endswith("x")
+    assert float(baseline[4]) == float(channels_last[4]) > 0  # GFLOP per step: the same arithmetic in both layouts
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="keep_freed_memory needs glibc's malloc")
+def test_benchmark_allocator_page_faults_fewer_with_freed_memory_kept():
+    output = run_script("benchmark_allocator.py", "--steps", "1", "--rounds", "1", "--threads", "1")
+    assert "dbd, sb3_dbd/cartpole-balance-video-train-v0 block of zoo_configs/dbd_cpu.yml" in output
+    default, kept = table_row(output, "glibc default (baseline)"), table_row(output, "keep_freed_memory")
+    assert default[1] == "1.00x"
+    assert int(kept[2].replace(",", "")) < int(default[2].replace(",", ""))
+
+
+def test_record_env_writes_the_side_by_side_video_and_still(tmp_path):
+    video, still = tmp_path / "episode.gif", tmp_path / "still.png"
+    args = ["--steps", "3", "--size", "32", "--render-size", "48", "--png-step", "2", "--out", str(video), "--png", str(still)]
+    output = run_script("record_env.py", *args)
+    assert f"wrote {video} (4 frames)" in output
+    with Image.open(video) as gif:
+        assert gif.n_frames == 4 and gif.size == (3 * 48, 2 * 48)  # clean / train / test panels; render over observation
+    assert np.asarray(Image.open(still)).shape == (2 * 48, 3 * 48, 3)
+
+
+def test_record_env_asks_for_an_output():
+    result = run(sys.executable, str(SCRIPTS / "record_env.py"), "--steps", "3")
+    assert result.returncode == 2
+    assert "give --out and/or --png" in result.stderr
+
+
+@pytest.mark.skipif(th.cuda.is_available(), reason="on a CUDA machine the script runs its full benchmarks")
+def test_gpu_checks_stops_before_any_benchmark_without_cuda(tmp_path):
+    result = run("bash", str(SCRIPTS / "gpu_checks.sh"), str(tmp_path / "gpu"))
+    assert result.returncode != 0
+    assert "needs a CUDA device, and torch.cuda.is_available() is False" in result.stdout + result.stderr
+    assert sorted(p.name for p in (tmp_path / "gpu").iterdir()) == ["device.txt"]
