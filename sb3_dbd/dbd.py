@@ -17,29 +17,19 @@ from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.save_util import load_from_zip_file
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import polyak_update, update_learning_rate
 from torch import nn
 from torch.nn import functional as F
 
 from sb3_dbd import memory
-from sb3_dbd.augmentation import random_shift
+from sb3_dbd.auxiliary import check_auxiliary_losses
+from sb3_dbd.bisimulation import BISIM_LATENTS, BISIM_PAIRINGS, bisimulation_term
 from sb3_dbd.buffers import SequenceReplayBuffer
-from sb3_dbd.losses import (
-    LATENT_DISTANCES,
-    bisimulation_loss,
-    inverse_dynamics_loss,
-    kl_loss,
-    lambda_return,
-    latent_overshooting_loss,
-    open_loop_reward_loss,
-    return_range,
-    self_prediction_loss,
-    shift_left,
-    symexp,
-    symlog,
-)
+from sb3_dbd.losses import kl_loss, lambda_return, return_range, symexp, symlog
 from sb3_dbd.policies import Actor, CnnPolicy, DBDPolicy, MlpPolicy, MultiInputPolicy
+from sb3_dbd.removed_options import migrate_saved_options, migrate_saved_parameters
 from sb3_dbd.type_aliases import LatentState, RSSMState, SequenceReplayBufferSamples
 from sb3_dbd.world_model import WorldModel
 
@@ -47,9 +37,6 @@ __all__ = ["DBD", "Dreamer"]
 
 SelfDBD = TypeVar("SelfDBD", bound="DBD")
 
-BISIM_PAIRINGS = ("same_action", "own_action")
-#: Latent the bisimulation loss regularises: the posterior sample (the paper) or the posterior mean.
-BISIM_LATENTS = ("sample", "mean")
 #: Precisions of the training forward passes: plain float32, or bfloat16 autocast (mixed precision).
 PRECISIONS = ("float32", "bfloat16")
 
@@ -85,8 +72,9 @@ class DBD(OffPolicyAlgorithm):
     latents are instead regularised so that their L1 distances match a bisimulation metric (eq. 3 of the DBD
     paper). The actor and the value network learn in imagination from λ-returns, with analytic gradients
     through the learned dynamics (Hafner et al. 2020, "Dream to Control", https://arxiv.org/abs/1912.01603).
-    The bisimulation loss follows Zhang et al. 2021, "Learning Invariant Representations for Reinforcement
-    Learning without Reconstruction" (https://arxiv.org/abs/2006.10742).
+    The bisimulation loss follows Zhang et al. 2021 (DBC, https://arxiv.org/abs/2006.10742). Each update is one
+    world-model step, then one behaviour step (:meth:`train`). What every option does, and what it measured, is in
+    docs/algorithm.md.
 
     Defaults are Dreamer v1's (``danijar/dreamer`` ``define_config``) translated from env frames to agent steps
     at action repeat 2: prefill 5000 frames → ``learning_starts=2500``; 100 updates every 1000 frames →
@@ -94,136 +82,60 @@ class DBD(OffPolicyAlgorithm):
 
     :param policy: ``"CnnPolicy"`` (images), ``"MlpPolicy"`` (vectors) or a :class:`DBDPolicy` subclass.
     :param env: The environment (gymnasium id, env or VecEnv), with a ``Box`` action space.
-    :param learning_rate: World-model learning rate, constant or schedule (6e-4).
-    :param actor_learning_rate: Actor learning rate (8e-5).
-    :param critic_learning_rate: Value-network learning rate (8e-5).
-    :param buffer_size: Replay capacity in entries (≈ agent steps), all envs together.
-    :param learning_starts: Agent steps of uniform random actions before training (2500 = 5000 frames).
-    :param batch_size: Number of sequences per gradient step (50).
-    :param sequence_length: Length of each sequence (50).
-    :param imagination_horizon: Length ``H`` of imagined rollouts (15).
-    :param gamma: Discount factor, also the γ of the bisimulation metric (0.99).
-    :param td_lambda: λ of the λ-returns (0.95).
+    :param learning_rate: World-model learning rate, constant or schedule (6e-4, Dreamer v1).
+    :param actor_learning_rate: Actor learning rate (8e-5, Dreamer v1).
+    :param critic_learning_rate: Value-network learning rate (8e-5, Dreamer v1).
+    :param buffer_size: Replay capacity in entries (≈ agent steps), all envs together (1e6).
+    :param learning_starts: Agent steps of uniform random actions before training (2500: Dreamer v1's 5000 frames).
+    :param batch_size: Number of sequences per gradient step (50, Dreamer v1).
+    :param sequence_length: Length of each sequence (50, Dreamer v1).
+    :param imagination_horizon: Length ``H`` of imagined rollouts (15, Dreamer v1).
+    :param gamma: Discount factor, also the ``c_T`` of the bisimulation metric unless ``bisim_gamma`` is set (0.99).
+    :param td_lambda: λ of the λ-returns (0.95, Dreamer v1).
     :param train_freq: Update the model every ``train_freq`` steps (500), or a ``(n, "step"|"episode")`` tuple.
     :param gradient_steps: Gradient steps per update (100); -1 means as many as steps collected.
-    :param kl_free_nats: Free nats: floor of the batch-mean KL(posterior ‖ prior) (3.0).
-    :param kl_coef: Weight of the KL term (1.0).
-    :param kl_balance: KL balancing ``α`` (DreamerV2): the prior is trained toward the posterior with weight ``α``
-        and the posterior toward the prior with ``1 − α``; 0.5 (default) is Dreamer v1's plain KL. Without a decoder
-        the posterior carries few nats, the batch-mean KL stays under the free nats, and the prior, which imagination
-        rolls forward, then gets no gradient at all. ``kl_free_nats=0`` restores that gradient, and ``kl_balance=0.8``
-        holds the posterior less toward the prior; together they let DBD learn Pendulum (docs/benchmarks.md).
-    :param reward_coef: Weight of the reward negative log-likelihood (1.0).
-    :param bisim_coef: Weight of the bisimulation loss (0.5, the weight used by DBC).
-    :param reconstruction_coef: Weight of the observation reconstruction loss; 0 for DBD (no decoder is built),
-        1 for the Dreamer baseline; both non-zero gives the hybrid.
-    :param bisim_pairing: ``"same_action"`` (the paper: the partner's next state is predicted under the row's own
-        action) or ``"own_action"`` (DBC's released code: each state under its own stored action).
-    :param bisim_gamma: Discount ``c_T`` of the bisimulation metric, ``(1 − c_T)|Δr| + c_T·W2``; ``None`` (default) uses
-        ``gamma`` as the paper does. With ``gamma=0.99`` the reward difference weighs only 0.01 and the latents tend to
-        contract (``train/latent_l1_norm`` falls, ``train/reward_loss`` rises); a smaller value such as 0.9 weighs
-        rewards more, as the separate ``c_R``/``c_T`` weights of later bisimulation work do (Kemertas &
-        Aumentado-Armstrong 2021, "Towards Robust Bisimulation Metric Learning").
-    :param bisim_reward_scale: Factor ``k`` on the rewards in the bisimulation metric,
-        ``(1 − c_T)·k·|Δr| + c_T·W2`` (1.0: the paper). The metric's fixed point, and with it the distances between
-        latents, scales with ``k``; ``k = 1/(1 − c_T)`` (100 at ``c_T = 0.99``) gives DBC's released form
-        ``|Δr| + c_T·W2``. The loss grows with ``k²``: ``bisim_reward_scale=k, bisim_coef=c/k²`` is the term at weight
-        ``c`` on latents measured in units of ``1/k``, the same balance against the other losses at ``k`` times the
-        spread. At ``k = 1`` the metric's distances on cartpole-balance (rewards of a few units) lie far inside the
-        posterior's sampling noise (:func:`~sb3_dbd.open_loop.latent_signal_to_noise` 0.15–0.25): the stochastic state
-        the transition reads is mostly noise, and imagination cannot follow the environment. ``k = 20`` or ``50`` with
-        ``c = 0.05`` raised that ratio to 0.8–1.6 and the returns from states from at most 456 to 675–883; on pixels
-        the returns stayed at the random policy's level (docs/benchmarks.md).
-    :param bisim_latent_distance: Distance between latents in the bisimulation loss: ``"l1"`` (default, the paper's
-        ``‖s − s'‖₁``) or ``"l2"``, the norm of the W2 target (:func:`~sb3_dbd.losses.bisimulation_loss`; the choice
-        of distance of Kemertas & Aumentado-Armstrong 2021). With L1 the loss fits ``‖Δs‖₁ ≥ ‖Δs‖₂`` to a Euclidean
-        target, which contracts well-spread latents. On cartpole-balance from states DBD learned the task with
-        neither choice (docs/benchmarks.md).
-    :param bisim_latent: Which latent the bisimulation loss regularises: ``"sample"`` (default, the paper and the
-        issue's eq. 3: the reparameterised posterior sample ``s_t``) or ``"mean"`` (the posterior mean). The sample
-        carries the posterior noise, whose std is at least ``min_std`` (0.1), so ``E‖s − s'‖₁ ≥ Z·2·0.1/√π ≈ 0.113·Z``
-        even for identical states; where the metric is smaller than that (with ``c_T = 0.99`` and rewards of a few
-        units) the loss can only shrink the distances between the means, and the latents collapse
-        (docs/benchmarks.md). On the mean the loss shapes the geometry it is meant to and the KL keeps the noise small.
-    :param overshooting_horizon: Open-loop steps ``K`` of the reward overshooting loss (0, the default: off). From every
-        posterior state of a window the prior is rolled ``K`` steps under the recorded actions, as imagination rolls it,
-        and the rewards it predicts are fitted to the real ones (:func:`~sb3_dbd.losses.open_loop_reward_loss`; PlaNet's
-        latent overshooting, Hafner et al. 2019, applied to rewards). Without a decoder, the one-step reward and KL terms
-        do not ask the latent for what the dynamics need (velocities, from images); this term does, and its gradient
-        reaches the transition, the prior and, through the start states, the encoder. Logged as
-        ``train/overshooting_loss``.
-    :param overshooting_coef: Weight of the reward overshooting loss (1.0).
-    :param latent_overshooting_horizon: Open-loop steps ``K`` of latent overshooting (0, the default: off; PlaNet's
-        eq. 7). From every posterior state of a window the prior is rolled ``K`` steps under the recorded actions and
-        each prior reached is fitted to the posterior the filter infers at that step, ``KL(sg(q) ‖ p_k)``
-        (:func:`~sb3_dbd.losses.latent_overshooting_loss`, with ``kl_free_nats`` as its floor). The one-step KL only asks
-        the prior to predict one step ahead, and imagination rolls it ``imagination_horizon`` steps; this term asks for
-        the rollout itself. Its gradient reaches the transition, the prior and, through the start states, the encoder;
-        the posterior it is fitted to gets none. Logged as ``train/latent_overshooting_loss`` (the unclamped KL). On
-        distracted pixel cartpole-balance (``K = 5``) it did not help: 256.5 and 287.0 over two seeds (docs/benchmarks.md).
-    :param latent_overshooting_coef: Weight of latent overshooting (1.0; PlaNet weights every distance by ``β``).
-    :param inverse_dynamics_coef: Weight of an inverse-dynamics loss on the encoder (0, the default: off; Kemertas &
-        Aumentado-Armstrong 2021 use 10 next to their bisimulation loss): a head predicts each action ``a_t`` from the
-        embeddings of ``o_t`` and ``o_{t+1}`` and the mean absolute error is minimised
-        (:func:`~sb3_dbd.losses.inverse_dynamics_loss`). It asks the encoder to keep what the actions move (the cart and,
-        through it, the pole) and not what they leave alone (a background video), a dense signal next to the rewards.
-        The embeddings, not the RSSM states, are used: the posterior at ``t + 1`` sees ``a_t`` through ``h_{t+1}`` and
-        could copy it. Pairs that cross an episode start are left out. Logged as ``train/inverse_dynamics_loss``. On
-        cartpole-balance it did not help DBD, from states or pixels (docs/benchmarks.md).
-    :param self_prediction_horizon: Open-loop steps ``K`` of the self-prediction loss (0, the default: off). From every
-        posterior state of a window the prior is rolled ``K`` steps under the recorded actions, a head predicts the
-        encoder's embedding of each observation reached, and ``1 − cos`` to the stop-gradient embedding is minimised
-        (:func:`~sb3_dbd.losses.self_prediction_loss`; SimSiam, EfficientZero's temporal consistency). It asks the
-        state, without a decoder, for how the scene moves. On cartpole-balance, whose reward is mirror-symmetric, the
-        one-step losses never ask the pixel model which way the pole leans (docs/benchmarks.md). Its gradient reaches
-        the transition, the prior and, through the start states, the encoder; the target embedding gets none. Logged
-        as ``train/self_prediction_loss``. On distracted pixel cartpole-balance (``K = 5``) two of four seeds ended
-        above 400 and two at 238, and the lean stayed mostly unlearned (docs/benchmarks.md).
-    :param self_prediction_coef: Weight of the self-prediction loss (1.0).
-    :param image_shift: Random-shift augmentation of the training images by up to this many pixels (0, the default:
-        off; DrQ uses 4 at 84×84): each replayed window is padded and cropped back at a random offset, the same for all
-        its frames (:func:`~sb3_dbd.augmentation.random_shift`). Only :meth:`train` sees shifted images; acting does not.
-        Image observations only.
-    :param actor_entropy_coef: Weight ``η`` of an entropy bonus on the actor (0: Dreamer v1 has none). It keeps the
-        tanh-Gaussian from collapsing onto a saturated action; use it with ``normalize_returns`` so that ``η`` does
-        not depend on the reward scale (DreamerV3 uses ``η = 3e-4``).
-    :param normalize_returns: Divide the actor's objective by ``max(1, S)``, ``S`` a running average (decay
-        ``return_scale_decay``) of the 5th–95th percentile range of the λ-returns (DreamerV3, Hafner et al. 2023).
-    :param return_scale_decay: Decay of that running average (0.99).
-    :param tau: Polyak coefficient of the target critic that bootstraps the λ-returns, updated every
-        ``target_update_interval`` gradient steps: ``θ' ← τ·θ + (1 − τ)·θ'``. The default ``tau=1,
-        target_update_interval=1`` is Dreamer v1 (the critic bootstraps itself, no target network is evaluated);
-        DreamerV2 copies every 100 steps (``tau=1, target_update_interval=100``), SAC-style averaging is
-        ``tau=0.01, target_update_interval=1``.
+    :param kl_free_nats: Free nats: floor of the batch-mean KL(posterior ‖ prior) (3.0, Dreamer v1).
+    :param kl_coef: Weight of the KL term (1.0, Dreamer v1).
+    :param kl_balance: KL balancing ``α``, the weight of the prior's side of the KL (0.5: Dreamer v1's plain KL;
+        DreamerV2 uses 0.8).
+    :param reward_coef: Weight of the reward negative log-likelihood (1.0, Dreamer v1).
+    :param bisim_coef: Weight of the bisimulation loss (0.5, DBC's weight; 0: no bisimulation term).
+    :param reconstruction_coef: Weight of the observation reconstruction loss (0: no decoder is built; 1 in the
+        Dreamer baseline; both non-zero gives the hybrid).
+    :param bisim_pairing: ``"same_action"`` (default, the paper: the partner's next state is predicted under the
+        row's own action) or ``"own_action"`` (DBC's released code: each state under its own stored action).
+    :param bisim_gamma: Discount ``c_T`` of the bisimulation metric ``(1 − c_T)·k·|Δr| + c_T·W2`` (None: ``gamma``, as
+        the paper; a separate value as in Kemertas & Aumentado-Armstrong 2021).
+    :param bisim_reward_scale: Factor ``k`` on the rewards in that metric (1.0: the paper; ``1/(1 − c_T)`` gives
+        DBC's released ``|Δr| + c_T·W2``).
+    :param bisim_latent: Latent the bisimulation loss regularises: ``"sample"`` (default, the paper's posterior
+        sample) or ``"mean"`` (the posterior mean).
+    :param auxiliary_losses: Auxiliary world-model losses beside the paper's, ``{name: {parameter: value}}``, e.g.
+        ``{"self_prediction": {"horizon": 5}}`` (None: none; :mod:`sb3_dbd.auxiliary`). Each is logged as
+        ``train/<name>_loss``.
+    :param actor_entropy_coef: Weight ``η`` of an entropy bonus on the actor (0: Dreamer v1; DreamerV3 uses 3e-4).
+    :param normalize_returns: Divide the actor's objective by ``max(1, S)``, ``S`` a running average of the 5th–95th
+        percentile range of the λ-returns (False; DreamerV3).
+    :param return_scale_decay: Decay of that running average (0.99, DreamerV3).
+    :param tau: Polyak coefficient ``θ' ← τ·θ + (1 − τ)·θ'`` of the target critic that bootstraps the λ-returns (1.0:
+        with ``target_update_interval=1``, Dreamer v1's self-bootstrap; DreamerV2 copies every 100 steps).
     :param target_update_interval: Gradient steps between target-critic updates (1).
-    :param symlog_values: The critic predicts ``symlog(V)`` and regresses onto ``symlog`` of the λ-returns (DreamerV3's
-        symlog prediction, Hafner et al. 2023). Without it (Dreamer v1) a freshly initialised critic needs many updates to
-        reach returns of a few hundred (Pendulum's are about −500), and the bootstrap is wrong until it does. Use it with
-        a target critic (``tau < 1``): bootstrapping through ``symexp`` of the critic being trained diverged on Pendulum
-        within 60 updates (docs/benchmarks.md), so that combination warns.
-    :param exploration_noise: Std of the Gaussian noise added to actions in ``[-1, 1]`` when collecting (0.3).
-    :param max_grad_norm: Global gradient-norm clip of each optimizer (100).
-    :param precision: ``"float32"`` (default) or ``"bfloat16"``: run the forward passes of :meth:`train` under
-        ``torch.autocast`` in bfloat16 (matrix products and convolutions in bfloat16; parameters, optimizer states,
-        gradients, Gaussian statistics, rewards, values and every loss in float32; no gradient scaler is needed).
-        Acting stays in float32. 2.0–2.7× faster per update at Dreamer-v1 size on a CPU with AMX (docs/benchmarks.md);
-        CPUs without bfloat16 instructions emulate it and get slower. GPUs need bfloat16 support (Ampere or newer).
-    :param channels_last: Keep convolution weights and image batches in channels-last memory format (NHWC); values
-        are unchanged. It helps bfloat16 convolutions (docs/benchmarks.md); no effect without images.
-    :param torch_compile: Compile the training step's encoder, RSSM steps and decoder with ``torch.compile``
-        (:meth:`~sb3_dbd.world_model.WorldModel.compile_for_training`): graphs are built during the first updates
-        (tens of seconds on a CPU), later updates run the fused kernels. ``True`` uses the default options; a dict is
-        passed to ``torch.compile`` (e.g. ``{"mode": "max-autotune"}``).
-    :param keep_freed_memory: Make glibc's ``malloc`` keep freed memory for reuse (:func:`sb3_dbd.memory.keep_freed_memory`,
-        applied to the whole process when the model is set up), so that the large tensors of each update reuse mapped
-        pages instead of page-faulting in new ones; values are unchanged. 1.2-1.3x faster updates at the size of the
-        pixel CPU configs (``scripts/benchmark_allocator.py``, docs/benchmarks.md). Warns and has no effect where the C
-        library is not glibc.
+    :param symlog_values: The critic predicts ``symlog(V)`` and regresses onto ``symlog`` of the λ-returns (False;
+        DreamerV3). Use it with a target critic (``tau < 1``); without one it warns.
+    :param exploration_noise: Std of the Gaussian noise added to actions in ``[-1, 1]`` when collecting (0.3, Dreamer v1).
+    :param max_grad_norm: Global gradient-norm clip of each optimizer (100, Dreamer v1).
+    :param precision: ``"float32"`` (default) or ``"bfloat16"``: the forward passes of :meth:`train` under
+        ``torch.autocast``; parameters, optimizer states and losses stay float32, acting too.
+    :param channels_last: Channels-last (NHWC) convolution weights and image batches (False); values are unchanged.
+    :param torch_compile: Compile the training step's encoder, RSSM steps and decoder with ``torch.compile`` (False;
+        ``True`` or a dict of ``torch.compile`` options).
+    :param keep_freed_memory: Make glibc's ``malloc`` keep freed memory for reuse, process-wide (False;
+        :func:`sb3_dbd.memory.keep_freed_memory`); values are unchanged.
     :param replay_buffer_class: Replay buffer class (default :class:`SequenceReplayBuffer`).
     :param replay_buffer_kwargs: Extra replay buffer keyword arguments.
     :param policy_kwargs: Architecture: ``deter_size`` (200), ``stoch_size`` (30), ``rssm_hidden_size`` (200),
         ``hidden_size`` (400), ``cnn_depth`` (32), ``activation_fn`` (ELU), ``net_arch``, ``use_continuation``.
-    :param stats_window_size: Window size for the rollout logging averages.
+    :param stats_window_size: Window size for the rollout logging averages (100).
     :param tensorboard_log: TensorBoard log directory (None: no logging).
     :param verbose: 0 none, 1 info, 2 debug.
     :param seed: Seed of the pseudo-random generators.
@@ -269,15 +181,7 @@ class DBD(OffPolicyAlgorithm):
         bisim_gamma: float | None = None,
         bisim_reward_scale: float = 1.0,
         bisim_latent: str = "sample",
-        bisim_latent_distance: str = "l1",
-        overshooting_horizon: int = 0,
-        overshooting_coef: float = 1.0,
-        latent_overshooting_horizon: int = 0,
-        latent_overshooting_coef: float = 1.0,
-        inverse_dynamics_coef: float = 0.0,
-        self_prediction_horizon: int = 0,
-        self_prediction_coef: float = 1.0,
-        image_shift: int = 0,
+        auxiliary_losses: dict[str, dict[str, Any]] | None = None,
         actor_entropy_coef: float = 0.0,
         normalize_returns: bool = False,
         return_scale_decay: float = 0.99,
@@ -342,15 +246,7 @@ class DBD(OffPolicyAlgorithm):
         self.bisim_gamma = bisim_gamma
         self.bisim_reward_scale = bisim_reward_scale
         self.bisim_latent = bisim_latent
-        self.bisim_latent_distance = bisim_latent_distance
-        self.overshooting_horizon = overshooting_horizon
-        self.overshooting_coef = overshooting_coef
-        self.latent_overshooting_horizon = latent_overshooting_horizon
-        self.latent_overshooting_coef = latent_overshooting_coef
-        self.inverse_dynamics_coef = inverse_dynamics_coef
-        self.self_prediction_horizon = self_prediction_horizon
-        self.self_prediction_coef = self_prediction_coef
-        self.image_shift = image_shift
+        self.auxiliary_losses = auxiliary_losses
         self.actor_entropy_coef = actor_entropy_coef
         self.normalize_returns = normalize_returns
         self.return_scale_decay = return_scale_decay
@@ -368,11 +264,7 @@ class DBD(OffPolicyAlgorithm):
 
     # ------------------------------------------------------------------ setup
     def _check_hyperparameters(self) -> None:
-        for name, choices in (
-            ("bisim_pairing", BISIM_PAIRINGS),
-            ("bisim_latent", BISIM_LATENTS),
-            ("bisim_latent_distance", LATENT_DISTANCES),
-        ):
+        for name, choices in (("bisim_pairing", BISIM_PAIRINGS), ("bisim_latent", BISIM_LATENTS)):
             if getattr(self, name) not in choices:
                 raise ValueError(f"{name} must be one of {choices}, got {getattr(self, name)!r}")
         self._check_speed_options()
@@ -385,10 +277,6 @@ class DBD(OffPolicyAlgorithm):
             "exploration_noise",
             "kl_free_nats",
             "bisim_reward_scale",
-            "overshooting_coef",
-            "latent_overshooting_coef",
-            "inverse_dynamics_coef",
-            "self_prediction_coef",
         ):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
@@ -412,13 +300,10 @@ class DBD(OffPolicyAlgorithm):
         if not 0.0 <= self.td_lambda <= 1.0:
             raise ValueError(f"td_lambda must be in [0, 1], got {self.td_lambda}")
         self._check_observations()
-        for key, option in (
-            ("use_decoder", "reconstruction_coef"),
-            ("use_inverse_dynamics", "inverse_dynamics_coef"),
-            ("use_self_prediction", "self_prediction_horizon"),
-        ):
-            if key in self.policy_kwargs:
-                raise ValueError(f"Set {option} > 0 instead of policy_kwargs['{key}'] to build that head")
+        if "use_decoder" in self.policy_kwargs:
+            raise ValueError("Set reconstruction_coef > 0 instead of policy_kwargs['use_decoder'] to build the decoder")
+        if "auxiliary_losses" in self.policy_kwargs:
+            raise ValueError("Set auxiliary_losses on the algorithm, not in policy_kwargs")
 
     def _check_observations(self) -> None:
         if isinstance(self.observation_space, spaces.Dict):
@@ -426,29 +311,11 @@ class DBD(OffPolicyAlgorithm):
                 f"{type(self).__name__} does not support Dict observations yet: wrap the env in gymnasium's "
                 "FlattenObservation and use MlpPolicy, or keep a single image observation and use CnnPolicy"
             )
-        if not isinstance(self.image_shift, int | np.integer) or self.image_shift < 0:
-            raise ValueError(f"image_shift must be an integer >= 0 (0: off), got {self.image_shift!r}")
-        if self.image_shift and len(self.observation_space.shape or ()) != 3:
-            raise ValueError(
-                f"image_shift shifts images, but the observations have shape {self.observation_space.shape}: use image_shift=0"
-            )
 
     def _check_horizons(self) -> None:
         if self.imagination_horizon < 1:
             raise ValueError(f"imagination_horizon must be >= 1, got {self.imagination_horizon}")
-        for name, what in (
-            ("overshooting_horizon", "rewards"),
-            ("latent_overshooting_horizon", "posteriors"),
-            ("self_prediction_horizon", "embeddings"),
-        ):
-            horizon = getattr(self, name)
-            if not isinstance(horizon, int | np.integer) or horizon < 0:
-                raise ValueError(f"{name} must be an integer >= 0 (0: off), got {horizon!r}")
-            if horizon >= self.sequence_length:
-                raise ValueError(
-                    f"{name} ({horizon}) must be shorter than sequence_length ({self.sequence_length}): "
-                    f"the predicted {what} are compared with the window's"
-                )
+        check_auxiliary_losses(self.auxiliary_losses, self.sequence_length)
 
     def _check_speed_options(self) -> None:
         if self.precision not in PRECISIONS:
@@ -479,6 +346,7 @@ class DBD(OffPolicyAlgorithm):
         )
 
     def _setup_model(self) -> None:
+        migrate_saved_options(self.__dict__)  # a model saved by an earlier version: see sb3_dbd.removed_options
         self._check_hyperparameters()
         self._setup_lr_schedule()
         self.set_random_seed(self.seed)
@@ -491,8 +359,7 @@ class DBD(OffPolicyAlgorithm):
             self.action_space,
             self.lr_schedule,
             use_decoder=self.reconstruction_coef > 0,
-            use_inverse_dynamics=self.inverse_dynamics_coef > 0,
-            use_self_prediction=self.self_prediction_horizon > 0,
+            auxiliary_losses=self.auxiliary_losses,
             actor_learning_rate=self.actor_learning_rate,
             critic_learning_rate=self.critic_learning_rate,
             **self.policy_kwargs,
@@ -516,16 +383,24 @@ class DBD(OffPolicyAlgorithm):
         """Whether the λ-returns bootstrap from the target critic (``tau < 1`` or ``target_update_interval > 1``)."""
         return self.tau < 1.0 or self.target_update_interval > 1
 
+    def set_parameters(self, load_path_or_dict, exact_match: bool = True, device: th.device | str = "auto") -> None:
+        """SB3's ``set_parameters``; the parameters of a model saved by an earlier version are renamed first."""
+        params = load_path_or_dict
+        if not isinstance(params, dict):
+            _, params, _ = load_from_zip_file(load_path_or_dict, device=device, load_data=False)
+        if "policy" in params:
+            params = {**params, "policy": migrate_saved_parameters(params["policy"])}
+        super().set_parameters(params, exact_match=exact_match, device=device)
+
     # ------------------------------------------------------------------ world model
     def _world_model_losses(self, batch: SequenceReplayBufferSamples) -> tuple[dict[str, th.Tensor], RSSMState]:
         """
-        Losses of the world model on a batch of sequences (``B`` windows of length ``T``).
+        The world model's losses on ``B`` windows of length ``T``: reward, KL and continuation (Dreamer v1, DBD eq. 1),
+        the representation term (bisimulation, eq. 3, and/or reconstruction), then the auxiliary terms.
 
         :return: ``(losses, posterior)``: unweighted scalar losses by name and the posterior states ``(B, T, ·)``.
         """
         observations = self.policy.preprocess(batch.observations)  # [B, T, *obs_shape]
-        if self.image_shift:
-            observations = random_shift(observations, self.image_shift)
         embed = self.world_model.embed(observations)  # [B, T, embed_dim]
         posterior, prior_mean, prior_std = self.world_model.rssm.observe(embed, batch.actions, batch.is_first)
         features = WorldModel.features(posterior)  # [B, T, feature_dim]
@@ -540,144 +415,23 @@ class DBD(OffPolicyAlgorithm):
             logits = self.world_model.continuation_logits(features)
             losses["continuation_loss"] = F.binary_cross_entropy_with_logits(logits, 1.0 - batch.is_terminal)
         if self.bisim_coef > 0:
-            losses["bisim_loss"] = self._bisimulation_term(posterior, prior_mean, prior_std, batch)
+            gamma = self.gamma if self.bisim_gamma is None else self.bisim_gamma
+            losses["bisim_loss"] = bisimulation_term(
+                self.world_model.rssm, posterior, prior_mean, prior_std, batch, gamma,
+                pairing=self.bisim_pairing, latent=self.bisim_latent, reward_scale=self.bisim_reward_scale,
+            )  # fmt: skip
         if self.world_model.decoder is not None:
-            losses["reconstruction_loss"] = self._reconstruction_term(features, observations)
-        if self.world_model.inverse_dynamics_head is not None:
-            losses["inverse_dynamics_loss"] = self._inverse_dynamics_term(embed, batch)
-        open_loop_horizon = max(self.overshooting_horizon, self.latent_overshooting_horizon, self.self_prediction_horizon)
-        if open_loop_horizon > 0:
-            open_loop = self._open_loop_features(posterior, batch, open_loop_horizon)  # one rollout for all terms
-            if self.overshooting_horizon > 0:
-                losses["overshooting_loss"] = self._overshooting_term(open_loop, batch)
-            if self.latent_overshooting_horizon > 0:
-                losses["latent_overshooting_loss_clamped"], losses["latent_overshooting_loss"] = (
-                    self._latent_overshooting_term(open_loop, posterior, batch)
-                )
-            if self.self_prediction_horizon > 0:
-                losses["self_prediction_loss"] = self._self_prediction_term(open_loop, embed, batch)
+            losses["reconstruction_loss"] = self.world_model.reconstruction_loss(features, observations)
+        for name, term in self.world_model.auxiliary.items():
+            losses[f"{name}_loss"] = term.loss(batch, posterior, embed, self.world_model)
         return losses, posterior
-
-    def _bisimulation_term(
-        self,
-        posterior: RSSMState,
-        prior_mean: th.Tensor,
-        prior_std: th.Tensor,
-        batch: SequenceReplayBufferSamples,
-    ) -> th.Tensor:
-        """
-        Eq. (3) over pairs formed by a random permutation of all ``(b, t)`` states that have a successor in
-        the same episode. For state ``s_t`` the reward is ``r_t`` (stored at ``t + 1``) and the next-state
-        Gaussian is the prior ``p(s_{t+1} | f(h_t, s_t, a_t))``.
-        """
-        has_next = batch.is_first[:, 1:] == 0  # [B, T-1]
-        stoch = posterior.stoch[:, :-1][has_next]  # [N, Z]: the state the dynamics continue from
-        latent = stoch if self.bisim_latent == "sample" else posterior.mean[:, :-1][has_next]  # what is regularised
-        reward = self.bisim_reward_scale * batch.rewards[:, 1:][has_next]  # [N]
-        action = batch.actions[:, 1:][has_next]  # [N, A]: a_t, stored with o_{t+1}
-        next_mean, next_std = prior_mean[:, 1:][has_next], prior_std[:, 1:][has_next]
-        permutation = th.randperm(latent.shape[0], device=latent.device)
-        if self.bisim_pairing == "same_action":
-            with th.no_grad():
-                rssm = self.world_model.rssm
-                deter = posterior.deter[:, :-1][has_next]
-                partner_deter = rssm.transition(deter[permutation], stoch[permutation], action)
-                partner_next_mean, partner_next_std = rssm.prior(partner_deter)
-        else:
-            partner_next_mean, partner_next_std = next_mean[permutation], next_std[permutation]
-        return bisimulation_loss(
-            latent,
-            latent[permutation],
-            reward,
-            reward[permutation],
-            next_mean,
-            next_std,
-            partner_next_mean,
-            partner_next_std,
-            self.gamma if self.bisim_gamma is None else self.bisim_gamma,
-            latent_distance=self.bisim_latent_distance,
-        )
-
-    def _overshooting_term(self, open_loop: th.Tensor, batch: SequenceReplayBufferSamples) -> th.Tensor:
-        """
-        Reward overshooting: score the rewards predicted from the first ``K = overshooting_horizon`` steps of the prior
-        rolled from every posterior state (:meth:`_open_loop_features`); steps past the window or into a new episode
-        are masked in the loss.
-
-        :param open_loop: Open-loop model states, shape ``(K', B·T, feature_dim)`` with ``K' >= K``.
-        """
-        batch_size, length = batch.is_first.shape
-        features = open_loop[: self.overshooting_horizon]  # [K, B*T, F]
-        predicted = self.world_model.reward(features).view(-1, batch_size, length)  # [K, B, T]
-        return open_loop_reward_loss(predicted, batch.rewards, batch.is_first)
-
-    def _latent_overshooting_term(
-        self, open_loop: th.Tensor, posterior: RSSMState, batch: SequenceReplayBufferSamples
-    ) -> tuple[th.Tensor, th.Tensor]:
-        """
-        Latent overshooting: fit the priors of the first ``K = latent_overshooting_horizon`` steps of the prior rolled
-        from every posterior state (:meth:`_open_loop_features`) to the posteriors of those steps, masked as for
-        overshooting.
-
-        :param open_loop: Open-loop model states ``[s, h]``, shape ``(K', B·T, feature_dim)`` with ``K' >= K``.
-        :return: ``(loss, kl)`` as :func:`~sb3_dbd.losses.latent_overshooting_loss` returns them.
-        """
-        rssm = self.world_model.rssm
-        deter = open_loop[: self.latent_overshooting_horizon, :, rssm.stoch_size :]  # [K, B*T, deter]
-        prior_mean, prior_std = rssm.prior(deter)
-        shape = (-1, *posterior.mean.shape)  # [K, B, T, Z]
-        return latent_overshooting_loss(
-            prior_mean.view(shape), prior_std.view(shape), posterior.mean, posterior.std, batch.is_first, self.kl_free_nats
-        )
-
-    def _self_prediction_term(self, open_loop: th.Tensor, embed: th.Tensor, batch: SequenceReplayBufferSamples) -> th.Tensor:
-        """
-        Self-prediction: predict the embeddings of ``o_{t+1} … o_{t+K}`` from the first ``K = self_prediction_horizon``
-        steps of the prior rolled from every posterior state (:meth:`_open_loop_features`), masked as for overshooting.
-
-        :param open_loop: Open-loop model states, shape ``(K', B·T, feature_dim)`` with ``K' >= K``.
-        """
-        features = open_loop[: self.self_prediction_horizon]  # [K, B*T, F]
-        predicted = self.world_model.predict_embedding(features).view(-1, *embed.shape)  # [K, B, T, E]
-        return self_prediction_loss(predicted, embed, batch.is_first)
-
-    def _open_loop_features(self, posterior: RSSMState, batch: SequenceReplayBufferSamples, horizon: int) -> th.Tensor:
-        """
-        Model states after rolling the prior ``1 … K`` steps from every posterior state ``(b, t)`` under the recorded
-        actions ``a_t … a_{t+K−1}`` (stored with ``o_{t+1} … o_{t+K}``); all ``B·T`` starts run as one batch. Reward
-        overshooting, latent overshooting and self-prediction share one rollout, as long as the longest of their horizons.
-
-        :return: Shape ``(K, B·T, feature_dim)``.
-        """
-        actions = th.stack([shift_left(batch.actions, k).flatten(0, 1) for k in range(1, horizon + 1)])  # [K, B*T, A]
-        return self.world_model.rssm.rollout(posterior.deter.flatten(0, 1), posterior.stoch.flatten(0, 1), actions)
-
-    def _inverse_dynamics_term(self, embed: th.Tensor, batch: SequenceReplayBufferSamples) -> th.Tensor:
-        """
-        Predict ``a_t`` (stored with ``o_{t+1}``) from the embeddings of ``o_t`` and ``o_{t+1}``, for every ``t`` of a
-        window whose successor is in the same episode.
-        """
-        has_next = batch.is_first[:, 1:] == 0  # [B, T-1]
-        predicted = self.world_model.inverse_dynamics(embed[:, :-1][has_next], embed[:, 1:][has_next])  # [N, A]
-        return inverse_dynamics_loss(predicted, batch.actions[:, 1:][has_next])
-
-    def _reconstruction_term(self, features: th.Tensor, observations: th.Tensor) -> th.Tensor:
-        """Unit-Gaussian negative log-likelihood of the observations (up to its constant), summed over pixels."""
-        assert self.world_model.decoder is not None
-        target = observations.flatten(0, 1)  # [B*T, *obs_shape]
-        if target.ndim == 4:
-            target = target - 0.5  # images are modelled centred, as the encoder sees them
-        prediction = self.world_model.decode(features.flatten(0, 1))
-        return 0.5 * (prediction - target).pow(2).flatten(1).sum(dim=1).mean()
 
     def _weighted_world_model_loss(self, losses: dict[str, th.Tensor]) -> th.Tensor:
         total = self.reward_coef * losses["reward_loss"] + self.kl_coef * losses["kl_loss_clamped"]
         total = total + losses.get("continuation_loss", 0.0)
         total = total + self.bisim_coef * losses.get("bisim_loss", 0.0)
-        total = total + self.overshooting_coef * losses.get("overshooting_loss", 0.0)
-        total = total + self.latent_overshooting_coef * losses.get("latent_overshooting_loss_clamped", 0.0)
-        total = total + self.inverse_dynamics_coef * losses.get("inverse_dynamics_loss", 0.0)
-        total = total + self.self_prediction_coef * losses.get("self_prediction_loss", 0.0)
+        for name, term in self.world_model.auxiliary.items():
+            total = total + term.coef * losses[f"{name}_loss"]
         return total + self.reconstruction_coef * losses.get("reconstruction_loss", 0.0)
 
     # ------------------------------------------------------------------ behaviour
@@ -756,14 +510,33 @@ class DBD(OffPolicyAlgorithm):
         """The autocast context of the training forward passes (a no-op at ``precision="float32"``)."""
         return th.autocast(self.device.type, dtype=th.bfloat16, enabled=self.precision == "bfloat16")
 
-    def _gradient_step(self, batch: SequenceReplayBufferSamples) -> dict[str, th.Tensor]:
+    def _world_model_step(self, batch: SequenceReplayBufferSamples) -> tuple[dict[str, th.Tensor], RSSMState]:
+        """
+        One world-model update: every world-model loss of :meth:`_world_model_losses`, weighted, then one step of
+        the world-model optimizer.
+
+        :param batch: ``B`` windows of length ``T``.
+        :return: ``(metrics, posterior)``: the detached losses (``world_model_loss`` is the weighted sum),
+            ``model_grad_norm`` and ``latent_l1_norm``, and the posterior states ``(B, T, ·)`` (not detached).
+        """
         with self._autocast():
             losses, posterior = self._world_model_losses(batch)
             losses["world_model_loss"] = self._weighted_world_model_loss(losses)
         self._check_finite(losses)
         model_grad_norm = self._step(self.world_model.optimizer, self.world_model, losses["world_model_loss"])
         self.world_model.optimizer.step()
+        metrics = {name: loss.detach() for name, loss in losses.items() if not name.endswith("_clamped")}
+        metrics.update(model_grad_norm=model_grad_norm, latent_l1_norm=posterior.stoch.detach().abs().sum(-1).mean())
+        return metrics, posterior
 
+    def _behavior_step(self, posterior: RSSMState) -> dict[str, th.Tensor]:
+        """
+        One actor step and one critic step on trajectories imagined from ``posterior`` (:meth:`_behavior_losses`),
+        then the target-critic update when it is due.
+
+        :param posterior: Posterior states ``(B, T, ·)`` of :meth:`_world_model_step` (detached here).
+        :return: The detached behaviour losses and metrics, with ``actor_grad_norm`` and ``critic_grad_norm``.
+        """
         with self._autocast():
             behavior = self._behavior_losses(posterior)
         self._check_finite(behavior)
@@ -773,17 +546,16 @@ class DBD(OffPolicyAlgorithm):
         self.critic.optimizer.step()
         if self.uses_target_critic and (self._n_updates + 1) % self.target_update_interval == 0:
             polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
-
-        metrics = {name: loss.detach() for name, loss in {**losses, **behavior}.items() if not name.endswith("_clamped")}
-        metrics.update(
-            model_grad_norm=model_grad_norm,
-            actor_grad_norm=actor_grad_norm,
-            critic_grad_norm=critic_grad_norm,
-            latent_l1_norm=posterior.stoch.detach().abs().sum(-1).mean(),
-        )
+        metrics = {name: value.detach() for name, value in behavior.items()}
+        metrics.update(actor_grad_norm=actor_grad_norm, critic_grad_norm=critic_grad_norm)
         if self.normalize_returns:
             metrics["return_scale"] = self.actor.return_scale.clone()
         return metrics
+
+    def _gradient_step(self, batch: SequenceReplayBufferSamples) -> dict[str, th.Tensor]:
+        """One update: :meth:`_world_model_step` on ``batch``, then :meth:`_behavior_step` from its posterior."""
+        metrics, posterior = self._world_model_step(batch)
+        return {**metrics, **self._behavior_step(posterior)}
 
     def train(self, gradient_steps: int, batch_size: int = 50) -> None:
         """

@@ -6,7 +6,8 @@ the same keyword arguments, which is what ``--storage ... --study-name ... --tri
 :func:`register` puts them into ``rl_zoo3.hyperparams_opt.HYPERPARAMS_SAMPLER`` / ``HYPERPARAMS_CONVERTER``.
 
 The world-model size is one categorical parameter, ``model_size`` (a key of :data:`MODEL_SIZES`), converted into
-``policy_kwargs``. ``python -m sb3_dbd.zoo`` merges these into the YAML's ``policy_kwargs``, so other policy options
+``policy_kwargs``; the self-prediction horizon is another, ``self_prediction_horizon`` (0: off), converted into
+``auxiliary_losses``. ``python -m sb3_dbd.zoo`` merges these into the YAML's ``policy_kwargs``, so other policy options
 of the YAML (``activation_fn``, ``use_continuation``, ...) are kept.
 """
 
@@ -42,6 +43,9 @@ def convert_dbd_params(sampled_params: dict[str, Any]) -> dict[str, Any]:
     :return: Keyword arguments for :class:`~sb3_dbd.DBD` / :class:`~sb3_dbd.Dreamer`.
     """
     hyperparams = dict(sampled_params)
+    if "self_prediction_horizon" in hyperparams:  # the sampled horizon decides, also over the YAML's (0: none)
+        horizon = hyperparams.pop("self_prediction_horizon")
+        hyperparams["auxiliary_losses"] = {"self_prediction": {"horizon": horizon}} if horizon else {}
     model_size = hyperparams.pop("model_size", None)
     if model_size is not None:
         if model_size not in MODEL_SIZES:
@@ -64,19 +68,15 @@ def _sample_common(trial: optuna.Trial) -> None:
     trial.suggest_categorical("kl_balance", [0.5, 0.8])
     trial.suggest_categorical("sequence_length", [16, 32, 50, 64])
     trial.suggest_categorical("imagination_horizon", [5, 10, 15, 20])
-    trial.suggest_categorical("overshooting_horizon", [0, 5, 10])  # below every sequence_length above
-    trial.suggest_categorical("latent_overshooting_horizon", [0, 5, 10])
-    trial.suggest_categorical("inverse_dynamics_coef", [0.0, 1.0, 10.0])
     trial.suggest_categorical("self_prediction_horizon", [0, 1, 5])  # below every sequence_length above
     trial.suggest_categorical("model_size", list(MODEL_SIZES))
 
 
 def sample_dbd_params(trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
     """
-    Search space of DBD: learning rates, ``bisim_coef``, ``bisim_latent``, ``bisim_latent_distance``,
-    ``bisim_reward_scale``, ``reward_coef``, ``kl_free_nats``, ``kl_balance``, ``sequence_length``,
-    ``imagination_horizon``, ``overshooting_horizon``, ``latent_overshooting_horizon``, ``inverse_dynamics_coef``,
-    ``self_prediction_horizon``, ``model_size``, the actor's ``normalize_returns`` and ``actor_entropy_coef``, and the
+    Search space of DBD: learning rates, ``bisim_coef``, ``bisim_latent``, ``bisim_reward_scale``, ``reward_coef``,
+    ``kl_free_nats``, ``kl_balance``, ``sequence_length``, ``imagination_horizon``, the self-prediction horizon
+    (``auxiliary_losses``), ``model_size``, the actor's ``normalize_returns`` and ``actor_entropy_coef``, and the
     critic's ``symlog_values`` and ``tau`` (1: no target critic, 0.02: a slow one).
 
     :param trial: The Optuna trial.
@@ -88,7 +88,6 @@ def sample_dbd_params(trial: optuna.Trial, n_actions: int, n_envs: int, addition
     _sample_common(trial)
     trial.suggest_float("bisim_coef", 0.01, 10.0, log=True)
     trial.suggest_categorical("bisim_latent", ["sample", "mean"])
-    trial.suggest_categorical("bisim_latent_distance", ["l1", "l2"])
     trial.suggest_categorical("bisim_reward_scale", [1.0, 10.0, 100.0])
     return convert_dbd_params(trial.params)
 
@@ -121,7 +120,6 @@ def sample_hybrid_params(trial: optuna.Trial, n_actions: int, n_envs: int, addit
     _sample_common(trial)
     trial.suggest_float("bisim_coef", 0.01, 10.0, log=True)
     trial.suggest_categorical("bisim_latent", ["sample", "mean"])
-    trial.suggest_categorical("bisim_latent_distance", ["l1", "l2"])
     trial.suggest_categorical("bisim_reward_scale", [1.0, 10.0, 100.0])
     trial.suggest_float("reconstruction_coef", 0.1, 10.0, log=True)
     return convert_dbd_params(trial.params)

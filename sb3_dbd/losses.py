@@ -13,11 +13,9 @@ from torch.nn import functional as F
 
 __all__ = [
     "bisimulation_loss",
-    "inverse_dynamics_loss",
     "kl_loss",
     "lambda_return",
     "open_loop_masks",
-    "open_loop_reward_loss",
     "return_range",
     "self_prediction_loss",
     "shift_left",
@@ -26,10 +24,6 @@ __all__ = [
     "tanh_gaussian_log_prob",
     "w2_diag_gaussian",
 ]
-
-
-#: Distances between latents in :func:`bisimulation_loss`.
-LATENT_DISTANCES = ("l1", "l2")
 
 
 def _check_same_shape(name_a: str, a: th.Tensor, name_b: str, b: th.Tensor) -> None:
@@ -74,8 +68,6 @@ def bisimulation_loss(
     partner_next_mean: th.Tensor,
     partner_next_std: th.Tensor,
     gamma: float,
-    *,
-    latent_distance: str = "l1",
 ) -> th.Tensor:
     """
     Bisimulation regulariser of DBD, eq. (3):
@@ -96,14 +88,8 @@ def bisimulation_loss(
     :param partner_next_mean: Mean of the predicted next-state Gaussian from ``s'``, shape ``(N, Z)``.
     :param partner_next_std: Its standard deviation, shape ``(N, Z)``.
     :param gamma: Discount factor γ of the bisimulation metric, in ``[0, 1)``.
-    :param latent_distance: ``"l1"`` (the paper: ``‖s − s'‖₁``) or ``"l2"`` (``‖s − s'‖₂``). W2 is a Euclidean
-        distance, and ``‖x‖₂ ≤ ‖x‖₁ ≤ √Z·‖x‖₂``: with L1 the target ``γ·W2`` of well-spread latents is smaller than
-        the L1 distance the loss fits to it, so the metric's fixed point contracts the latents toward
-        ``(1 − γ)|Δr|``-sized distances. With L2 both sides use the same norm.
     :return: The scalar loss.
     """
-    if latent_distance not in LATENT_DISTANCES:
-        raise ValueError(f"`latent_distance` must be one of {LATENT_DISTANCES}, got {latent_distance!r}")
     _check_ndim("latent", latent, 2, "(N, Z)")
     _check_same_shape("latent", latent, "partner_latent", partner_latent)
     _check_ndim("reward", reward, 1, "(N,)")
@@ -122,8 +108,8 @@ def bisimulation_loss(
     if not 0.0 <= gamma < 1.0:
         raise ValueError(f"`gamma` must be in [0, 1), got {gamma}")
 
-    # ‖s − s'‖₁ (or ₂): the latent distance that is regularised (gradients flow here; zero at s = s')
-    distance = th.linalg.vector_norm(latent - partner_latent, ord=1 if latent_distance == "l1" else 2, dim=-1)
+    # ‖s − s'‖₁: the latent distance that is regularised (gradients flow here; zero at s = s')
+    distance = th.linalg.vector_norm(latent - partner_latent, ord=1, dim=-1)
     with th.no_grad():
         # (1 − γ)|r − r'| + γ·W2(next, partner_next): the bisimulation target (eq. 2 with W1 → W2)
         reward_distance = (reward - partner_reward).abs()
@@ -208,85 +194,6 @@ def lambda_return(
     return th.stack(returns[::-1])
 
 
-def open_loop_reward_loss(predicted_rewards: th.Tensor, rewards: th.Tensor, is_first: th.Tensor) -> th.Tensor:
-    """
-    Multi-step reward prediction loss (reward overshooting, after PlaNet's latent overshooting, Hafner et al. 2019,
-    "Learning Latent Dynamics for Planning from Pixels"): the unit-Gaussian negative log-likelihood
-    ``½(r̂ − r)²`` of rewards predicted ``k`` steps open-loop from every state of a window.
-
-    Row ``k − 1`` of ``predicted_rewards`` holds, at time ``t``, the reward predicted for ``t + k`` by rolling the prior
-    ``k`` steps from the posterior at ``t`` under the recorded actions. Its target is ``rewards[:, t + k]`` (``r_{t+k−1}``,
-    stored with ``o_{t+k}``). A prediction counts only while ``t + k`` is inside the window and no episode has started
-    in ``(t, t + k]``: the rollout knows nothing of resets.
-
-    :param predicted_rewards: Open-loop reward predictions, shape ``(K, B, T)``.
-    :param rewards: Rewards as stored with each observation, shape ``(B, T)``.
-    :param is_first: 1.0 where a new episode starts, shape ``(B, T)``.
-    :return: The mean over all counted predictions (0 when none counts).
-    """
-    _check_ndim("predicted_rewards", predicted_rewards, 3, "(K, B, T)")
-    _check_ndim("rewards", rewards, 2, "(B, T)")
-    _check_same_shape("rewards", rewards, "is_first", is_first)
-    if predicted_rewards.shape[1:] != rewards.shape:
-        raise ValueError(
-            f"`predicted_rewards` must have shape (K, B, T) with (B, T) = {tuple(rewards.shape)}, "
-            f"got {tuple(predicted_rewards.shape)}"
-        )
-
-    def step_error(k: int, _valid: th.Tensor) -> th.Tensor:
-        return 0.5 * (predicted_rewards[k - 1] - shift_left(rewards, k)).pow(2)
-
-    return _mean_over_counted_predictions(predicted_rewards, is_first, step_error)
-
-
-def latent_overshooting_loss(
-    prior_mean: th.Tensor,
-    prior_std: th.Tensor,
-    posterior_mean: th.Tensor,
-    posterior_std: th.Tensor,
-    is_first: th.Tensor,
-    free_nats: float = 0.0,
-) -> tuple[th.Tensor, th.Tensor]:
-    """
-    Latent overshooting (PlaNet, Hafner et al. 2019, "Learning Latent Dynamics for Planning from Pixels", eq. 7):
-    ``KL(sg(q(s_{t+k})) ‖ p_k(s_{t+k}))`` between the posterior at ``t + k`` and the prior reached by rolling the
-    dynamics ``k`` steps open-loop from the posterior at ``t`` under the recorded actions, for ``k = 1 … K``, summed over
-    latent dimensions. The posterior is the target (no gradient reaches it, as in PlaNet for ``k > 1``), so the term
-    trains the dynamics, the prior and the start states to predict what the filter will infer ``k`` steps later: the
-    multi-step version of the one-step KL's prior side, whose ``k = 1`` term it repeats.
-
-    Row ``k − 1`` of ``prior_mean`` and ``prior_std`` holds, at time ``t``, the prior for ``t + k``; it counts where
-    :func:`open_loop_masks` says so. As in :func:`kl_loss`, the mean over all counted predictions is clamped from
-    below at ``free_nats``.
-
-    :param prior_mean: Open-loop prior means, shape ``(K, B, T, Z)``.
-    :param prior_std: Open-loop prior standard deviations, shape ``(K, B, T, Z)``.
-    :param posterior_mean: Posterior means of the window, shape ``(B, T, Z)``.
-    :param posterior_std: Posterior standard deviations of the window, shape ``(B, T, Z)``.
-    :param is_first: 1.0 where a new episode starts, shape ``(B, T)``.
-    :param free_nats: The floor on the mean KL (0: none).
-    :return: ``(loss, kl)``: the clamped loss and the unclamped mean KL (for logging), both scalars (0 when none counts).
-    """
-    _check_ndim("prior_mean", prior_mean, 4, "(K, B, T, Z)")
-    _check_same_shape("prior_mean", prior_mean, "prior_std", prior_std)
-    _check_same_shape("posterior_mean", posterior_mean, "posterior_std", posterior_std)
-    _check_ndim("is_first", is_first, 2, "(B, T)")
-    if prior_mean.shape[1:] != posterior_mean.shape or posterior_mean.shape[:2] != is_first.shape:
-        raise ValueError(
-            f"`prior_mean` (K, B, T, Z), `posterior_mean` (B, T, Z) and `is_first` (B, T) must agree, got "
-            f"{tuple(prior_mean.shape)}, {tuple(posterior_mean.shape)} and {tuple(is_first.shape)}"
-        )
-    target_mean, target_std = posterior_mean.detach(), posterior_std.detach()
-
-    def step_kl(k: int, valid: th.Tensor) -> th.Tensor:
-        padding = (1.0 - valid).unsqueeze(-1)  # a unit std where the prediction does not count (zero-padded past T)
-        target = Normal(shift_left(target_mean, k), shift_left(target_std, k) + padding)
-        return kl_divergence(target, Normal(prior_mean[k - 1], prior_std[k - 1])).sum(dim=-1)  # [B, T]
-
-    kl = _mean_over_counted_predictions(prior_mean, is_first, step_kl)
-    return th.clamp(kl, min=free_nats), kl.detach()
-
-
 def _mean_over_counted_predictions(
     predictions: th.Tensor, is_first: th.Tensor, step_error: Callable[[int, th.Tensor], th.Tensor]
 ) -> th.Tensor:
@@ -357,24 +264,6 @@ def self_prediction_loss(predicted_embeddings: th.Tensor, embeddings: th.Tensor,
         return 1.0 - F.cosine_similarity(predicted_embeddings[k - 1], shift_left(target, k), dim=-1)  # [B, T]
 
     return _mean_over_counted_predictions(predicted_embeddings, is_first, step_error)
-
-
-def inverse_dynamics_loss(predicted_actions: th.Tensor, actions: th.Tensor) -> th.Tensor:
-    """
-    Inverse-dynamics prior on the representation (Kemertas & Aumentado-Armstrong 2021, "Towards Robust Bisimulation
-    Metric Learning", their remedy for embeddings that collapse when rewards say little): the mean absolute error
-    ``mean |â − a|`` of the action ``a_t`` predicted from the embeddings of ``o_t`` and ``o_{t+1}``. What the action
-    changes must then stay visible in the embeddings, while what it does not change (a background video) need not.
-
-    :param predicted_actions: Predicted actions, shape ``(N, A)``.
-    :param actions: Actions taken, scaled to ``[-1, 1]``, shape ``(N, A)``.
-    :return: The mean over rows and action dimensions (0 for ``N = 0``).
-    """
-    _check_ndim("predicted_actions", predicted_actions, 2, "(N, A)")
-    _check_same_shape("predicted_actions", predicted_actions, "actions", actions)
-    if predicted_actions.numel() == 0:
-        return predicted_actions.sum()
-    return (predicted_actions - actions).abs().mean()
 
 
 def shift_left(sequence: th.Tensor, steps: int) -> th.Tensor:

@@ -14,6 +14,7 @@ from torch import nn
 from torch.distributions import Normal
 from torch.nn import functional as F
 
+from sb3_dbd.auxiliary import AUXILIARY_LOSSES, HeadDims, build_auxiliary_losses
 from sb3_dbd.losses import tanh_gaussian_log_prob
 from sb3_dbd.torch_layers import ConvDecoder, ConvEncoder, MlpDecoder, MlpEncoder, build_mlp
 from sb3_dbd.type_aliases import LatentState
@@ -97,9 +98,9 @@ class DBDPolicy(BasePolicy):
     :param action_space: ``Box`` action space.
     :param lr_schedule: Learning-rate schedule of the world model.
     :param net_arch: SB3-style MLP widths for the reward, value and actor heads: a list (shared by all) or a
-        dict with keys ``pi`` (actor) / ``qf`` or ``vf`` (critic) / ``reward`` / ``continuation`` / ``inverse_dynamics``
-        / ``self_prediction``; ``None`` uses Dreamer v1's depths (reward 2, value 3, actor 4, continuation 3 layers of
-        ``hidden_size``; the inverse-dynamics and self-prediction heads 2).
+        dict with keys ``pi`` (actor) / ``qf`` or ``vf`` (critic) / ``reward`` / ``continuation`` / the name of an
+        auxiliary loss (its head); ``None`` uses Dreamer v1's depths (reward 2, value 3, actor 4, continuation 3
+        layers of ``hidden_size``; auxiliary heads 2).
     :param activation_fn: Activation of the MLPs (Dreamer v1: ELU).
     :param deter_size: Width of the deterministic state ``h`` (200).
     :param stoch_size: Width of the stochastic state ``s`` (30).
@@ -109,10 +110,8 @@ class DBDPolicy(BasePolicy):
     :param cnn_depth: Channels of the first convolution of the image encoder/decoder (32).
     :param use_decoder: Build an observation decoder (Dreamer baseline and hybrid).
     :param use_continuation: Build a continuation head (episodes that terminate).
-    :param use_inverse_dynamics: Build an inverse-dynamics head (``[e_t, e_{t+1}] → a_t`` on encoder embeddings; DBD's
-        ``inverse_dynamics_coef``).
-    :param use_self_prediction: Build a self-prediction head (``[s, h] → e``, the embedding of the observation a model
-        state stands for; DBD's ``self_prediction_horizon``).
+    :param auxiliary_losses: Auxiliary world-model losses to build with their heads, ``{name: {parameter: value}}``
+        (:mod:`sb3_dbd.auxiliary`; DBD's ``auxiliary_losses``).
     :param actor_learning_rate: Learning rate of the actor (8e-5).
     :param critic_learning_rate: Learning rate of the critic (8e-5).
     :param features_extractor_class: Encoder class; default :class:`ConvEncoder` for images, else :class:`MlpEncoder`.
@@ -142,8 +141,7 @@ class DBDPolicy(BasePolicy):
         cnn_depth: int = 32,
         use_decoder: bool = False,
         use_continuation: bool = True,
-        use_inverse_dynamics: bool = False,
-        use_self_prediction: bool = False,
+        auxiliary_losses: dict[str, dict[str, Any]] | None = None,
         actor_learning_rate: float = 8e-5,
         critic_learning_rate: float = 8e-5,
         features_extractor_class: type[BaseFeaturesExtractor] | None = None,
@@ -176,8 +174,7 @@ class DBDPolicy(BasePolicy):
         self.cnn_depth = cnn_depth
         self.use_decoder = use_decoder
         self.use_continuation = use_continuation
-        self.use_inverse_dynamics = use_inverse_dynamics
-        self.use_self_prediction = use_self_prediction
+        self.auxiliary_losses = auxiliary_losses or {}
         self.actor_learning_rate = actor_learning_rate
         self.critic_learning_rate = critic_learning_rate
         self._build(lr_schedule)
@@ -193,19 +190,18 @@ class DBDPolicy(BasePolicy):
             "critic": [width] * 3,
             "actor": [width] * 4,
             "continuation": [width] * 3,
-            "inverse_dynamics": [width] * 2,
-            "self_prediction": [width] * 2,
+            **{name: [width] * 2 for name in AUXILIARY_LOSSES},
         }
         if isinstance(self.net_arch, dict):
             unknown = set(self.net_arch) - {"pi", "qf", "vf", *sizes}
             if unknown:
                 raise ValueError(
-                    f"Unknown net_arch keys {sorted(unknown)}; use pi, qf (or vf), reward, continuation, inverse_dynamics, "
-                    "self_prediction"
+                    f"Unknown net_arch keys {sorted(unknown)}; use pi, qf (or vf), reward, continuation or the name of "
+                    f"an auxiliary loss ({', '.join(AUXILIARY_LOSSES)})"
                 )
             sizes["actor"] = list(self.net_arch.get("pi", sizes["actor"]))
             sizes["critic"] = list(self.net_arch.get("qf", self.net_arch.get("vf", sizes["critic"])))
-            for head in ("reward", "continuation", "inverse_dynamics", "self_prediction"):  # keys named as the heads
+            for head in ("reward", "continuation", *AUXILIARY_LOSSES):  # keys named as the heads
                 sizes[head] = list(self.net_arch.get(head, sizes[head]))
         elif self.net_arch is not None:
             sizes = {key: list(self.net_arch) for key in sizes}
@@ -249,16 +245,12 @@ class DBDPolicy(BasePolicy):
             if self.use_continuation
             else None,
             decoder=self._make_decoder(feature_dim) if self.use_decoder else None,
-            inverse_dynamics_head=build_mlp(
-                2 * self.features_extractor.features_dim, sizes["inverse_dynamics"], action_dim, self.activation_fn
-            )
-            if self.use_inverse_dynamics
-            else None,
-            self_prediction_head=build_mlp(
-                feature_dim, sizes["self_prediction"], self.features_extractor.features_dim, self.activation_fn
-            )
-            if self.use_self_prediction
-            else None,
+            auxiliary=build_auxiliary_losses(
+                self.auxiliary_losses,
+                lambda name: HeadDims(
+                    feature_dim, self.features_extractor.features_dim, action_dim, sizes[name], self.activation_fn
+                ),
+            ),
         )
         self.actor = Actor(feature_dim, action_dim, sizes["actor"], self.activation_fn)
         self.critic = build_mlp(feature_dim, sizes["critic"], 1, self.activation_fn)
@@ -289,8 +281,7 @@ class DBDPolicy(BasePolicy):
             cnn_depth=self.cnn_depth,
             use_decoder=self.use_decoder,
             use_continuation=self.use_continuation,
-            use_inverse_dynamics=self.use_inverse_dynamics,
-            use_self_prediction=self.use_self_prediction,
+            auxiliary_losses=self.auxiliary_losses,
             actor_learning_rate=self.actor_learning_rate,
             critic_learning_rate=self.critic_learning_rate,
             features_extractor_class=self.features_extractor_class,

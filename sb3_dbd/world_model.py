@@ -219,10 +219,7 @@ class WorldModel(nn.Module):
     :param reward_head: ``[s, h] → reward mean`` (``(N, feature_dim) → (N, 1)``).
     :param continuation_head: ``[s, h] → continuation logit``, or ``None``.
     :param decoder: ``[s, h] → observation mean``, or ``None``.
-    :param inverse_dynamics_head: ``[e_t, e_{t+1}] → a_t`` on encoder embeddings (``(N, 2·embed_dim) → (N, A)``),
-        or ``None``.
-    :param self_prediction_head: ``[s, h] → e``, the embedding of the observation a model state stands for
-        (``(N, feature_dim) → (N, embed_dim)``), or ``None``.
+    :param auxiliary: Auxiliary loss terms by name (:mod:`sb3_dbd.auxiliary`), with their heads; ``None``: none.
     """
 
     def __init__(
@@ -232,8 +229,7 @@ class WorldModel(nn.Module):
         reward_head: nn.Module,
         continuation_head: nn.Module | None = None,
         decoder: nn.Module | None = None,
-        inverse_dynamics_head: nn.Module | None = None,
-        self_prediction_head: nn.Module | None = None,
+        auxiliary: nn.ModuleDict | None = None,
     ):
         super().__init__()
         self.encoder = encoder
@@ -241,8 +237,7 @@ class WorldModel(nn.Module):
         self.reward_head = reward_head
         self.continuation_head = continuation_head
         self.decoder = decoder
-        self.inverse_dynamics_head = inverse_dynamics_head
-        self.self_prediction_head = self_prediction_head
+        self.auxiliary = auxiliary if auxiliary is not None else nn.ModuleDict()
         #: Memory format of the image batches :meth:`embed` encodes (see :meth:`use_channels_last`).
         self.image_memory_format = th.contiguous_format
 
@@ -274,6 +269,22 @@ class WorldModel(nn.Module):
         assert self.decoder is not None
         return self.decoder(features).float()
 
+    def reconstruction_loss(self, features: th.Tensor, observations: th.Tensor) -> th.Tensor:
+        """
+        Unit-Gaussian negative log-likelihood of the observations (up to its constant), summed over pixels or
+        vector entries and averaged over the batch (Dreamer v1's image term); images are modelled centred, as the
+        encoder sees them.
+
+        :param features: Model states ``[s, h]``, shape ``(B, T, feature_dim)``.
+        :param observations: Preprocessed observations, shape ``(B, T, *obs_shape)``.
+        :return: The scalar loss.
+        """
+        target = observations.flatten(0, 1)  # [B*T, *obs_shape]
+        if target.ndim == 4:
+            target = target - 0.5
+        prediction = self.decode(features.flatten(0, 1))
+        return 0.5 * (prediction - target).pow(2).flatten(1).sum(dim=1).mean()
+
     def use_channels_last(self) -> None:
         """
         Keep the convolution weights, and the image batches that :meth:`embed` encodes, in channels-last memory
@@ -302,24 +313,3 @@ class WorldModel(nn.Module):
         """Logit of the probability that the episode continues, shape ``features.shape[:-1]``."""
         assert self.continuation_head is not None
         return self.continuation_head(features).squeeze(-1).float()
-
-    def inverse_dynamics(self, embed: th.Tensor, next_embed: th.Tensor) -> th.Tensor:
-        """
-        Action predicted from the embeddings of two consecutive observations (float32 also under autocast).
-
-        :param embed: Embeddings of ``o_t``, shape ``(N, embed_dim)``.
-        :param next_embed: Embeddings of ``o_{t+1}``, shape ``(N, embed_dim)``.
-        :return: Predicted ``a_t``, shape ``(N, A)``.
-        """
-        assert self.inverse_dynamics_head is not None
-        return self.inverse_dynamics_head(th.cat([embed, next_embed], dim=-1)).float()
-
-    def predict_embedding(self, features: th.Tensor) -> th.Tensor:
-        """
-        Embedding of the observation that a model state stands for (float32 also under autocast).
-
-        :param features: Model states ``[s, h]``, shape ``(..., feature_dim)``.
-        :return: Predicted embeddings, shape ``(..., embed_dim)``.
-        """
-        assert self.self_prediction_head is not None
-        return self.self_prediction_head(features).float()

@@ -25,9 +25,7 @@ over the imagination horizon: ``open_loop_reward_error`` (prior rolled forward u
 ``open_loop_latent_error`` (distance of the prior from the posterior after the last step, relative to random pairs),
 ``latent_signal_to_noise`` (distance between the posterior means of random pairs over the noise of a sample),
 and the unweighted world-model losses on 8 fresh batches of the replay buffer (``reward_loss``, ``kl_loss``,
-``bisim_loss``, ``overshooting_loss``, ``latent_overshooting_loss``, ``inverse_dynamics_loss``,
-``self_prediction_loss``). The trained DBD/Dreamer
-model is saved next to the curve (``model.zip``).
+``bisim_loss``, ``self_prediction_loss``). The trained DBD/Dreamer model is saved next to the curve (``model.zip``).
 
 Usage::
 
@@ -77,9 +75,6 @@ LOSS_COLUMNS = (
     "reward_loss",
     "kl_loss",
     "bisim_loss",
-    "overshooting_loss",
-    "latent_overshooting_loss",
-    "inverse_dynamics_loss",
     "self_prediction_loss",
 )
 

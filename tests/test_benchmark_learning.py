@@ -32,7 +32,8 @@ def test_zoo_block_resolves_merged_anchors_and_evaluates_policy_kwargs(learning)
     kwargs, experiment = learning.zoo_block(CPU_CONFIG, "sb3_dbd/cartpole-balance-video-train-v0")
     assert experiment["frame_stack"] == 3 and experiment["policy"] == "CnnPolicy"
     assert kwargs["train_freq"] == 100 and kwargs["gradient_steps"] == 25  # from the shared anchor
-    assert kwargs["self_prediction_horizon"] == 5 and kwargs["bisim_coef"] == pytest.approx(2e-5)  # the block's own
+    assert kwargs["auxiliary_losses"] == {"self_prediction": {"horizon": 5}}  # the block's own
+    assert kwargs["bisim_coef"] == pytest.approx(2e-5)
     assert kwargs["policy_kwargs"]["activation_fn"] is nn.ELU and kwargs["policy_kwargs"]["deter_size"] == 128
     assert not set(kwargs) & set(learning.ZOO_KEYS)
 
@@ -62,7 +63,8 @@ def test_main_runs_the_block_with_command_line_overrides(learning, tmp_path, mon
     (call,) = calls
     assert call["steps"] == 25_000 and call["frame_stack"] == 3  # the block's n_timesteps and frame_stack
     assert call["env_kwargs"] == {"action_repeat": 8}  # and its env_kwargs
-    assert call["task"]["kwargs"]["self_prediction_horizon"] == 5 and call["hyperparams"] == {"batch_size": 8}
+    assert call["task"]["kwargs"]["auxiliary_losses"] == {"self_prediction": {"horizon": 5}}
+    assert call["hyperparams"] == {"batch_size": 8}
     monkeypatch.setattr(sys, "argv", [*argv, "--zoo-config", str(CPU_CONFIG), "--steps", "500", "--frame-stack", "1"])
     learning.main()
     assert calls[-1]["steps"] == 500 and calls[-1]["frame_stack"] == 1

@@ -8,11 +8,8 @@ from torch.distributions import Normal, TanhTransform, TransformedDistribution
 from sb3_dbd.losses import (
     bisimulation_loss,
     kl_loss,
-    inverse_dynamics_loss,
     lambda_return,
-    latent_overshooting_loss,
     open_loop_masks,
-    open_loop_reward_loss,
     return_range,
     self_prediction_loss,
     shift_left,
@@ -100,25 +97,6 @@ def test_bisimulation_loss_rejects_bad_shapes(position, bad, match):
     inputs[position] = bad
     with pytest.raises(ValueError, match=match):
         bisimulation_loss(*inputs, gamma=0.5)
-
-
-def test_bisimulation_loss_with_l2_latent_distance():
-    latent = th.tensor([[3.0, 4.0], [0.0, 0.0], [1.0, 1.0]], requires_grad=True)
-    partner = th.tensor([[0.0, 0.0], [0.0, 0.0], [0.0, 0.0]], requires_grad=True)
-    reward = partner_reward = th.zeros(3)
-    next_mean, next_std = th.zeros(3, 2), th.ones(3, 2)
-    partner_next_mean = th.tensor([[0.0, 4.0], [0.0, 0.0], [0.0, 0.0]])
-    loss = bisimulation_loss(
-        latent, partner, reward, partner_reward, next_mean, next_std, partner_next_mean, next_std, 0.5, latent_distance="l2"
-    )
-    # rows: ‖Δs‖₂ = 5, 0, √2 against targets 0.5·W2 = 2, 0, 0 → mean(9, 0, 2) (L1 would give 7, 0, 2: mean(25, 0, 4))
-    assert loss.item() == pytest.approx((9.0 + 0.0 + 2.0) / 3)
-    loss.backward()
-    # d/ds of (‖Δs‖₂ − t)²/3 = 2(‖Δs‖₂ − t)·Δs/‖Δs‖₂ / 3; zero for the identical pair (no NaN at Δs = 0)
-    expected = th.tensor([[2 * 3 * 0.6 / 3, 2 * 3 * 0.8 / 3], [0.0, 0.0], [2 / 3, 2 / 3]])
-    assert th.allclose(latent.grad, expected)
-    with pytest.raises(ValueError, match="latent_distance"):
-        bisimulation_loss(*_bisim_case(), gamma=0.5, latent_distance="cosine")
 
 
 def test_bisimulation_loss_rejects_bad_gamma():
@@ -256,45 +234,6 @@ def test_shift_left_pads_with_zeros():
     assert shift_left(th.ones(2, 3, 4), 2).shape == (2, 3, 4)
 
 
-def test_open_loop_reward_loss_matches_hand_computed_value():
-    # One window of 4 steps, an episode starts at t = 2; K = 2.
-    rewards = th.tensor([[0.0, 1.0, 0.0, 3.0]])  # stored with o_t: r_{t-1}
-    is_first = th.tensor([[1.0, 0.0, 1.0, 0.0]])
-    predicted = th.tensor([[[2.0, 9.0, 5.0, 9.0]], [[9.0, 9.0, 9.0, 9.0]]])  # [K=2, B=1, T=4]
-    # k = 1 counts t = 0 (target rewards[1] = 1) and t = 2 (target rewards[3] = 3); t = 1 runs into the episode
-    # starting at t = 2 and t = 3 past the window. k = 2 counts nothing: t = 0 and t = 1 cross the start at t = 2,
-    # t = 2 and t = 3 end past the window.
-    expected = (0.5 * (2.0 - 1.0) ** 2 + 0.5 * (5.0 - 3.0) ** 2) / 2
-    assert open_loop_reward_loss(predicted, rewards, is_first).item() == pytest.approx(expected)
-    # With no episode start inside, k = 2 counts t = 0 and t = 1.
-    is_first = th.zeros(1, 4)
-    predicted = th.tensor([[[1.0, 0.0, 3.0, 0.0]], [[0.0, 1.0, 0.0, 0.0]]])  # k = 1 exact at t = 0, 1, 2
-    expected = (0.5 * (0.0 - 0.0) ** 2 + 0.5 * (1.0 - 3.0) ** 2) / 5  # k = 2: t = 0 → r[2] = 0, t = 1 → r[3] = 3
-    assert open_loop_reward_loss(predicted, rewards, is_first).item() == pytest.approx(expected)
-
-
-def test_open_loop_reward_loss_ignores_masked_predictions():
-    th.manual_seed(0)
-    rewards, is_first = th.rand(3, 6), (th.rand(3, 6) < 0.3).float()
-    predicted = th.randn(4, 3, 6, requires_grad=True)
-    open_loop_reward_loss(predicted, rewards, is_first).backward()
-    for k in range(1, 5):
-        for b in range(3):
-            for t in range(6):
-                counts = t + k < 6 and bool((is_first[b, t + 1 : t + k + 1] == 0).all())
-                assert bool(predicted.grad[k - 1, b, t] != 0) == counts, (k, b, t)
-
-
-def test_open_loop_reward_loss_is_zero_when_nothing_counts_and_rejects_bad_shapes():
-    assert open_loop_reward_loss(th.ones(2, 1, 3), th.zeros(1, 3), th.ones(1, 3)).item() == 0.0
-    with pytest.raises(ValueError, match="predicted_rewards"):
-        open_loop_reward_loss(th.ones(2, 3), th.zeros(1, 3), th.zeros(1, 3))
-    with pytest.raises(ValueError, match=r"\(K, B, T\) with \(B, T\) = \(1, 3\)"):
-        open_loop_reward_loss(th.ones(2, 1, 4), th.zeros(1, 3), th.zeros(1, 3))
-    with pytest.raises(ValueError, match="is_first"):
-        open_loop_reward_loss(th.ones(2, 1, 3), th.zeros(1, 3), th.zeros(1, 4))
-
-
 def test_open_loop_masks_end_at_the_window_and_at_episode_starts():
     is_first = th.tensor([[1.0, 0.0, 1.0, 0.0, 0.0]])
     first, second = open_loop_masks(is_first, 2)
@@ -336,77 +275,3 @@ def test_self_prediction_loss_is_zero_when_nothing_counts_and_rejects_bad_shapes
         self_prediction_loss(th.ones(1, 1, 2, 4), th.zeros(1, 2, 3), th.zeros(1, 2))
     with pytest.raises(ValueError, match="must agree"):
         self_prediction_loss(th.ones(1, 1, 2, 3), th.zeros(1, 2, 3), th.zeros(1, 3))
-
-
-def _gaussian_kl(mean_q, std_q, mean_p, std_p):
-    return math.log(std_p / std_q) + (std_q**2 + (mean_q - mean_p) ** 2) / (2 * std_p**2) - 0.5
-
-
-def test_latent_overshooting_loss_matches_hand_computed_value():
-    # One window of 3 steps, K = 2, one latent dimension. Posteriors N(0, 1), N(1, 1), N(2, 0.5).
-    posterior_mean = th.tensor([[[0.0], [1.0], [2.0]]])
-    posterior_std = th.tensor([[[1.0], [1.0], [0.5]]])
-    # Row k − 1, time t: the prior for t + k. Entries past the window are never counted (they are garbage here).
-    prior_mean = th.tensor([[[[1.0], [0.0], [7.0]]], [[[2.0], [7.0], [7.0]]]])  # [K=2, B=1, T=3, Z=1]
-    prior_std = th.tensor([[[[1.0], [2.0], [9.0]]], [[[1.0], [9.0], [9.0]]]])
-    counted = [
-        _gaussian_kl(1.0, 1.0, 1.0, 1.0),  # k = 1 from t = 0: exact, 0
-        _gaussian_kl(2.0, 0.5, 0.0, 2.0),  # k = 1 from t = 1: log 4 + 4.25 / 8 − 0.5
-        _gaussian_kl(2.0, 0.5, 2.0, 1.0),  # k = 2 from t = 0: log 2 + 0.125 − 0.5
-    ]
-    loss, kl = latent_overshooting_loss(prior_mean, prior_std, posterior_mean, posterior_std, th.zeros(1, 3))
-    assert kl.item() == pytest.approx(sum(counted) / 3) and loss.item() == pytest.approx(0.578564, abs=1e-6)
-    # An episode starting at t = 2 leaves only the exact prediction made at t = 0 for t = 1.
-    loss, kl = latent_overshooting_loss(prior_mean, prior_std, posterior_mean, posterior_std, th.tensor([[0.0, 0.0, 1.0]]))
-    assert loss.item() == pytest.approx(0.0, abs=1e-7)
-    # Free nats clamp the loss, not the KL that is logged.
-    loss, kl = latent_overshooting_loss(prior_mean, prior_std, posterior_mean, posterior_std, th.zeros(1, 3), free_nats=1.0)
-    assert loss.item() == 1.0 and kl.item() == pytest.approx(0.578564, abs=1e-6)
-
-
-def test_latent_overshooting_loss_trains_only_the_counted_priors():
-    th.manual_seed(0)
-    posterior_mean = th.randn(2, 5, 3, requires_grad=True)
-    posterior_std = (th.rand(2, 5, 3) + 0.1).requires_grad_()
-    is_first = th.tensor([[1.0, 0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 0.0, 0.0]])
-    prior_mean = th.randn(2, 2, 5, 3, requires_grad=True)
-    prior_std = (th.rand(2, 2, 5, 3) + 0.1).requires_grad_()
-    loss, kl = latent_overshooting_loss(prior_mean, prior_std, posterior_mean, posterior_std, is_first)
-    loss.backward()
-    assert posterior_mean.grad is None and posterior_std.grad is None and not kl.requires_grad
-    masks = open_loop_masks(is_first, 2)
-    for k in range(2):
-        assert th.equal(prior_mean.grad[k].abs().sum(dim=-1) > 0, masks[k].bool()), k
-        assert th.equal(prior_std.grad[k].abs().sum(dim=-1) > 0, masks[k].bool()), k
-
-
-def test_latent_overshooting_loss_is_zero_when_nothing_counts_and_rejects_bad_shapes():
-    ones = th.ones(1, 1, 2, 3)
-    loss, kl = latent_overshooting_loss(ones, ones, th.zeros(1, 2, 3), th.ones(1, 2, 3), th.ones(1, 2))
-    assert loss.item() == 0.0 and kl.item() == 0.0
-    with pytest.raises(ValueError, match="prior_mean"):
-        latent_overshooting_loss(th.ones(1, 2, 3), th.ones(1, 2, 3), th.zeros(1, 2, 3), th.ones(1, 2, 3), th.zeros(1, 2))
-    with pytest.raises(ValueError, match="prior_std"):
-        latent_overshooting_loss(ones, th.ones(1, 1, 2, 4), th.zeros(1, 2, 3), th.ones(1, 2, 3), th.zeros(1, 2))
-    with pytest.raises(ValueError, match="must agree"):
-        latent_overshooting_loss(ones, ones, th.zeros(1, 2, 4), th.ones(1, 2, 4), th.zeros(1, 2))
-    with pytest.raises(ValueError, match="must agree"):
-        latent_overshooting_loss(ones, ones, th.zeros(1, 2, 3), th.ones(1, 2, 3), th.zeros(1, 3))
-
-
-def test_inverse_dynamics_loss_matches_hand_computed_value():
-    predicted = th.tensor([[0.5, -1.0], [0.0, 0.25]], requires_grad=True)
-    actions = th.tensor([[1.0, -1.0], [-0.5, 0.0]])
-    # |0.5 − 1| + 0 + |0 + 0.5| + |0.25 − 0| = 1.25 over 4 entries
-    loss = inverse_dynamics_loss(predicted, actions)
-    assert loss.item() == pytest.approx(1.25 / 4)
-    loss.backward()
-    th.testing.assert_close(predicted.grad, th.tensor([[-1.0, 0.0], [1.0, 1.0]]) / 4)
-    assert inverse_dynamics_loss(th.zeros(0, 2), th.zeros(0, 2)).item() == 0.0
-
-
-def test_inverse_dynamics_loss_checks_shapes():
-    with pytest.raises(ValueError, match=r"`predicted_actions` must be a 2-D tensor of shape \(N, A\)"):
-        inverse_dynamics_loss(th.zeros(3), th.zeros(3))
-    with pytest.raises(ValueError, match="`predicted_actions` and `actions` must have the same shape"):
-        inverse_dynamics_loss(th.zeros(3, 2), th.zeros(3, 1))

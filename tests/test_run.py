@@ -11,15 +11,8 @@ from stable_baselines3.common.vec_env import VecFrameStack
 from conftest import TINY_ALGO_KWARGS, TINY_POLICY_KWARGS
 from sb3_dbd import DBD, Dreamer
 from sb3_dbd.buffers import SequenceReplayBuffer
-from sb3_dbd.losses import (
-    bisimulation_loss,
-    latent_overshooting_loss,
-    open_loop_reward_loss,
-    self_prediction_loss,
-    shift_left,
-    symexp,
-    symlog,
-)
+from sb3_dbd.bisimulation import bisimulation_term
+from sb3_dbd.losses import bisimulation_loss, symexp, symlog
 
 LOSS_KEYS = ["world_model_loss", "reward_loss", "kl_loss", "actor_loss", "value_loss", "imagined_return"]
 
@@ -92,8 +85,8 @@ def test_bisim_pairings_and_train_freq_forms(pairing, bisim_gamma):
         assert np.isfinite(logged(model, "bisim_loss"))
 
 
-@pytest.mark.parametrize("bisim_latent, distance", [("sample", "l1"), ("mean", "l1"), ("mean", "l2")])
-def test_bisim_latent_picks_the_regularised_latent(bisim_latent, distance):
+@pytest.mark.parametrize("bisim_latent", ["sample", "mean"])
+def test_bisim_latent_picks_the_regularised_latent(bisim_latent):
     # With own-action pairing the bisimulation term depends on the posterior noise only through the regularised
     # latent: changing the samples (same means) changes the loss for "sample" and leaves it for "mean".
     model = DBD(
@@ -102,7 +95,6 @@ def test_bisim_latent_picks_the_regularised_latent(bisim_latent, distance):
         seed=0,
         bisim_pairing="own_action",
         bisim_latent=bisim_latent,
-        bisim_latent_distance=distance,
         **TINY_ALGO_KWARGS,
     )
     model.learn(120)
@@ -114,7 +106,10 @@ def test_bisim_latent_picks_the_regularised_latent(bisim_latent, distance):
 
     def term(state):
         th.manual_seed(1)
-        return model._bisimulation_term(state, prior_mean, prior_std, batch)
+        return bisimulation_term(
+            model.world_model.rssm, state, prior_mean, prior_std, batch, model.gamma,
+            pairing=model.bisim_pairing, latent=model.bisim_latent, reward_scale=model.bisim_reward_scale,
+        )  # fmt: skip
 
     changed = not th.allclose(term(posterior), term(resampled))
     assert changed == (bisim_latent == "sample")
@@ -134,7 +129,6 @@ def test_bisim_latent_picks_the_regularised_latent(bisim_latent, distance):
         next_mean[permutation],
         next_std[permutation],
         model.gamma,
-        latent_distance=distance,
     )
     th.testing.assert_close(term(posterior), expected)
     # bisim_reward_scale multiplies the rewards of the metric
@@ -149,7 +143,6 @@ def test_bisim_latent_picks_the_regularised_latent(bisim_latent, distance):
         next_mean[permutation],
         next_std[permutation],
         model.gamma,
-        latent_distance=distance,
     )
     th.testing.assert_close(term(posterior), scaled)
     assert not th.allclose(scaled, expected)
@@ -212,34 +205,15 @@ def test_unsupported_spaces_raise_clear_errors():
     [
         ({"bisim_pairing": "nearest"}, "bisim_pairing"),
         ({"bisim_latent": "mode"}, "bisim_latent"),
-        ({"bisim_latent_distance": "cosine"}, "bisim_latent_distance must be one of"),
         ({"kl_balance": 1.2}, "kl_balance"),
         ({"bisim_reward_scale": -1.0}, "bisim_reward_scale"),
         ({"bisim_coef": -1.0}, "bisim_coef"),
         ({"bisim_gamma": 1.0}, "bisim_gamma"),
         ({"td_lambda": 1.5}, "td_lambda"),
         ({"imagination_horizon": 0}, "imagination_horizon"),
-        ({"overshooting_horizon": -1}, "overshooting_horizon must be an integer >= 0"),
-        ({"overshooting_horizon": 2.5}, "overshooting_horizon must be an integer >= 0"),
-        ({"overshooting_horizon": 8}, r"overshooting_horizon \(8\) must be shorter than sequence_length \(8\)"),
-        ({"overshooting_coef": -0.5}, "overshooting_coef"),
-        ({"latent_overshooting_horizon": -1}, "latent_overshooting_horizon must be an integer >= 0"),
         (
-            {"latent_overshooting_horizon": 8},
-            r"latent_overshooting_horizon \(8\) must be shorter than sequence_length \(8\): the predicted posteriors",
-        ),
-        ({"latent_overshooting_coef": -1.0}, "latent_overshooting_coef must be >= 0"),
-        ({"self_prediction_horizon": -2}, "self_prediction_horizon must be an integer >= 0"),
-        ({"self_prediction_horizon": 8}, r"self_prediction_horizon \(8\) must be shorter than sequence_length \(8\)"),
-        ({"self_prediction_coef": -1.0}, "self_prediction_coef must be >= 0"),
-        (
-            {"policy_kwargs": {**TINY_POLICY_KWARGS, "use_self_prediction": True}},
-            r"Set self_prediction_horizon > 0 instead of policy_kwargs\['use_self_prediction'\]",
-        ),
-        ({"inverse_dynamics_coef": -1.0}, "inverse_dynamics_coef must be >= 0"),
-        (
-            {"policy_kwargs": {**TINY_POLICY_KWARGS, "use_inverse_dynamics": True}},
-            r"Set inverse_dynamics_coef > 0 instead of policy_kwargs\['use_inverse_dynamics'\]",
+            {"policy_kwargs": {**TINY_POLICY_KWARGS, "auxiliary_losses": {}}},
+            r"Set auxiliary_losses on the algorithm, not in policy_kwargs",
         ),
         ({"policy_kwargs": {**TINY_POLICY_KWARGS, "use_decoder": True}}, r"Set reconstruction_coef > 0 instead of"),
         ({"policy_kwargs": {**TINY_POLICY_KWARGS, "rssm_min_std": 0.0}}, r"min_std must be positive .* got 0.0"),
@@ -422,197 +396,6 @@ def test_symlog_critic_bootstraps_with_symexp_and_regresses_in_symlog_space():
         expected_value_loss = (0.5 * (model.critic(features[0]).squeeze(-1) - symlog(returns)).pow(2)).mean()
     th.testing.assert_close(behavior["imagined_return"], returns.mean())
     th.testing.assert_close(behavior["value_loss"], expected_value_loss)
-
-
-def rolled_under_recorded_actions(model, posterior, batch, horizon: int) -> th.Tensor:
-    """The prior rolled ``horizon`` steps from every posterior state under ``a_t, a_{t+1}, …``, with seed 5."""
-    state = posterior.deter.flatten(0, 1), posterior.stoch.flatten(0, 1)
-    actions = th.stack([shift_left(batch.actions, k).flatten(0, 1) for k in range(1, horizon + 1)])
-    th.manual_seed(5)
-    return model.world_model.rssm.rollout(*state, actions)
-
-
-def test_reward_overshooting_scores_open_loop_rewards_and_trains_the_dynamics_and_encoder():
-    model = DBD("CnnPolicy", image_env(), seed=0, overshooting_horizon=3, overshooting_coef=0.5, **TINY_ALGO_KWARGS)
-    model.learn(120)
-    assert np.isfinite(logged(model, "overshooting_loss"))
-    batch = model.replay_buffer.sample(4)
-    th.manual_seed(0)
-    losses, posterior = model._world_model_losses(batch)
-    # The term: the prior rolled 3 steps under the recorded actions a_t, a_{t+1}, a_{t+2}, scored against the window.
-    features = rolled_under_recorded_actions(model, posterior, batch, 3)
-    predicted = model.world_model.reward(features).view(3, *batch.rewards.shape)
-    expected = open_loop_reward_loss(predicted, batch.rewards, batch.is_first)
-    th.manual_seed(5)
-    th.testing.assert_close(model._overshooting_term(model._open_loop_features(posterior, batch, 3), batch), expected)
-    weighted = model._weighted_world_model_loss(losses)
-    model.overshooting_coef = 0.0
-    th.testing.assert_close(weighted - model._weighted_world_model_loss(losses), 0.5 * losses["overshooting_loss"])
-    # Its gradient reaches the transition, the prior, the reward head and, through the start states, the encoder.
-    model.world_model.zero_grad(set_to_none=True)
-    losses["overshooting_loss"].backward()
-    rssm = model.world_model.rssm
-    for name, module in [("encoder", model.world_model.encoder), ("reward", model.world_model.reward_head), ("rssm", rssm)]:
-        assert received_gradient(module), name
-
-
-def test_no_reward_or_latent_overshooting_by_default():
-    model = DBD("MlpPolicy", "Pendulum-v1", seed=0, **TINY_ALGO_KWARGS)
-    model.learn(120)
-    assert model.overshooting_horizon == model.latent_overshooting_horizon == 0
-    assert "train/overshooting_loss" not in model.logger.name_to_value
-    assert "train/latent_overshooting_loss" not in model.logger.name_to_value
-
-
-def test_self_prediction_predicts_the_embeddings_reached_open_loop_and_trains_the_dynamics_and_encoder():
-    model = DBD("CnnPolicy", image_env(), seed=0, self_prediction_horizon=2, self_prediction_coef=3.0, **TINY_ALGO_KWARGS)
-    model.learn(120)
-    assert np.isfinite(logged(model, "self_prediction_loss"))
-    batch = model.replay_buffer.sample(4)
-    th.manual_seed(0)
-    losses, posterior = model._world_model_losses(batch)
-    embed = model.world_model.embed(model.policy.preprocess(batch.observations))
-    # The term: the prior rolled 2 steps under the recorded actions, its states mapped to embeddings.
-    features = rolled_under_recorded_actions(model, posterior, batch, 2)
-    predicted = model.world_model.predict_embedding(features).view(2, *embed.shape)
-    expected = self_prediction_loss(predicted, embed, batch.is_first)
-    # A longer rollout, shared with reward overshooting, gives the same term from its first 2 steps.
-    for rollout_horizon in (2, 4):
-        th.manual_seed(5)
-        open_loop = model._open_loop_features(posterior, batch, rollout_horizon)
-        th.testing.assert_close(model._self_prediction_term(open_loop, embed, batch), expected)
-    weighted = model._weighted_world_model_loss(losses)
-    model.self_prediction_coef = 0.0
-    th.testing.assert_close(weighted - model._weighted_world_model_loss(losses), 3.0 * losses["self_prediction_loss"])
-    # Its gradient reaches the head, the RSSM and, through the start states, the encoder.
-    model.world_model.zero_grad(set_to_none=True)
-    losses["self_prediction_loss"].backward()
-    world_model = model.world_model
-    for name, module in [
-        ("encoder", world_model.encoder),
-        ("head", world_model.self_prediction_head),
-        ("rssm", world_model.rssm),
-    ]:
-        assert received_gradient(module), name
-    assert all(p.grad is None for p in world_model.reward_head.parameters())
-
-
-def test_latent_overshooting_fits_the_open_loop_priors_to_the_posteriors_and_trains_the_dynamics_and_encoder():
-    kwargs = dict(latent_overshooting_horizon=2, latent_overshooting_coef=0.25, kl_free_nats=0.0)  # no floor: a gradient
-    model = DBD("CnnPolicy", image_env(), seed=0, **kwargs, **TINY_ALGO_KWARGS)
-    model.learn(120)
-    assert np.isfinite(logged(model, "latent_overshooting_loss"))
-    assert "train/latent_overshooting_loss_clamped" not in model.logger.name_to_value
-    batch = model.replay_buffer.sample(4)
-    th.manual_seed(0)
-    losses, posterior = model._world_model_losses(batch)
-    # The term: the priors of the deterministic states reached by the rollout, fitted to the window's posteriors.
-    rssm = model.world_model.rssm
-    deter = rolled_under_recorded_actions(model, posterior, batch, 2)[..., rssm.stoch_size :]
-    prior_mean, prior_std = (x.view(2, *posterior.mean.shape) for x in rssm.prior(deter))
-    expected = latent_overshooting_loss(
-        prior_mean, prior_std, posterior.mean, posterior.std, batch.is_first, model.kl_free_nats
-    )
-    for rollout_horizon in (2, 3):  # a longer shared rollout gives the same term from its first 2 steps
-        th.manual_seed(5)
-        open_loop = model._open_loop_features(posterior, batch, rollout_horizon)
-        for value, reference in zip(model._latent_overshooting_term(open_loop, posterior, batch), expected, strict=True):
-            th.testing.assert_close(value, reference)
-    # Its first step is the filter's one-step prior, wherever no episode starts in between.
-    th.manual_seed(0)
-    embed = model.world_model.embed(model.policy.preprocess(batch.observations))
-    _, filter_prior_mean, _ = rssm.observe(embed, batch.actions, batch.is_first)
-    keep = batch.is_first[:, 1:] == 0
-    assert keep.any()
-    th.testing.assert_close(prior_mean[0][:, :-1][keep], filter_prior_mean[:, 1:][keep])
-    weighted = model._weighted_world_model_loss(losses)
-    model.latent_overshooting_coef = 0.0
-    th.testing.assert_close(
-        weighted - model._weighted_world_model_loss(losses), 0.25 * losses["latent_overshooting_loss_clamped"]
-    )
-    # Its gradient reaches the RSSM and, through the start states, the encoder; not the reward head.
-    model.world_model.zero_grad(set_to_none=True)
-    losses["latent_overshooting_loss_clamped"].backward()
-    for name, module in [("encoder", model.world_model.encoder), ("rssm", rssm)]:
-        assert received_gradient(module), name
-    assert all(p.grad is None for p in model.world_model.reward_head.parameters())
-
-
-def test_open_loop_terms_share_one_rollout_of_the_longest_horizon():
-    model = DBD(
-        "MlpPolicy",
-        "Pendulum-v1",
-        seed=0,
-        overshooting_horizon=3,
-        latent_overshooting_horizon=4,
-        self_prediction_horizon=2,
-        **TINY_ALGO_KWARGS,
-    )
-    model.learn(120)
-    rssm = model.world_model.rssm
-    rollout, horizons = rssm.rollout, []
-
-    def counted_rollout(deter, stoch, actions):
-        horizons.append(actions.shape[0])
-        return rollout(deter, stoch, actions)
-
-    rssm.rollout = counted_rollout
-    losses, _ = model._world_model_losses(model.replay_buffer.sample(4))
-    assert horizons == [4]
-    for name in ("overshooting_loss", "latent_overshooting_loss", "self_prediction_loss"):
-        assert np.isfinite(losses[name].item()), name
-
-
-def test_self_prediction_head_is_saved_and_off_by_default(tmp_path):
-    model = DBD("MlpPolicy", "Pendulum-v1", seed=0, self_prediction_horizon=1, **TINY_ALGO_KWARGS)
-    model.learn(120)
-    model.save(tmp_path / "model.zip")
-    loaded = DBD.load(tmp_path / "model.zip")
-    assert loaded.self_prediction_horizon == 1
-    for original, restored in zip(
-        model.world_model.self_prediction_head.parameters(), loaded.world_model.self_prediction_head.parameters(), strict=True
-    ):
-        assert th.equal(original, restored)
-    plain = DBD("MlpPolicy", "Pendulum-v1", seed=0, **TINY_ALGO_KWARGS)
-    plain.learn(120)
-    assert plain.world_model.self_prediction_head is None
-    assert "train/self_prediction_loss" not in plain.logger.name_to_value
-
-
-def test_inverse_dynamics_predicts_each_action_from_consecutive_embeddings_of_one_episode():
-    model = DBD("CnnPolicy", image_env(), seed=0, inverse_dynamics_coef=2.0, **TINY_ALGO_KWARGS)
-    model.learn(120)
-    assert np.isfinite(logged(model, "inverse_dynamics_loss"))
-    batch = model.replay_buffer.sample(3)
-    is_first = batch.is_first.clone()
-    is_first[0, 3] = 1.0  # an episode starts inside the first window: the pair (2, 3) is left out
-    batch = batch._replace(is_first=is_first)
-    embed = model.world_model.embed(model.policy.preprocess(batch.observations))
-    batch_size, length = is_first.shape
-    rows = [(b, t) for b in range(batch_size) for t in range(length - 1) if is_first[b, t + 1] == 0]
-    assert (0, 2) not in rows and len(rows) < batch_size * (length - 1)
-    predicted = th.cat([model.world_model.inverse_dynamics(embed[b, t][None], embed[b, t + 1][None]) for b, t in rows])
-    taken = th.stack([batch.actions[b, t + 1] for b, t in rows])  # a_t is stored with o_{t+1}
-    term = model._inverse_dynamics_term(embed, batch)
-    th.testing.assert_close(term, (predicted - taken).abs().mean())
-    losses, _ = model._world_model_losses(batch)
-    weighted = model._weighted_world_model_loss(losses)
-    model.inverse_dynamics_coef = 0.0
-    th.testing.assert_close(weighted - model._weighted_world_model_loss(losses), 2.0 * losses["inverse_dynamics_loss"])
-    # Its gradient trains the head and the encoder, and nothing of the RSSM (the states could copy a_t from h_{t+1}).
-    model.world_model.zero_grad(set_to_none=True)
-    term.backward()
-    for name in ("encoder", "inverse_dynamics_head"):
-        assert received_gradient(getattr(model.world_model, name)), name
-    assert all(p.grad is None for p in model.world_model.rssm.parameters())
-    assert all(p.grad is None for p in model.world_model.reward_head.parameters())
-
-
-def test_no_inverse_dynamics_head_by_default():
-    model = DBD("MlpPolicy", "Pendulum-v1", seed=0, **TINY_ALGO_KWARGS)
-    model.learn(120)
-    assert model.world_model.inverse_dynamics_head is None
-    assert "train/inverse_dynamics_loss" not in model.logger.name_to_value
 
 
 def test_rollout_is_imagination_with_the_actions_fixed():

@@ -71,21 +71,6 @@ def test_actor_options_return_scale_and_rssm_min_std_survive_the_round_trip(tmp_
         assert not restored.requires_grad
 
 
-def test_inverse_dynamics_head_survives_the_round_trip_and_keeps_training(tmp_path):
-    model = trained(inverse_dynamics_coef=10.0)
-    model.save(tmp_path / "model")
-    loaded = DBD.load(tmp_path / "model.zip", env=make_vec_env("Pendulum-v1", n_envs=1, seed=0), device="cpu")
-    assert loaded.inverse_dynamics_coef == 10.0 and loaded.policy.use_inverse_dynamics
-    head, restored = model.world_model.inverse_dynamics_head, loaded.world_model.inverse_dynamics_head
-    for saved, copy in zip(head.parameters(), restored.parameters(), strict=True):
-        assert th.equal(saved, copy)
-    saved_state = model.world_model.optimizer.state_dict()["state"]
-    assert len(loaded.world_model.optimizer.state_dict()["state"]) == len(saved_state)
-    before = [p.detach().clone() for p in restored.parameters()]
-    loaded.learn(60, reset_num_timesteps=False)
-    assert any(not th.equal(a, b) for a, b in zip(before, restored.parameters(), strict=True))
-
-
 def test_zip_holds_every_network_and_optimizer(tmp_path):
     trained().save(tmp_path / "model.zip")
     names = set(zipfile.ZipFile(tmp_path / "model.zip").namelist())

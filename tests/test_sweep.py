@@ -56,17 +56,17 @@ def test_sampler_gives_valid_constructor_kwargs(sampler, algo_class, bisim):
         trial = study.ask()
         kwargs = sampler(trial, n_actions=1, n_envs=1, additional_args={})
         assert ("bisim_coef" in kwargs) == bisim
-        assert ("bisim_latent" in kwargs) == ("bisim_latent_distance" in kwargs) == bisim
+        assert ("bisim_latent" in kwargs) == ("bisim_reward_scale" in kwargs) == bisim
         assert kwargs["policy_kwargs"] in MODEL_SIZES.values()
         assert kwargs == convert_dbd_params(trial.params)  # what --trial-id uses
         model = algo_class("MlpPolicy", "Pendulum-v1", buffer_size=100, **kwargs)
         assert model.sequence_length == kwargs["sequence_length"]
         assert model.kl_balance == kwargs["kl_balance"]
-        assert model.overshooting_horizon == kwargs["overshooting_horizon"] < model.sequence_length
-        assert model.latent_overshooting_horizon == kwargs["latent_overshooting_horizon"] < model.sequence_length
-        assert model.inverse_dynamics_coef == kwargs["inverse_dynamics_coef"]
-        assert (model.world_model.inverse_dynamics_head is not None) == (kwargs["inverse_dynamics_coef"] > 0)
-        assert (model.world_model.self_prediction_head is not None) == (kwargs["self_prediction_horizon"] > 0)
+        horizon = trial.params["self_prediction_horizon"]
+        assert kwargs["auxiliary_losses"] == ({"self_prediction": {"horizon": horizon}} if horizon else {})
+        assert list(model.world_model.auxiliary) == (["self_prediction"] if horizon else [])
+        if horizon:
+            assert model.world_model.auxiliary["self_prediction"].horizon == horizon < model.sequence_length
         assert model.policy.deter_size == kwargs["policy_kwargs"]["deter_size"]
         study.tell(trial, 0.0)
 

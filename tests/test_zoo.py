@@ -205,13 +205,15 @@ def test_cpu_cartpole_balance_block_is_the_measured_pixel_setting(tmp_path):
         assert manager.frame_stack == 3 and manager.n_timesteps == 2.5e4 and len(callbacks) == 1
         assert manager.env_kwargs == manager.eval_env_kwargs == {"action_repeat": 8}  # rl_zoo3's evaluation too
     expected = dict(kl_free_nats=0.0, kl_balance=0.8, bisim_coef=2e-5, bisim_reward_scale=50.0, bisim_latent="mean")
-    expected.update(self_prediction_horizon=5, channels_last=True, keep_freed_memory=True, train_freq=100, gradient_steps=25)
+    expected.update(auxiliary_losses={"self_prediction": {"horizon": 5}}, channels_last=True, keep_freed_memory=True)
+    expected.update(train_freq=100, gradient_steps=25)
     expected.update(batch_size=16)
     assert {key: hyperparams[key] for key in expected} == expected
     env = VecFrameStack(DummyVecEnv([lambda: gym.make(PIXEL_ID)]), 3)  # as rl_zoo3 wraps it for frame_stack: 3
     model = rl_zoo3.ALGOS["dbd"](env=env, **hyperparams)
     assert model.observation_space.shape == (9, 64, 64)
     assert (model.policy.deter_size, model.policy.stoch_size, model.policy.hidden_size) == (128, 24, 128)
+    assert model.world_model.auxiliary["self_prediction"].horizon == 5
     env.close()
 
 

@@ -74,7 +74,8 @@ sb3_dbd/cartpole-balance-video-train-v0: &dbd-cartpole-balance-cpu
   bisim_coef: !!float 2e-5             # 0.05 / 50^2, with the reward term scaled by 50
   bisim_reward_scale: 50.0
   bisim_latent: mean
-  self_prediction_horizon: 5           # predict the encoder's embeddings 1..5 steps ahead from the prior
+  auxiliary_losses:                    # predict the encoder's embeddings 1..5 steps ahead from the prior
+    self_prediction: {horizon: 5}
   channels_last: true                  # 1.2-1.4x faster steps on the CPU at this size (docs/benchmarks.md)
   policy_kwargs: "dict(deter_size=128, stoch_size=24, rssm_hidden_size=128, hidden_size=128, cnn_depth=16, activation_fn=nn.ELU, use_continuation=False)"
 

@@ -1,0 +1,90 @@
+"""Models saved before the option clean-up (tests/data/, saved with the tiny networks of conftest.py on Pendulum-v1)."""
+
+import pathlib
+import zipfile
+
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3.common.env_util import make_vec_env
+
+from sb3_dbd import DBD
+from sb3_dbd.removed_options import REMOVED_OPTIONS, migrate_saved_options
+
+DATA = pathlib.Path(__file__).parent / "data"
+
+
+def replay_stored_rollout(model, name):
+    """Deterministic actions and final latent of the rollout stored next to the model, as the model gives them now."""
+    stored = np.load(DATA / f"{name}.npz")
+    actions, state = [], None
+    for obs, start in zip(stored["observations"], stored["episode_starts"], strict=True):
+        action, state = model.predict(obs, state=state, episode_start=start, deterministic=True)
+        actions.append(action)
+    return stored, np.stack(actions), state
+
+
+@pytest.mark.parametrize("name", ["dbd_pendulum", "dbd_pendulum_self_prediction"])
+def test_model_saved_before_the_clean_up_predicts_as_before_and_keeps_training(name):
+    model = DBD.load(DATA / f"{name}.zip", env=make_vec_env("Pendulum-v1", n_envs=1, seed=0), device="cpu")
+    stored, actions, state = replay_stored_rollout(model, name)
+    np.testing.assert_array_equal(actions, stored["actions"])
+    for array, key in zip(state, ("deter", "stoch", "prev_action"), strict=True):
+        np.testing.assert_array_equal(array, stored[key])
+    assert not any(option in vars(model) for option in (*REMOVED_OPTIONS, "self_prediction_horizon"))
+    assert model._n_updates == 2 and len(model.world_model.optimizer.state_dict()["state"]) > 0
+    model.learn(60, reset_num_timesteps=False)
+    assert model._n_updates > 2
+    assert np.isfinite(model.logger.name_to_value["train/world_model_loss"])
+
+
+def test_self_prediction_of_an_old_model_moves_into_auxiliary_losses_with_its_head():
+    model = DBD.load(DATA / "dbd_pendulum_self_prediction.zip", device="cpu")
+    assert model.auxiliary_losses == {"self_prediction": {"horizon": 2, "coef": 1.0}}
+    with zipfile.ZipFile(DATA / "dbd_pendulum_self_prediction.zip") as archive:
+        with archive.open("policy.pth") as file:
+            saved = th.load(file, map_location="cpu")
+        with archive.open("world_model.optimizer.pth") as file:
+            saved_moments = th.load(file, map_location="cpu")["state"]
+    old_head = {key: value for key, value in saved.items() if key.startswith("world_model.self_prediction_head.")}
+    assert len(old_head) == 6  # three linear layers
+    head = model.world_model.auxiliary["self_prediction"].head.state_dict()
+    for key, value in old_head.items():
+        assert th.equal(head[key.removeprefix("world_model.self_prediction_head.")], value)
+    # The head's Adam moments are restored too: the world model's parameters keep their order.
+    moments = model.world_model.optimizer.state_dict()["state"]
+    head_ids = {id(p) for p in model.world_model.auxiliary.parameters()}
+    indices = [i for i, p in enumerate(model.world_model.parameters()) if id(p) in head_ids]
+    assert len(indices) == 6 and indices[-1] == len(moments) - 1
+    for i, p in zip(indices, model.world_model.auxiliary.parameters(), strict=True):
+        assert moments[i]["exp_avg"].shape == p.shape and th.equal(moments[i]["exp_avg"], saved_moments[i]["exp_avg"])
+
+
+def test_model_saved_with_a_removed_option_fails_to_load_naming_it():
+    with pytest.raises(ValueError, match=r"saved with overshooting_horizon=2: that option has been removed .* Retrain it"):
+        DBD.load(DATA / "dbd_pendulum_overshooting.zip", device="cpu")
+
+
+@pytest.mark.parametrize(
+    "saved, named",
+    [
+        ({"overshooting_horizon": 5, "overshooting_coef": 1.0}, "overshooting_horizon=5"),
+        ({"latent_overshooting_horizon": 3}, "latent_overshooting_horizon=3"),
+        ({"inverse_dynamics_coef": 10.0}, "inverse_dynamics_coef=10.0"),
+        ({"image_shift": 4}, "image_shift=4"),
+        ({"bisim_latent_distance": "l2"}, "bisim_latent_distance='l2'"),
+    ],
+)
+def test_every_removed_option_that_was_used_is_named(saved, named):
+    with pytest.raises(ValueError, match=f"saved with {named}:"):
+        migrate_saved_options(dict(saved))
+
+
+def test_removed_options_left_off_are_dropped_and_self_prediction_migrated():
+    attributes = {name: value for name, value in REMOVED_OPTIONS.items()} | {"overshooting_coef": 0.5, "gamma": 0.99}
+    attributes.update(self_prediction_horizon=0, self_prediction_coef=1.0)
+    migrate_saved_options(attributes)
+    assert attributes == {"gamma": 0.99}
+    attributes = {"self_prediction_horizon": 5, "self_prediction_coef": 2.0}
+    migrate_saved_options(attributes)
+    assert attributes == {"auxiliary_losses": {"self_prediction": {"horizon": 5, "coef": 2.0}}}
