@@ -8,6 +8,7 @@ through one argument, ``auxiliary_losses={"self_prediction": {"horizon": 5}}``: 
 
 import difflib
 import inspect
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -18,6 +19,7 @@ from torch import nn
 from sb3_dbd.losses import self_prediction_loss, shift_left
 from sb3_dbd.torch_layers import build_mlp
 from sb3_dbd.type_aliases import RSSMState, SequenceReplayBufferSamples
+from sb3_dbd.world_model import RSSM, WorldModel
 
 __all__ = [
     "AUXILIARY_LOSSES",
@@ -83,7 +85,7 @@ class AuxiliaryLoss(nn.Module):
         batch: SequenceReplayBufferSamples,
         posterior: RSSMState,
         embed: th.Tensor,
-        world_model: nn.Module,
+        world_model: WorldModel,
     ) -> th.Tensor:
         """
         :param batch: ``B`` windows of length ``T``.
@@ -95,7 +97,7 @@ class AuxiliaryLoss(nn.Module):
         raise NotImplementedError
 
 
-def open_loop_features(rssm: nn.Module, posterior: RSSMState, actions: th.Tensor, horizon: int) -> th.Tensor:
+def open_loop_features(rssm: RSSM, posterior: RSSMState, actions: th.Tensor, horizon: int) -> th.Tensor:
     """
     Model states after rolling the prior ``1 … K`` steps from every posterior state ``(b, t)`` under the recorded
     actions ``a_t … a_{t+K−1}`` (stored with ``o_{t+1} … o_{t+K}``; zeros past the window); all ``B·T`` starts run as
@@ -148,7 +150,7 @@ class SelfPrediction(AuxiliaryLoss):
         batch: SequenceReplayBufferSamples,
         posterior: RSSMState,
         embed: th.Tensor,
-        world_model: nn.Module,
+        world_model: WorldModel,
     ) -> th.Tensor:
         features = open_loop_features(world_model.rssm, posterior, batch.actions, self.horizon)  # [K, B*T, F]
         predicted = self.head(features).float().view(-1, *embed.shape)  # [K, B, T, E], float32 also under autocast
@@ -204,7 +206,7 @@ def check_auxiliary_losses(config: dict[str, dict[str, Any]] | None, sequence_le
         term.check(params, sequence_length)
 
 
-def build_auxiliary_losses(config: dict[str, dict[str, Any]] | None, dims_of: Any) -> nn.ModuleDict:
+def build_auxiliary_losses(config: dict[str, dict[str, Any]] | None, dims_of: Callable[[str], HeadDims]) -> nn.ModuleDict:
     """
     Build the terms of an ``auxiliary_losses`` argument (checked first with :func:`check_auxiliary_losses`).
 
