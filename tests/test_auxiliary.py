@@ -6,7 +6,13 @@ from stable_baselines3.common.envs import FakeImageEnv
 
 from conftest import TINY_ALGO_KWARGS, TINY_POLICY_KWARGS
 from sb3_dbd import DBD, Dreamer
-from sb3_dbd.auxiliary import AUXILIARY_LOSSES, SelfPrediction, check_auxiliary_losses, open_loop_features
+from sb3_dbd.auxiliary import (
+    AUXILIARY_LOSSES,
+    AuxiliaryLoss,
+    SelfPrediction,
+    check_auxiliary_losses,
+    open_loop_features,
+)
 from sb3_dbd.losses import self_prediction_loss
 
 
@@ -146,3 +152,37 @@ def test_registry_and_check_without_a_window():
     check_auxiliary_losses({"self_prediction": {"horizon": 100}})  # no sequence_length: the horizon is not bounded
     with pytest.raises(ValueError, match="shorter than sequence_length"):
         check_auxiliary_losses({"self_prediction": {"horizon": 100}}, sequence_length=50)
+
+
+class EmbeddingScale(AuxiliaryLoss):
+    """A term written against the interface only: ``(mean ‖head(e)‖₂ − target)²`` over the windows' embeddings."""
+
+    name = "embedding_scale"
+
+    def __init__(self, dims, coef=1.0, *, target=1.0):
+        super().__init__(dims, coef)
+        self.target = target
+        self.head = th.nn.Linear(dims.embed_dim, 2)
+
+    def loss(self, batch, posterior, embed, world_model):
+        return (self.head(embed).norm(dim=-1).mean() - self.target) ** 2
+
+
+def test_a_registered_term_is_built_checked_optimised_and_logged(monkeypatch):
+    monkeypatch.setitem(AUXILIARY_LOSSES, EmbeddingScale.name, EmbeddingScale)
+    config = {"embedding_scale": {"target": 3.0, "coef": 0.1}, "self_prediction": {"horizon": 1}}
+    model = DBD("MlpPolicy", pendulum(), seed=0, auxiliary_losses=config, **TINY_ALGO_KWARGS)
+    term = model.world_model.auxiliary["embedding_scale"]
+    assert list(model.world_model.auxiliary) == ["embedding_scale", "self_prediction"]
+    assert (term.target, term.coef, term.head.in_features) == (3.0, 0.1, model.world_model.encoder.features_dim)
+    optimised = {id(p) for group in model.world_model.optimizer.param_groups for p in group["params"]}
+    assert all(id(p) in optimised for p in term.head.parameters())
+    model.learn(120)
+    assert np.isfinite(model.logger.name_to_value["train/embedding_scale_loss"])
+    batch = model.replay_buffer.sample(4)
+    losses, _ = model._world_model_losses(batch)
+    weighted = model._weighted_world_model_loss(losses)
+    term.coef = 0.0
+    th.testing.assert_close(weighted - model._weighted_world_model_loss(losses), 0.1 * losses["embedding_scale_loss"])
+    with pytest.raises(ValueError, match=r"Unknown parameter 'targt' .* \['coef', 'target'\]\. Did you mean 'target'\?"):
+        DBD("MlpPolicy", "Pendulum-v1", auxiliary_losses={"embedding_scale": {"targt": 1.0}}, **TINY_ALGO_KWARGS)
