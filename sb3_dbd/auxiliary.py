@@ -77,8 +77,8 @@ class AuxiliaryLoss(nn.Module):
         :param sequence_length: Length of the training windows (``None``: not known here).
         """
         coef = params.get("coef", 1.0)
-        if isinstance(coef, bool) or not isinstance(coef, int | float) or not coef >= 0:
-            raise ValueError(f"auxiliary_losses[{cls.name!r}]['coef'] must be a number >= 0, got {coef!r}")
+        if isinstance(coef, bool) or not isinstance(coef, int | float | np.number) or not 0 <= coef < np.inf:
+            raise ValueError(f"auxiliary_losses[{cls.name!r}]['coef'] must be a finite number >= 0, got {coef!r}")
 
     def loss(
         self,
