@@ -85,15 +85,15 @@ class DBD(OffPolicyAlgorithm):
     :param learning_rate: World-model learning rate, constant or schedule (6e-4, Dreamer v1).
     :param actor_learning_rate: Actor learning rate (8e-5, Dreamer v1).
     :param critic_learning_rate: Value-network learning rate (8e-5, Dreamer v1).
-    :param buffer_size: Replay capacity in entries (≈ agent steps), all envs together (1e6).
+    :param buffer_size: Replay capacity in entries (≈ agent steps), all envs together (1e6, SB3's default).
     :param learning_starts: Agent steps of uniform random actions before training (2500: Dreamer v1's 5000 frames).
     :param batch_size: Number of sequences per gradient step (50, Dreamer v1).
     :param sequence_length: Length of each sequence (50, Dreamer v1).
     :param imagination_horizon: Length ``H`` of imagined rollouts (15, Dreamer v1).
     :param gamma: Discount factor, also the ``c_T`` of the bisimulation metric unless ``bisim_gamma`` is set (0.99).
     :param td_lambda: λ of the λ-returns (0.95, Dreamer v1).
-    :param train_freq: Update the model every ``train_freq`` steps (500), or a ``(n, "step"|"episode")`` tuple.
-    :param gradient_steps: Gradient steps per update (100); -1 means as many as steps collected.
+    :param train_freq: Update every ``train_freq`` steps (500: Dreamer v1's 1000 frames), or a ``(n, "step"|"episode")`` tuple.
+    :param gradient_steps: Gradient steps per update (100, Dreamer v1); -1 means as many as steps collected.
     :param kl_free_nats: Free nats: floor of the batch-mean KL(posterior ‖ prior) (3.0, Dreamer v1).
     :param kl_coef: Weight of the KL term (1.0, Dreamer v1).
     :param kl_balance: KL balancing ``α``, the weight of the prior's side of the KL (0.5: Dreamer v1's plain KL;
@@ -119,7 +119,7 @@ class DBD(OffPolicyAlgorithm):
     :param return_scale_decay: Decay of that running average (0.99, DreamerV3).
     :param tau: Polyak coefficient ``θ' ← τ·θ + (1 − τ)·θ'`` of the target critic that bootstraps the λ-returns (1.0:
         with ``target_update_interval=1``, Dreamer v1's self-bootstrap; DreamerV2 copies every 100 steps).
-    :param target_update_interval: Gradient steps between target-critic updates (1).
+    :param target_update_interval: Gradient steps between target-critic updates (1: Dreamer v1; DreamerV2: 100).
     :param symlog_values: The critic predicts ``symlog(V)`` and regresses onto ``symlog`` of the λ-returns (False;
         DreamerV3). Use it with a target critic (``tau < 1``); without one it warns.
     :param exploration_noise: Std of the Gaussian noise added to actions in ``[-1, 1]`` when collecting (0.3, Dreamer v1).
@@ -133,8 +133,9 @@ class DBD(OffPolicyAlgorithm):
         :func:`sb3_dbd.memory.keep_freed_memory`); values are unchanged.
     :param replay_buffer_class: Replay buffer class (default :class:`SequenceReplayBuffer`).
     :param replay_buffer_kwargs: Extra replay buffer keyword arguments.
-    :param policy_kwargs: Architecture: ``deter_size`` (200), ``stoch_size`` (30), ``rssm_hidden_size`` (200),
-        ``hidden_size`` (400), ``cnn_depth`` (32), ``activation_fn`` (ELU), ``net_arch``, ``use_continuation``.
+    :param policy_kwargs: Architecture, Dreamer v1's by default: ``deter_size`` (200), ``stoch_size`` (30),
+        ``rssm_hidden_size`` (200), ``hidden_size`` (400), ``cnn_depth`` (32), ``activation_fn`` (ELU), ``net_arch``,
+        ``use_continuation`` (:class:`DBDPolicy`).
     :param stats_window_size: Window size for the rollout logging averages (100).
     :param tensorboard_log: TensorBoard log directory (None: no logging).
     :param verbose: 0 none, 1 info, 2 debug.
