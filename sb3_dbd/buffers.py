@@ -1,5 +1,6 @@
 """Replay buffer of fixed-length sequences for recurrent world models."""
 
+import warnings
 from typing import Any
 
 import numpy as np
@@ -10,7 +11,15 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_dbd.type_aliases import SequenceReplayBufferSamples
 
+try:  # installed with SB3, which uses it for the same check
+    import psutil
+except ImportError:  # pragma: no cover
+    psutil = None
+
 __all__ = ["SequenceReplayBuffer"]
+
+#: The arrays of the storage, first axis time (one row per entry), second axis env.
+STORAGE = ("observations", "actions", "rewards", "is_first", "is_terminal")
 
 
 class SequenceReplayBuffer(ReplayBuffer):
@@ -28,7 +37,9 @@ class SequenceReplayBuffer(ReplayBuffer):
     span an episode boundary: ``is_first`` marks where the recurrent state must be reset.
 
     Storage is allocated on the first ``add()`` (a buffer built only to load a model for evaluation costs
-    nothing). Images stay uint8.
+    nothing); construction warns when it would not fit in the available memory at capacity. Images stay uint8.
+    ``add()`` refuses non-finite observations, actions and rewards, naming the env and the step. A pickled buffer
+    (``save_replay_buffer``) holds only the rows written so far; unpickling restores the capacity and positions.
 
     :param buffer_size: Total number of entries (all env streams together).
     :param observation_space: Observation space.
@@ -77,7 +88,33 @@ class SequenceReplayBuffer(ReplayBuffer):
         self.full = np.zeros(n_envs, dtype=bool)
         # Whether each env is inside an episode (its last stored entry is not the end of an episode).
         self.episode_open = np.zeros(n_envs, dtype=bool)
+        #: Number of ``add()`` calls so far (vectorised steps stored), to name the step of bad input.
+        self.n_steps_added = 0
         self._allocated = False
+        self._warn_if_too_large()
+
+    def _warn_if_too_large(self) -> None:
+        if psutil is None:  # pragma: no cover
+            return
+        needed, available = self.capacity_nbytes, psutil.virtual_memory().available
+        if needed > available:
+            warnings.warn(
+                f"The replay buffer needs {needed / 1e9:.2f} GB at its capacity of {self.buffer_size * self.n_envs} "
+                f"entries, more than the {available / 1e9:.2f} GB of memory available: reduce buffer_size "
+                f"(each entry holds {self.entry_nbytes} bytes) or the run will be killed when the buffer fills",
+                stacklevel=3,
+            )
+
+    @property
+    def entry_nbytes(self) -> int:
+        """Bytes of one entry: observation (of the observation space's dtype), action, reward and two flags."""
+        observation = int(np.prod(self.obs_shape)) * np.dtype(self.observation_space.dtype).itemsize
+        return observation + 4 * self.action_dim + 4 + 2
+
+    @property
+    def capacity_nbytes(self) -> int:
+        """Bytes of the storage once allocated (at capacity; allocation happens on the first ``add()``)."""
+        return self.entry_nbytes * self.buffer_size * self.n_envs
 
     # ------------------------------------------------------------------ storage
     def _allocate(self, observation: np.ndarray) -> None:
@@ -94,8 +131,32 @@ class SequenceReplayBuffer(ReplayBuffer):
         """Bytes of allocated storage (0 before the first ``add()``)."""
         if not self._allocated:
             return 0
-        arrays = (self.observations, self.actions, self.rewards, self.is_first, self.is_terminal)
-        return sum(array.nbytes for array in arrays)
+        return sum(getattr(self, name).nbytes for name in STORAGE)
+
+    # ------------------------------------------------------------------ pickling
+    def __getstate__(self) -> dict[str, Any]:
+        """
+        The attributes, with each storage array cut to its first ``max(stream_sizes())`` rows: the rows written so
+        far. The cut is a view, which pickle (protocol 5) streams to the file without a copy.
+        """
+        state = self.__dict__.copy()
+        if self._allocated:
+            stored = int(self.stream_sizes().max())
+            for name in STORAGE:
+                state[name] = getattr(self, name)[:stored]
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        """Restore the attributes, putting the stored rows back into arrays of the full capacity."""
+        state.setdefault("n_steps_added", 0)  # pickled before the counter existed
+        if state.get("_allocated"):
+            for name in STORAGE:
+                stored = state[name]
+                if len(stored) < state["buffer_size"]:
+                    full = np.zeros((state["buffer_size"], *stored.shape[1:]), dtype=stored.dtype)
+                    full[: len(stored)] = stored
+                    state[name] = full
+        self.__dict__.update(state)
 
     def stream_sizes(self) -> np.ndarray:
         """:return: Number of stored entries of each env stream, shape ``(n_envs,)``."""
@@ -150,18 +211,40 @@ class SequenceReplayBuffer(ReplayBuffer):
         action = np.asarray(action, dtype=np.float32).reshape((self.n_envs, self.action_dim))
         reward = np.asarray(reward, dtype=np.float32).reshape(self.n_envs)
         done = np.asarray(done, dtype=bool).reshape(self.n_envs)
+        starting = np.flatnonzero(~self.episode_open)
+        everyone = np.arange(self.n_envs)
+        for values, what, env_indices in (
+            (reward, "reward", everyone),
+            (action, "action", everyone),
+            (next_obs, "next observation", everyone),
+            (obs[starting], "first observation", starting),
+        ):
+            self._check_finite(values, what, env_indices)
+        self.n_steps_added += 1
         if not self._allocated:
             self._allocate(obs)
         timeouts = np.array([info.get("TimeLimit.truncated", False) for info in infos], dtype=bool)
         terminal = done & ~timeouts if self.handle_timeout_termination else done
 
-        starting = np.flatnonzero(~self.episode_open)
         if starting.size:
             zeros = np.zeros((starting.size, self.action_dim), dtype=np.float32)
             self._write(starting, obs[starting], zeros, np.zeros(starting.size, np.float32), True, False)
-        everyone = np.arange(self.n_envs)
         self._write(everyone, next_obs, action, reward, False, terminal)
         self.episode_open = ~done
+
+    def _check_finite(self, values: np.ndarray, what: str, env_indices: np.ndarray) -> None:
+        """Raise naming the first env whose ``values`` (one row per env of ``env_indices``) hold NaN or inf."""
+        if not np.issubdtype(values.dtype, np.floating) or values.size == 0:
+            return  # integer images cannot be non-finite
+        finite = np.isfinite(values.reshape(len(values), -1)).all(axis=1)
+        if not finite.all():
+            row = int(np.argmin(finite))
+            example = values[row].flat[int(np.argmin(np.isfinite(values[row]).ravel()))]
+            raise ValueError(
+                f"Non-finite {what} ({example}) from env {int(env_indices[row])} at step {self.n_steps_added + 1} "
+                "(counted in add() calls to the replay buffer); nothing of this step was stored. Fix the env, or wrap "
+                "it so that its observations and rewards are finite, before training on it."
+            )
 
     # ------------------------------------------------------------------ sampling
     def window_indices(self, batch_size: int, sequence_length: int | None = None) -> tuple[np.ndarray, np.ndarray]:

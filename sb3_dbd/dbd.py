@@ -1,7 +1,6 @@
 """Deep Bisimulation Dreaming (DBD) and the Dreamer baseline as SB3 off-policy algorithms."""
 
 import io
-import os
 import pathlib
 import pickle
 import warnings
@@ -22,7 +21,7 @@ from stable_baselines3.common.utils import polyak_update, update_learning_rate
 from torch import nn
 from torch.nn import functional as F
 
-from sb3_dbd import memory
+from sb3_dbd import memory, persistence
 from sb3_dbd.augmentation import random_shift
 from sb3_dbd.buffers import SequenceReplayBuffer
 from sb3_dbd.losses import (
@@ -54,6 +53,20 @@ BISIM_LATENTS = ("sample", "mean")
 PRECISIONS = ("float32", "bfloat16")
 
 
+def _is_integer(value: Any) -> bool:
+    return isinstance(value, int | np.integer) and not isinstance(value, bool)
+
+
+def _is_finite_number(value: Any) -> bool:
+    return isinstance(value, int | float | np.integer | np.floating) and not isinstance(value, bool) and np.isfinite(value)
+
+
+def _require(valid: bool, name: str, value: Any, expected: str) -> None:
+    """Raise a ``ValueError`` naming the hyperparameter, its valid range and the value given, unless ``valid``."""
+    if not valid:
+        raise ValueError(f"{name} must be {expected}, got {value!r}")
+
+
 @contextmanager
 def frozen(*modules: nn.Module) -> Iterator[None]:
     """Disable parameter gradients of ``modules`` (gradients still flow *through* them to their inputs)."""
@@ -65,18 +78,6 @@ def frozen(*modules: nn.Module) -> Iterator[None]:
     finally:
         for parameter in parameters:
             parameter.requires_grad_(True)
-
-
-def _atomic_write(path: str | pathlib.Path, payload: bytes) -> None:
-    """Write ``payload`` next to ``path`` then rename it into place, so ``path`` is never half-written."""
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as file:
-        file.write(payload)
-        file.flush()
-        os.fsync(file.fileno())
-    os.replace(tmp, path)
 
 
 class DBD(OffPolicyAlgorithm):
@@ -363,11 +364,88 @@ class DBD(OffPolicyAlgorithm):
         self.torch_compile = torch_compile
         self.keep_freed_memory = keep_freed_memory
         self._last_latent: LatentState | None = None
+        self._waiting_for_window = False
         if _init_setup_model:
             self._setup_model()
 
     # ------------------------------------------------------------------ setup
+    def _check_ranges(self) -> None:
+        """
+        The range of every numeric hyperparameter, each error naming the argument and its valid range;
+        ``sequence_length`` first, as other checks compare with it.
+        """
+        for name, minimum in (
+            ("sequence_length", 2),
+            ("batch_size", 1),
+            ("buffer_size", 1),
+            ("learning_starts", 0),
+            ("imagination_horizon", 1),
+            ("target_update_interval", 1),
+        ):
+            value = getattr(self, name)
+            _require(_is_integer(value) and value >= minimum, name, value, f"an integer >= {minimum}")
+        steps = self.gradient_steps
+        _require(_is_integer(steps) and (steps >= 1 or steps == -1), "gradient_steps", steps, "an integer >= 1, or -1")
+        self._check_train_freq()
+        for name in (
+            "kl_free_nats",
+            "kl_coef",
+            "reward_coef",
+            "bisim_coef",
+            "reconstruction_coef",
+            "bisim_reward_scale",
+            "actor_entropy_coef",
+            "exploration_noise",
+        ):
+            value = getattr(self, name)
+            _require(_is_finite_number(value) and value >= 0, name, value, "a finite number >= 0")
+        for name in ("actor_learning_rate", "critic_learning_rate"):
+            value = getattr(self, name)
+            _require(_is_finite_number(value) and value > 0, name, value, "a finite number > 0")
+        rate = self.learning_rate(1.0) if callable(self.learning_rate) else self.learning_rate
+        _require(_is_finite_number(rate) and rate > 0, "learning_rate", rate, "a finite number > 0 (or a schedule of them)")
+        norm = self.max_grad_norm
+        _require(
+            _is_finite_number(norm) and norm > 0, "max_grad_norm", norm, "a finite number > 0 (the clip of the gradient norm)"
+        )
+        for name, low, high, expected in (
+            ("gamma", 0.0, 1.0, "in [0, 1]"),
+            ("td_lambda", 0.0, 1.0, "in [0, 1]"),
+            ("kl_balance", 0.0, 1.0, "in [0, 1]"),
+        ):
+            value = getattr(self, name)
+            _require(_is_finite_number(value) and low <= value <= high, name, value, expected)
+        _require(_is_finite_number(self.tau) and 0.0 < self.tau <= 1.0, "tau", self.tau, "in (0, 1]")
+        decay = self.return_scale_decay
+        _require(_is_finite_number(decay) and 0.0 <= decay < 1.0, "return_scale_decay", decay, "in [0, 1)")
+        if self.bisim_gamma is not None:
+            _require(
+                _is_finite_number(self.bisim_gamma) and 0.0 <= self.bisim_gamma < 1.0,
+                "bisim_gamma",
+                self.bisim_gamma,
+                "in [0, 1) or None",
+            )
+        elif self.bisim_coef > 0 and self.gamma == 1.0:
+            raise ValueError(
+                "gamma=1 cannot be the discount of the bisimulation metric (it must be in [0, 1) there): "
+                "set bisim_gamma < 1 or gamma < 1"
+            )
+
+    def _check_train_freq(self) -> None:
+        frequency = self.train_freq
+        unit = "step"
+        if isinstance(frequency, tuple) and len(frequency) == 2:
+            frequency, unit = frequency
+            unit = getattr(unit, "value", unit)  # SB3's TrainFrequencyUnit, once converted (a loaded model)
+        _require(
+            _is_integer(frequency) and frequency >= 1 and unit in ("step", "episode"),
+            "train_freq",
+            self.train_freq,
+            'an integer >= 1 or a tuple (n >= 1, "step" | "episode")',
+        )
+
     def _check_hyperparameters(self) -> None:
+        self._check_ranges()
         for name, choices in (
             ("bisim_pairing", BISIM_PAIRINGS),
             ("bisim_latent", BISIM_LATENTS),
@@ -376,41 +454,16 @@ class DBD(OffPolicyAlgorithm):
             if getattr(self, name) not in choices:
                 raise ValueError(f"{name} must be one of {choices}, got {getattr(self, name)!r}")
         self._check_speed_options()
-        for name in (
-            "kl_coef",
-            "reward_coef",
-            "bisim_coef",
-            "reconstruction_coef",
-            "actor_entropy_coef",
-            "exploration_noise",
-            "kl_free_nats",
-            "bisim_reward_scale",
-            "overshooting_coef",
-            "latent_overshooting_coef",
-            "inverse_dynamics_coef",
-            "self_prediction_coef",
-        ):
+        for name in ("overshooting_coef", "latent_overshooting_coef", "inverse_dynamics_coef", "self_prediction_coef"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if not 0.0 <= self.kl_balance <= 1.0:
-            raise ValueError(f"kl_balance must be in [0, 1], got {self.kl_balance}")
-        if self.bisim_gamma is not None and not 0.0 <= self.bisim_gamma < 1.0:
-            raise ValueError(f"bisim_gamma must be in [0, 1) or None, got {self.bisim_gamma}")
-        if not 0.0 < self.tau <= 1.0:
-            raise ValueError(f"tau must be in (0, 1], got {self.tau}")
-        if self.target_update_interval < 1:
-            raise ValueError(f"target_update_interval must be >= 1, got {self.target_update_interval}")
         if self.symlog_values and not self.uses_target_critic:
             warnings.warn(
                 "symlog_values=True without a target critic can diverge (the critic bootstraps through its own symexp); "
                 "set tau < 1 (e.g. tau=0.02) or target_update_interval > 1",
                 stacklevel=3,
             )
-        if not 0.0 <= self.return_scale_decay < 1.0:
-            raise ValueError(f"return_scale_decay must be in [0, 1), got {self.return_scale_decay}")
         self._check_horizons()
-        if not 0.0 <= self.td_lambda <= 1.0:
-            raise ValueError(f"td_lambda must be in [0, 1], got {self.td_lambda}")
         self._check_observations()
         for key, option in (
             ("use_decoder", "reconstruction_coef"),
@@ -741,16 +794,31 @@ class DBD(OffPolicyAlgorithm):
         loss.backward()
         return th.nn.utils.clip_grad_norm_(module.parameters(), self.max_grad_norm)
 
-    def _check_finite(self, losses: dict[str, th.Tensor]) -> None:
+    def _check_finite(self, losses: dict[str, th.Tensor], batch: SequenceReplayBufferSamples | None = None) -> None:
+        """
+        Raise before any parameter is changed if a loss is NaN or inf; the message blames the inputs when ``batch``
+        (the sampled windows) holds non-finite values, else the optimisation.
+        """
         values = th.stack([loss.detach().float() for loss in losses.values()])
-        if not bool(th.isfinite(values).all()):
-            bad = [
-                f"{name}={value:.4g}" for name, value in zip(losses, values.tolist(), strict=True) if not np.isfinite(value)
+        if bool(th.isfinite(values).all()):
+            return
+        bad = [f"{name}={value:.4g}" for name, value in zip(losses, values.tolist(), strict=True) if not np.isfinite(value)]
+        message = f"Non-finite loss at update {self._n_updates + 1}: {', '.join(bad)}. Parameters were not updated. "
+        inputs = (
+            []
+            if batch is None
+            else [
+                name
+                for name in ("observations", "actions", "rewards")
+                if not bool(th.isfinite(getattr(batch, name).float()).all())
             ]
+        )
+        if inputs:
             raise ValueError(
-                f"Non-finite loss at update {self._n_updates + 1}: {', '.join(bad)}. Parameters were not updated. "
-                "Try a lower learning rate, a smaller bisim_coef or max_grad_norm."
+                message + f"The inputs were non-finite: the sampled {' and '.join(inputs)} hold NaN or inf. Check what "
+                "the replay buffer was filled or normalised with (e.g. VecNormalize statistics, a loaded buffer)."
             )
+        raise ValueError(message + "The inputs were finite: try a lower learning rate, a smaller bisim_coef or max_grad_norm.")
 
     def _autocast(self) -> th.autocast:
         """The autocast context of the training forward passes (a no-op at ``precision="float32"``)."""
@@ -760,7 +828,7 @@ class DBD(OffPolicyAlgorithm):
         with self._autocast():
             losses, posterior = self._world_model_losses(batch)
             losses["world_model_loss"] = self._weighted_world_model_loss(losses)
-        self._check_finite(losses)
+        self._check_finite(losses, batch)
         model_grad_norm = self._step(self.world_model.optimizer, self.world_model, losses["world_model_loss"])
         self.world_model.optimizer.step()
 
@@ -790,6 +858,8 @@ class DBD(OffPolicyAlgorithm):
         ``gradient_steps`` updates, each: one world-model step on ``batch_size`` sequences, then one actor and
         one critic step on trajectories imagined from its posterior states.
         """
+        if not self._holds_a_window():
+            return
         self.policy.set_training_mode(True)
         learning_rate = self.lr_schedule(self._current_progress_remaining)
         update_learning_rate(self.world_model.optimizer, learning_rate)
@@ -804,6 +874,24 @@ class DBD(OffPolicyAlgorithm):
         self.logger.record("train/learning_rate", learning_rate)
         for name, values in history.items():
             self.logger.record(f"train/{name}", th.stack(values).float().mean().item())
+
+    def _holds_a_window(self) -> bool:
+        """
+        Whether an env stream of the replay buffer holds a full ``sequence_length`` window to train on. After
+        ``load`` without the replay buffer, ``learning_starts`` is already passed and the buffer is empty: updates
+        wait until a stream fills, with one log line when the wait begins.
+        """
+        longest = int(self.replay_buffer.stream_sizes().max())
+        if longest >= self.sequence_length:
+            self._waiting_for_window = False
+            return True
+        if not self._waiting_for_window:
+            self._waiting_for_window = True
+            self.logger.info(
+                f"Updates wait for a full window: the longest env stream of the replay buffer holds {longest} of the "
+                f"sequence_length={self.sequence_length} entries (step {self.num_timesteps})."
+            )
+        return False
 
     # ------------------------------------------------------------------ acting with a recurrent latent
     def _setup_learn(
@@ -862,46 +950,96 @@ class DBD(OffPolicyAlgorithm):
 
     # ------------------------------------------------------------------ persistence
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "world_model", "actor", "critic", "critic_target", "_last_latent"]
+        return [
+            *super()._excluded_save_params(),
+            "world_model",
+            "actor",
+            "critic",
+            "critic_target",
+            "_last_latent",
+            "_waiting_for_window",
+        ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "world_model.optimizer", "actor.optimizer", "critic.optimizer"], []
 
     def save(self, path: str | pathlib.Path | io.BufferedIOBase, exclude=None, include=None) -> None:
-        """Save the model; a file path is written atomically (to a temporary file, then renamed)."""
+        """
+        Save the model; a file path is written atomically (streamed to a temporary file, then renamed), and
+        temporaries of earlier saves to it that were killed are removed (:mod:`sb3_dbd.persistence`).
+        """
         if isinstance(path, io.BufferedIOBase):
             super().save(path, exclude=exclude, include=include)
             return
         path = pathlib.Path(path)
-        if path.suffix == "":
-            path = path.with_suffix(".zip")
-        buffer = io.BytesIO()
-        super().save(buffer, exclude=exclude, include=include)
-        _atomic_write(path, buffer.getvalue())
+        with persistence.atomic_write(path if path.suffix else path.with_suffix(".zip")) as file:
+            super().save(file, exclude=exclude, include=include)  # type: ignore[arg-type]
 
     def save_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
-        """Pickle the replay buffer; a file path is written atomically (to a temporary file, then renamed)."""
+        """
+        Pickle the replay buffer, streamed to the file: only the entries stored so far are written and no copy of
+        them is made in memory (:meth:`SequenceReplayBuffer.__getstate__`). A file path is written atomically, as by
+        :meth:`save`.
+        """
+        assert self.replay_buffer is not None, "The replay buffer is not defined"
         if isinstance(path, io.BufferedIOBase):
-            super().save_replay_buffer(path)
+            pickle.dump(self.replay_buffer, path, protocol=pickle.HIGHEST_PROTOCOL)
             return
         path = pathlib.Path(path)
-        if path.suffix == "":
-            path = path.with_suffix(".pkl")
-        _atomic_write(path, pickle.dumps(self.replay_buffer, protocol=pickle.HIGHEST_PROTOCOL))
+        with persistence.atomic_write(path if path.suffix else path.with_suffix(".pkl")) as file:
+            pickle.dump(self.replay_buffer, file, protocol=pickle.HIGHEST_PROTOCOL)
 
     def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
-        """Load a replay buffer saved by :meth:`save_replay_buffer`; a corrupt file raises a ``ValueError``."""
+        """
+        Load a replay buffer saved by :meth:`save_replay_buffer`. A corrupt file, or a buffer of other observation
+        or action shapes or another number of envs than this model's, raises a ``ValueError`` and leaves the current
+        buffer in place.
+        """
+        current = self.replay_buffer
         try:
             super().load_replay_buffer(path, truncate_last_traj)
         except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, IndexError) as error:
             raise ValueError(
                 f"Could not load the replay buffer from {path}: the file is corrupt or truncated ({error})"
             ) from error
-        self.replay_buffer.start_new_episodes()
+        loaded, self.replay_buffer = self.replay_buffer, current
+        self._check_loaded_buffer(loaded, path)
+        loaded.sequence_length = self.sequence_length
+        loaded.start_new_episodes()
+        self.replay_buffer = loaded
+
+    def _check_loaded_buffer(self, buffer: ReplayBuffer, path: Any) -> None:
+        if not isinstance(buffer, SequenceReplayBuffer):
+            raise ValueError(
+                f"{path} holds a {type(buffer).__name__}, not a SequenceReplayBuffer saved by {type(self).__name__}"
+            )
+        mine = (self.observation_space.shape, np.dtype(self.observation_space.dtype), self.action_space.shape, self.n_envs)
+        theirs = (
+            buffer.observation_space.shape,
+            np.dtype(buffer.observation_space.dtype),
+            buffer.action_space.shape,
+            buffer.n_envs,
+        )
+        if theirs != mine:
+            raise ValueError(
+                f"The replay buffer in {path} holds observations of shape {theirs[0]} ({theirs[1]}) and actions of shape "
+                f"{theirs[2]} from {theirs[3]} env(s); this model has observations of shape {mine[0]} ({mine[1]}) "
+                f"and actions of shape {mine[2]} from {mine[3]} env(s). Load it into a model made with the env it was "
+                "collected on."
+            )
+        if buffer.buffer_size < self.sequence_length:
+            raise ValueError(
+                f"The replay buffer in {path} holds {buffer.buffer_size} entries per env, fewer than this model's "
+                f"sequence_length={self.sequence_length}"
+            )
 
     @classmethod
     def load(cls, path, env=None, device="auto", custom_objects=None, print_system_info=False, force_reset=True, **kwargs):  # type: ignore[override]
-        """SB3's ``load``; a corrupt or truncated file raises a ``ValueError`` naming it."""
+        """
+        SB3's ``load``; a corrupt or truncated file, or the file of another algorithm's model (e.g. ``SAC``), raises
+        a ``ValueError`` naming it.
+        """
+        persistence.check_policy_module(path, "sb3_dbd", cls.__name__)
         try:
             return super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
         except (zipfile.BadZipFile, EOFError, KeyError, pickle.UnpicklingError, RuntimeError, AssertionError) as error:
