@@ -11,15 +11,33 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_dbd.type_aliases import SequenceReplayBufferSamples
 
-try:  # installed with SB3, which uses it for the same check
-    import psutil
-except ImportError:  # pragma: no cover
-    psutil = None
-
-__all__ = ["SequenceReplayBuffer"]
+__all__ = ["SequenceReplayBuffer", "available_memory"]
 
 #: The arrays of the storage, first axis time (one row per entry), second axis env.
 STORAGE = ("observations", "actions", "rewards", "is_first", "is_terminal")
+
+
+def available_memory() -> int | None:
+    """
+    Bytes of memory available to new allocations without swapping: psutil's figure where it is installed (SB3's
+    ``ReplayBuffer`` uses it for the same check), else ``MemAvailable`` of ``/proc/meminfo`` (Linux).
+
+    :return: The bytes, or ``None`` where neither is available.
+    """
+    try:
+        import psutil
+    except ImportError:
+        psutil = None
+    if psutil is not None:
+        return int(psutil.virtual_memory().available)
+    try:
+        with open("/proc/meminfo") as file:
+            for line in file:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
 
 
 class SequenceReplayBuffer(ReplayBuffer):
@@ -94,10 +112,8 @@ class SequenceReplayBuffer(ReplayBuffer):
         self._warn_if_too_large()
 
     def _warn_if_too_large(self) -> None:
-        if psutil is None:  # pragma: no cover
-            return
-        needed, available = self.capacity_nbytes, psutil.virtual_memory().available
-        if needed > available:
+        needed, available = self.capacity_nbytes, available_memory()
+        if available is not None and needed > available:
             warnings.warn(
                 f"The replay buffer needs {needed / 1e9:.2f} GB at its capacity of {self.buffer_size * self.n_envs} "
                 f"entries, more than the {available / 1e9:.2f} GB of memory available: reduce buffer_size "

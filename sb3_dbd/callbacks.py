@@ -1,5 +1,5 @@
-"""Training callbacks: evaluation on held-out distractors, the world model's open-loop error, and a CSV copy of
-the training log.
+"""Training callbacks: evaluation on held-out distractors, the world model's open-loop error, a CSV copy of the
+training log, and checkpoints that keep the model and its replay buffer together.
 
 All can be listed under ``callback:`` in an rl_zoo3 YAML file::
 
@@ -14,12 +14,14 @@ All can be listed under ``callback:`` in an rl_zoo3 YAML file::
 from __future__ import annotations
 
 import os
+import pathlib
+import re
 import warnings
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from stable_baselines3.common.callbacks import BaseCallback, EventCallback
+from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback, EventCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import CSVOutputFormat
 from stable_baselines3.common.preprocessing import is_image_space, is_image_space_channels_first
@@ -35,7 +37,16 @@ from stable_baselines3.common.vec_env import (
 from sb3_dbd.evaluation import LATENT_FEATURES, EvaluationResults, evaluate, heldout_env_id, representation_metrics
 from sb3_dbd.open_loop import open_loop_error
 
-__all__ = ["HeldOutEvalCallback", "OpenLoopErrorCallback", "ProgressCSVCallback", "training_env_id", "training_env_kwargs"]
+__all__ = [
+    "CheckpointWithBufferCallback",
+    "HeldOutEvalCallback",
+    "OpenLoopErrorCallback",
+    "ProgressCSVCallback",
+    "checkpoint_buffer_path",
+    "latest_checkpoint",
+    "training_env_id",
+    "training_env_kwargs",
+]
 
 # ``gym.make`` arguments that choose the scene or the episode stream rather than how the env is built: a held-out
 # env never inherits them from the training env.
@@ -383,3 +394,118 @@ class ProgressCSVCallback(BaseCallback):
             self.model.logger.output_formats.remove(self._output)
             self._output.close()
             self._output = None
+
+
+_MODEL_CHECKPOINT = re.compile(r"^(?P<prefix>.+)_(?P<steps>\d+)_steps\.zip$")
+
+
+def checkpoint_buffer_path(model_path: str | os.PathLike) -> pathlib.Path | None:
+    """
+    The replay-buffer file of a model checkpoint named as SB3's ``CheckpointCallback`` names them:
+    ``<prefix>_replay_buffer_<N>_steps.pkl`` for ``<prefix>_<N>_steps.zip``.
+
+    :param model_path: The model checkpoint.
+    :return: The buffer's path (which may not exist), or ``None`` if ``model_path`` is not named like a checkpoint.
+    """
+    path = pathlib.Path(model_path)
+    match = _MODEL_CHECKPOINT.match(path.name)
+    if match is None or match["prefix"].endswith(("_replay_buffer", "_vecnormalize")):
+        return None
+    return path.with_name(f"{match['prefix']}_replay_buffer_{match['steps']}_steps.pkl")
+
+
+def _checkpoints(folder: str | os.PathLike, name_prefix: str) -> list[tuple[int, pathlib.Path]]:
+    """``(steps, model path)`` of the model checkpoints ``<name_prefix>_<N>_steps.zip`` in ``folder``, oldest first."""
+    pattern = re.compile(rf"^{re.escape(name_prefix)}_(\d+)_steps\.zip$")
+    found = []
+    for path in pathlib.Path(folder).glob(f"{name_prefix}_*_steps.zip"):
+        match = pattern.match(path.name)
+        if match is not None:
+            found.append((int(match[1]), path))
+    return sorted(found)
+
+
+def latest_checkpoint(folder: str | os.PathLike, name_prefix: str = "rl_model") -> tuple[pathlib.Path, pathlib.Path] | None:
+    """
+    The pair to resume from: the newest model checkpoint in ``folder`` whose replay buffer is there too.
+
+    With :class:`CheckpointWithBufferCallback` that is the newest model file: its buffer was written before it.
+
+    :param folder: The checkpoint folder.
+    :param name_prefix: The checkpoints' ``name_prefix``.
+    :return: ``(model path, buffer path)``, or ``None`` if no complete pair is there.
+    """
+    for _, model_path in reversed(_checkpoints(folder, name_prefix)):
+        buffer_path = checkpoint_buffer_path(model_path)
+        if buffer_path is not None and buffer_path.exists():
+            return model_path, buffer_path
+    return None
+
+
+class CheckpointWithBufferCallback(CheckpointCallback):
+    """
+    SB3's :class:`~stable_baselines3.common.callbacks.CheckpointCallback` that saves the replay buffer with every
+    model checkpoint, under the same names, in an order that a kill cannot break: the buffer (and the
+    ``VecNormalize`` statistics) first, the model last. Each file is written atomically, so every model file has a
+    complete buffer of the same step beside it; a kill during a save loses at most that checkpoint, and the newest
+    model file is the pair to resume from (:func:`latest_checkpoint`). SB3's own callback saves the model first, and a
+    kill before its buffer is written leaves the newest model without one.
+
+    rl_zoo3 uses it for ``--save-freq N --save-replay-buffer`` (:mod:`sb3_dbd.zoo`).
+
+    :param save_freq: Save every ``save_freq`` calls of the callback (``env.step()`` calls: ``n_envs`` steps each).
+    :param save_path: The checkpoint folder.
+    :param name_prefix: Prefix of the file names.
+    :param save_vecnormalize: Save the ``VecNormalize`` statistics too.
+    :param keep_last: Keep only the newest ``keep_last`` checkpoints (each pair is removed after a newer one is
+        complete); ``None`` keeps all. A buffer checkpoint is as large as the data stored, so this bounds the disk used.
+    :param verbose: 2 prints each file saved.
+    """
+
+    def __init__(
+        self,
+        save_freq: int,
+        save_path: str,
+        name_prefix: str = "rl_model",
+        save_vecnormalize: bool = False,
+        keep_last: int | None = None,
+        verbose: int = 0,
+    ):
+        if keep_last is not None and keep_last < 1:
+            raise ValueError(f"keep_last must be >= 1 or None (keep all), got {keep_last}")
+        super().__init__(save_freq, save_path, name_prefix, True, save_vecnormalize, verbose)
+        self.keep_last = keep_last
+
+    def _on_step(self) -> bool:
+        if self.n_calls % self.save_freq == 0:
+            self.save_checkpoint()
+        return True
+
+    def save_checkpoint(self) -> pathlib.Path:
+        """
+        Write the buffer, the ``VecNormalize`` statistics and then the model for the current step.
+
+        :return: The model's path.
+        """
+        files = []
+        if getattr(self.model, "replay_buffer", None) is not None:
+            files.append(self._checkpoint_path("replay_buffer_", extension="pkl"))
+            self.model.save_replay_buffer(files[-1])  # type: ignore[attr-defined]
+        vec_normalize = self.model.get_vec_normalize_env()
+        if self.save_vecnormalize and vec_normalize is not None:
+            files.append(self._checkpoint_path("vecnormalize_", extension="pkl"))
+            vec_normalize.save(files[-1])
+        model_path = pathlib.Path(self._checkpoint_path(extension="zip"))
+        self.model.save(model_path)
+        if self.verbose >= 2:
+            print(f"Saved checkpoint {model_path} with {', '.join(files) or 'no replay buffer'}")
+        if self.keep_last is not None:
+            self._remove_old_checkpoints()
+        return model_path
+
+    def _remove_old_checkpoints(self) -> None:
+        old = _checkpoints(self.save_path, self.name_prefix)[: -self.keep_last]
+        for steps, model_path in old:
+            model_path.unlink(missing_ok=True)  # the model first: a kill here leaves no model without its buffer
+            for kind in ("replay_buffer_", "vecnormalize_"):
+                pathlib.Path(self.save_path, f"{self.name_prefix}_{kind}{steps}_steps.pkl").unlink(missing_ok=True)

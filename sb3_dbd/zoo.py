@@ -20,7 +20,10 @@ rl_zoo3's own ``train`` / ``enjoy`` / ``record_video`` entry points unchanged, s
 - points :class:`~sb3_dbd.callbacks.HeldOutEvalCallback` entries of the YAML without a ``log_path`` at the run folder;
 - evaluates on the ``env_kwargs`` of the YAML block (rl_zoo3 uses them for training only, unless ``--env-kwargs`` is
   given too, which replaces them for both);
-- merges sampled or ``--trial-id`` ``policy_kwargs`` (model sizes) into the YAML's ``policy_kwargs``.
+- merges sampled or ``--trial-id`` ``policy_kwargs`` (model sizes) into the YAML's ``policy_kwargs``;
+- with ``--save-freq N --save-replay-buffer``, checkpoints the replay buffer with every model
+  (:class:`~sb3_dbd.callbacks.CheckpointWithBufferCallback`; rl_zoo3 saves the buffer only at the end), and
+  ``-i <run>/rl_model_<N>_steps.zip`` resumes with that checkpoint's buffer.
 """
 
 from __future__ import annotations
@@ -44,9 +47,11 @@ import rl_zoo3
 from rl_zoo3 import exp_manager as zoo_exp_manager
 from rl_zoo3 import hyperparams_opt as zoo_hyperparams_opt
 from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import CheckpointCallback
+from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_dbd import hyperparams_opt
-from sb3_dbd.callbacks import HeldOutEvalCallback, ProgressCSVCallback
+from sb3_dbd.callbacks import CheckpointWithBufferCallback, HeldOutEvalCallback, ProgressCSVCallback, checkpoint_buffer_path
 from sb3_dbd.dbd import DBD, Dreamer
 from sb3_dbd.zoo_keys import ZOO_KEYS
 
@@ -267,8 +272,19 @@ class ExperimentManager(zoo_exp_manager.ExperimentManager):
 
     def create_callbacks(self) -> None:
         super().create_callbacks()
+        if self.save_replay_buffer:
+            self.callbacks = [_with_buffer(callback) for callback in self.callbacks]
         if not self.optimize_hyperparameters:
             self.callbacks.append(ProgressCSVCallback(self.save_path))
+
+    def _load_pretrained_agent(self, hyperparams: dict[str, Any], env: VecEnv) -> BaseAlgorithm:
+        # rl_zoo3 loads <folder>/replay_buffer.pkl, saved at the end of a run; a checkpoint has its own.
+        model = super()._load_pretrained_agent(hyperparams, env)
+        buffer_path = checkpoint_buffer_path(self.trained_agent)
+        if buffer_path is not None and buffer_path.exists():
+            print(f"Loading the checkpoint's replay buffer {buffer_path}")
+            model.load_replay_buffer(buffer_path)  # type: ignore[attr-defined]
+        return model
 
     def hyperparameters_optimization(self) -> None:
         if self.storage is not None and not self.storage.endswith(".log"):
@@ -281,6 +297,15 @@ class ExperimentManager(zoo_exp_manager.ExperimentManager):
             super().hyperparameters_optimization()
         finally:
             zoo_hyperparams_opt.HYPERPARAMS_SAMPLER[self.algo] = sampler
+
+
+def _with_buffer(callback: Any) -> Any:
+    """rl_zoo3's ``--save-freq`` checkpoint callback replaced by one that saves the replay buffer with the model."""
+    if type(callback) is not CheckpointCallback:
+        return callback
+    return CheckpointWithBufferCallback(
+        callback.save_freq, callback.save_path, callback.name_prefix, callback.save_vecnormalize, verbose=callback.verbose
+    )
 
 
 @contextlib.contextmanager

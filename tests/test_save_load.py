@@ -1,3 +1,4 @@
+import io
 import os
 import signal
 import subprocess
@@ -5,15 +6,20 @@ import sys
 import textwrap
 import time
 import zipfile
+from copy import deepcopy
 
 import numpy as np
 import pytest
 import torch as th
+from gymnasium import spaces
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.envs import IdentityEnvBox
+from stable_baselines3.common.vec_env import DummyVecEnv
 
 from conftest import TINY_ALGO_KWARGS
 from sb3_dbd import DBD, Dreamer
+from sb3_dbd.buffers import SequenceReplayBuffer
 
 
 def trained(algo=DBD, steps=150, **kwargs):
@@ -187,3 +193,224 @@ def test_resume_after_sigkill_from_the_last_checkpoint(tmp_path):
     assert model.replay_buffer.size() >= steps
     model.learn(100, reset_num_timesteps=False)
     assert model.num_timesteps == steps + 100
+
+
+# ---------------------------------------------------------------------- SB3's save/load contract, with DBD
+# Versions of stable-baselines3's tests/test_save_load.py (test_save_load, test_set_env,
+# test_exclude_include_saved_params, test_save_load_replay_buffer) for DBD and Dreamer, with SB3's off-policy
+# conventions: small learning_starts and train_freq.
+SB3_KWARGS = {**TINY_ALGO_KWARGS, "learning_starts": 50, "train_freq": 4, "gradient_steps": 1}
+
+
+def identity_env(n_envs=1):
+    return DummyVecEnv([lambda: IdentityEnvBox(ep_length=50) for _ in range(n_envs)])
+
+
+@pytest.mark.parametrize("algo", [DBD, Dreamer])
+def test_sb3_save_load(tmp_path, algo):
+    env = identity_env()
+    model = algo("MlpPolicy", env, seed=0, **SB3_KWARGS)
+    model.learn(120)
+    observations = np.concatenate([env.step([env.action_space.sample()])[0] for _ in range(10)])  # [10, 1]
+    params = deepcopy(model.get_parameters())  # the state dicts share storage with the modules
+    assert {"policy", "world_model.optimizer", "actor.optimizer", "critic.optimizer"} <= set(params)
+    # set_parameters: random weights replace the trained ones, the saved ones bring them back (exact_match).
+    random_policy = {key: th.rand_like(value) for key, value in params["policy"].items()}
+    model.set_parameters({"policy": random_policy}, exact_match=False)
+    assert not any(th.equal(model.policy.state_dict()[key], value) for key, value in params["policy"].items())
+    with pytest.raises(ValueError):
+        model.set_parameters({"policy": random_policy, "not_a_module": {}}, exact_match=True)
+    model.set_parameters(params, exact_match=True)
+    assert all(th.equal(model.policy.state_dict()[key], value) for key, value in params["policy"].items())
+    expected = [model.predict(obs, deterministic=True)[0] for obs in observations]
+    model.save(tmp_path / "model.zip")
+    del model
+
+    for source, kwargs in ((tmp_path / "model.zip", {"env": env}), (str(tmp_path / "model"), {})):
+        loaded = algo.load(source, device="cpu", **kwargs)
+        for name, saved in params["policy"].items():
+            assert th.equal(loaded.policy.state_dict()[name], saved), name
+        actions = [loaded.predict(obs, deterministic=True)[0] for obs in observations]
+        np.testing.assert_array_equal(actions, expected)
+    stream = io.BytesIO()
+    loaded.save(stream)
+    stream.seek(0)
+    from_stream = algo.load(stream, env=env, device="cpu")
+    np.testing.assert_array_equal([from_stream.predict(o, deterministic=True)[0] for o in observations], expected)
+    from_stream.learn(60, reset_num_timesteps=False)  # learning continues
+    assert from_stream.num_timesteps == 180
+
+
+def test_sb3_set_env():
+    model = DBD("MlpPolicy", identity_env(), seed=0, **SB3_KWARGS)
+    model.learn(64)
+    model.set_env(identity_env(), force_reset=True)
+    assert model._last_obs is None
+    model.learn(64, reset_num_timesteps=True)
+    assert model.num_timesteps == 64
+    model.set_env(IdentityEnvBox(ep_length=50))  # a plain env is vectorised
+    model.learn(64, reset_num_timesteps=False)
+    assert model.num_timesteps == 128
+    with pytest.raises(AssertionError, match="number of environments"):
+        model.set_env(identity_env(n_envs=2))
+    with pytest.raises(ValueError, match="Observation spaces do not match"):
+        model.set_env(make_vec_env("Pendulum-v1"))
+
+
+def test_sb3_exclude_include_saved_params(tmp_path):
+    model = DBD("MlpPolicy", identity_env(), verbose=2, **SB3_KWARGS)
+    model.save(tmp_path / "model.zip", exclude=["verbose"])
+    assert DBD.load(tmp_path / "model.zip").verbose != 2  # not saved: the default
+    model.save(tmp_path / "model.zip", exclude=["verbose"], include=["verbose"])  # include wins
+    assert DBD.load(tmp_path / "model.zip").verbose == 2
+    model.save(tmp_path / "model.zip", exclude=["gamma", "sequence_length"])
+    loaded = DBD.load(tmp_path / "model.zip")
+    assert (loaded.gamma, loaded.sequence_length) == (0.99, 50)  # the constructor's defaults
+    names = set(zipfile.ZipFile(tmp_path / "model.zip").namelist())
+    assert "policy.pth" in names
+
+
+@pytest.mark.parametrize("as_path", [True, False])
+def test_sb3_save_load_replay_buffer(tmp_path, as_path):
+    model = DBD("MlpPolicy", identity_env(), seed=0, **SB3_KWARGS)
+    model.learn(150)
+    collected = model.num_timesteps  # 152: whole train_freq rounds
+    path = tmp_path / "buffer.pkl"
+    model.save_replay_buffer(path if as_path else str(tmp_path / "buffer"))
+    old = deepcopy(model.replay_buffer)
+    model.replay_buffer = None
+    model.load_replay_buffer(path if as_path else str(path))
+    for field in ("observations", "actions", "rewards", "is_first", "is_terminal", "pos", "full"):
+        np.testing.assert_array_equal(getattr(model.replay_buffer, field), getattr(old, field))
+    assert model.replay_buffer.device == model.device
+    model.learn(50, reset_num_timesteps=False)
+
+    def steps(buffer):  # entries that are not the first observation of an episode (one env, not wrapped)
+        return buffer.size() - int(buffer.is_first[: buffer.size()].sum())
+
+    assert steps(old) == collected and steps(model.replay_buffer) == model.num_timesteps > collected
+    assert model.replay_buffer.is_first[old.size(), 0]  # the loaded buffer's episodes were closed
+
+
+# ---------------------------------------------------------------------- replay-buffer files
+def fill(buffer, steps, rng, n_envs=1, episode=30):
+    obs = rng.normal(size=(n_envs, *buffer.obs_shape)).astype(np.float32)
+    for step in range(steps):
+        next_obs = rng.normal(size=(n_envs, *buffer.obs_shape)).astype(np.float32)
+        done = np.full(n_envs, step % episode == episode - 1)
+        buffer.add(
+            obs, next_obs, rng.uniform(-1, 1, (n_envs, buffer.action_dim)), rng.normal(size=n_envs), done, [{}] * n_envs
+        )
+        obs = next_obs
+
+
+@pytest.mark.parametrize(("capacity", "steps", "n_envs"), [(2000, 300, 1), (400, 1000, 2), (2000, 1010, 2)])
+def test_buffer_round_trip_restores_capacity_positions_and_samples(tmp_path, capacity, steps, n_envs):
+    env = make_vec_env("Pendulum-v1", n_envs=n_envs)
+    model = DBD("MlpPolicy", env, **{**TINY_ALGO_KWARGS, "buffer_size": capacity})
+    fill(model.replay_buffer, steps, np.random.default_rng(0), n_envs)
+    model.replay_buffer.pos[-1] -= 1  # streams of different lengths (as episodes that start at different steps)
+    model.save_replay_buffer(tmp_path / "buffer.pkl")
+    other = DBD("MlpPolicy", env, **{**TINY_ALGO_KWARGS, "buffer_size": capacity})
+    other.load_replay_buffer(tmp_path / "buffer.pkl")
+    saved, loaded = model.replay_buffer, other.replay_buffer
+    assert loaded.observations.shape == saved.observations.shape == (capacity // n_envs, n_envs, 3)
+    for field in ("pos", "full", "n_steps_added"):
+        np.testing.assert_array_equal(getattr(loaded, field), getattr(saved, field))
+    np.testing.assert_array_equal(loaded.stream_sizes(), saved.stream_sizes())
+    for seed in range(3):
+        np.random.seed(seed)
+        expected = saved.sample(16)
+        np.random.seed(seed)
+        actual = loaded.sample(16)
+        for field in expected._fields:
+            assert th.equal(getattr(actual, field), getattr(expected, field)), field
+
+
+def test_buffer_file_is_proportional_to_the_stored_entries(tmp_path):
+    env = DummyVecEnv([lambda: IdentityEnvBox(low=-1, high=1, ep_length=50)])
+    env.observation_space = spaces.Box(-1, 1, (64,), np.float32)  # 266 bytes an entry: the capacity is 26.6 MB
+    model = DBD("MlpPolicy", env, **{**TINY_ALGO_KWARGS, "buffer_size": 100_000}, _init_setup_model=False)
+    model._make_replay_buffer()
+    buffer = model.replay_buffer
+    fill(buffer, 1033, np.random.default_rng(0))
+    model.save_replay_buffer(tmp_path / "buffer.pkl")
+    stored = buffer.size() * buffer.entry_nbytes
+    assert buffer.nbytes == 100_000 * buffer.entry_nbytes
+    assert stored < (tmp_path / "buffer.pkl").stat().st_size < stored + 20_000
+    model.load_replay_buffer(tmp_path / "buffer.pkl")
+    assert model.replay_buffer.observations.shape == (100_000, 1, 64)
+    assert model.replay_buffer.size() == buffer.size()
+
+
+SAVE_AND_MEASURE = textwrap.dedent(
+    """
+    import resource, sys
+    import numpy as np
+    from gymnasium import spaces
+    from stable_baselines3.common.envs import FakeImageEnv
+    from sb3_dbd import DBD
+    env = FakeImageEnv(screen_height=64, screen_width=64, n_channels=3, discrete=False)
+    model = DBD("CnnPolicy", env, buffer_size=20_000, sequence_length=8, _init_setup_model=False)
+    model._make_replay_buffer()
+    buffer = model.replay_buffer
+    buffer._allocate(np.zeros((1, 3, 64, 64), np.uint8))
+    buffer.observations[:15_000] = 7  # 184 MB stored of a 246 MB capacity
+    buffer.pos[:] = 15_000
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    model.save_replay_buffer(sys.argv[1])
+    print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before, 15_000 * buffer.entry_nbytes)  # KiB, bytes
+    """
+)
+
+
+def test_saving_streams_to_the_file_without_a_copy_in_memory(tmp_path):
+    path = tmp_path / "buffer.pkl"
+    result = subprocess.run([sys.executable, "-c", SAVE_AND_MEASURE, str(path)], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    extra_peak_kib, stored = (int(word) for word in result.stdout.split()[-2:])
+    assert extra_peak_kib < 20 * 1024  # a copy of the stored entries would be 176 MiB
+    assert stored < path.stat().st_size < stored + 100_000  # the spaces' bound arrays are the rest
+
+
+def dead_pid() -> int:
+    process = subprocess.Popen([sys.executable, "-c", "pass"])
+    process.wait()
+    return process.pid
+
+
+@pytest.mark.parametrize("name", ["model.zip", "buffer.pkl"])
+def test_a_save_removes_stale_temporaries_of_its_target_only(tmp_path, name):
+    model = DBD("MlpPolicy", "Pendulum-v1", **TINY_ALGO_KWARGS)
+    fill(model.replay_buffer, 50, np.random.default_rng(0))
+    save = model.save if name.endswith(".zip") else model.save_replay_buffer
+    alive = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        stale = tmp_path / f".{name}.{dead_pid()}.tmp"
+        in_use = tmp_path / f".{name}.{alive.pid}.tmp"  # another process is writing it
+        other_target = tmp_path / f".other.zip.{dead_pid()}.tmp"
+        for path in (stale, in_use, other_target):
+            path.write_bytes(b"half a file")
+        save(tmp_path / name)
+        assert not stale.exists() and in_use.exists() and other_target.exists()
+        assert sorted(os.listdir(tmp_path)) == sorted([name, in_use.name, other_target.name])
+    finally:
+        alive.kill()
+        alive.wait()
+
+
+def test_failed_buffer_save_leaves_the_previous_file_and_no_temporary(tmp_path, monkeypatch):
+    model = DBD("MlpPolicy", "Pendulum-v1", **TINY_ALGO_KWARGS)
+    fill(model.replay_buffer, 50, np.random.default_rng(0))
+    model.save_replay_buffer(tmp_path / "buffer.pkl")
+    original = (tmp_path / "buffer.pkl").read_bytes()
+    fill(model.replay_buffer, 50, np.random.default_rng(1))
+
+    def crash_half_way(buffer):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(SequenceReplayBuffer, "__getstate__", crash_half_way)
+    with pytest.raises(OSError, match="disk full"):
+        model.save_replay_buffer(tmp_path / "buffer.pkl")
+    assert (tmp_path / "buffer.pkl").read_bytes() == original
+    assert os.listdir(tmp_path) == ["buffer.pkl"]
