@@ -627,3 +627,35 @@ def test_rollout_is_imagination_with_the_actions_fixed():
     rolled = rssm.rollout(deter, stoch, actions)
     assert rolled.shape == (4, 6, model.world_model.rssm.feature_dim)
     th.testing.assert_close(rolled, imagined[1:])
+
+
+def test_learning_resumes_after_load_without_the_replay_buffer(tmp_path, capsys):
+    # The sequence of the report: save, load without the buffer, continue with a small train_freq.
+    kwargs = {**TINY_ALGO_KWARGS, "train_freq": 4, "sequence_length": 8}
+    model = DBD("MlpPolicy", "Pendulum-v1", seed=0, **kwargs)
+    model.learn(120)
+    model.save(tmp_path / "model.zip")
+    loaded = DBD.load(tmp_path / "model.zip", env=make_vec_env("Pendulum-v1", n_envs=1, seed=1), verbose=1)
+    assert loaded.num_timesteps > loaded.learning_starts and loaded.replay_buffer.size() == 0
+    updates = loaded._n_updates
+    loaded.learn(200, reset_num_timesteps=False)
+    assert loaded.replay_buffer.size() > 8 and loaded._n_updates > updates
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("Updates wait for a full window")]
+    assert lines == [
+        f"Updates wait for a full window: the longest env stream of the replay buffer holds 5 of the sequence_length=8 "
+        f"entries (step {model.num_timesteps + 4})."
+    ]
+
+
+def test_train_waits_until_a_stream_holds_one_window():
+    env = make_vec_env("Pendulum-v1", n_envs=2)
+    model = DBD("MlpPolicy", env, seed=0, **{**TINY_ALGO_KWARGS, "learning_starts": 0, "train_freq": 3})
+    model.learn(6)  # three steps per env: streams of four entries (with the first observation), train() called once
+    assert model.replay_buffer.stream_sizes().tolist() == [4, 4] and model._n_updates == 0
+    before = {k: v.clone() for k, v in model.policy.state_dict().items()}
+    model.train(gradient_steps=2, batch_size=4)
+    assert model._n_updates == 0 and all(th.equal(v, before[k]) for k, v in model.policy.state_dict().items())
+    model.learn(6, reset_num_timesteps=False)  # streams of 7: still no window of 8
+    assert model._n_updates == 0
+    model.learn(6, reset_num_timesteps=False)  # streams of 10
+    assert model.replay_buffer.stream_sizes().tolist() == [10, 10] and model._n_updates == 2

@@ -1,5 +1,6 @@
 import io
 import os
+import pathlib
 import signal
 import subprocess
 import sys
@@ -11,8 +12,10 @@ from copy import deepcopy
 import numpy as np
 import pytest
 import torch as th
+import yaml
 from gymnasium import spaces
 from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import CheckpointCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.envs import IdentityEnvBox
 from stable_baselines3.common.vec_env import DummyVecEnv
@@ -20,6 +23,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from conftest import TINY_ALGO_KWARGS
 from sb3_dbd import DBD, Dreamer
 from sb3_dbd.buffers import SequenceReplayBuffer
+from sb3_dbd.callbacks import CheckpointWithBufferCallback, checkpoint_buffer_path, latest_checkpoint
 
 
 def trained(algo=DBD, steps=150, **kwargs):
@@ -158,13 +162,12 @@ def test_failed_save_leaves_the_previous_file_intact(tmp_path, monkeypatch):
 TRAIN_FOREVER = textwrap.dedent(
     """
     import sys
-    from stable_baselines3.common.callbacks import CheckpointCallback
     sys.path.insert(0, {tests!r})
     from conftest import TINY_ALGO_KWARGS
     from sb3_dbd import DBD
+    from sb3_dbd.callbacks import CheckpointWithBufferCallback
     model = DBD("MlpPolicy", "Pendulum-v1", seed=0, **TINY_ALGO_KWARGS)
-    checkpoint = CheckpointCallback(100, {folder!r}, save_replay_buffer=True)
-    model.learn(1_000_000, callback=checkpoint)
+    model.learn(1_000_000, callback=CheckpointWithBufferCallback(100, {folder!r}))
     """
 )
 
@@ -175,24 +178,100 @@ def test_resume_after_sigkill_from_the_last_checkpoint(tmp_path):
     process = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
         deadline = time.monotonic() + 120
-        while not (folder / "rl_model_replay_buffer_300_steps.pkl").exists():
+        while not (folder / "rl_model_300_steps.zip").exists():
             assert process.poll() is None, process.stderr.read().decode()
             assert time.monotonic() < deadline, "no checkpoint written in time"
             time.sleep(0.2)
     finally:
         process.send_signal(signal.SIGKILL)
         process.wait()
-    assert not [name for name in os.listdir(folder) if name.endswith(".tmp")]
-    steps = max(
-        int(name.split("_")[2]) for name in os.listdir(folder) if name.startswith("rl_model_") and "buffer" not in name
-    )
-    model = DBD.load(folder / f"rl_model_{steps}_steps.zip", env=make_vec_env("Pendulum-v1", n_envs=1))
-    model.load_replay_buffer(folder / f"rl_model_replay_buffer_{steps}_steps.pkl")
+    models = [name for name in os.listdir(folder) if name.endswith(".zip")]
+    assert all(checkpoint_buffer_path(folder / name).exists() for name in models)  # no model without its buffer
+    model_path, buffer_path = latest_checkpoint(folder)
+    steps = max(int(name.split("_")[2]) for name in models)
+    assert model_path == folder / f"rl_model_{steps}_steps.zip"
+    model = DBD.load(model_path, env=make_vec_env("Pendulum-v1", n_envs=1))
+    model.load_replay_buffer(buffer_path)
     assert model.num_timesteps == steps
     assert len(model.world_model.optimizer.state_dict()["state"]) > 0
     assert model.replay_buffer.size() >= steps
     model.learn(100, reset_num_timesteps=False)
     assert model.num_timesteps == steps + 100
+
+
+def checkpointed_run(tmp_path, monkeypatch, crash_in, at_step, callback=None):
+    """Train 200 steps with a checkpoint every 50, the save named by ``crash_in`` failing at ``at_step``."""
+    model = DBD("MlpPolicy", "Pendulum-v1", seed=0, **TINY_ALGO_KWARGS)
+    save = getattr(DBD, crash_in)
+
+    def crashing(self, path, *args, **kwargs):
+        if self.num_timesteps == at_step:
+            raise OSError("killed")
+        return save(self, path, *args, **kwargs)
+
+    monkeypatch.setattr(DBD, crash_in, crashing)
+    with pytest.raises(OSError, match="killed"):
+        model.learn(200, callback=callback or CheckpointWithBufferCallback(50, str(tmp_path)))
+    return sorted(os.listdir(tmp_path))
+
+
+@pytest.mark.parametrize("crash_in", ["save", "save_replay_buffer"])
+def test_a_checkpoint_interrupted_at_any_save_leaves_the_newest_model_with_its_buffer(tmp_path, monkeypatch, crash_in):
+    names = checkpointed_run(tmp_path, monkeypatch, crash_in, at_step=100)
+    assert "rl_model_100_steps.zip" not in names and "rl_model_50_steps.zip" in names
+    assert latest_checkpoint(tmp_path) == (
+        tmp_path / "rl_model_50_steps.zip",
+        tmp_path / "rl_model_replay_buffer_50_steps.pkl",
+    )
+    assert not [name for name in names if name.endswith(".tmp")]
+
+
+def test_sb3_checkpoint_callback_can_leave_a_model_without_its_buffer(tmp_path, monkeypatch):
+    sb3 = CheckpointCallback(50, str(tmp_path), save_replay_buffer=True)
+    names = checkpointed_run(tmp_path, monkeypatch, "save_replay_buffer", at_step=100, callback=sb3)
+    assert "rl_model_100_steps.zip" in names and "rl_model_replay_buffer_100_steps.pkl" not in names
+    assert latest_checkpoint(tmp_path)[0] == tmp_path / "rl_model_50_steps.zip"  # skips the incomplete pair
+
+
+def test_keep_last_removes_older_pairs_once_a_newer_one_is_complete(tmp_path):
+    model = DBD("MlpPolicy", "Pendulum-v1", seed=0, **TINY_ALGO_KWARGS)
+    model.learn(200, callback=CheckpointWithBufferCallback(50, str(tmp_path), keep_last=2))
+    assert sorted(os.listdir(tmp_path)) == [
+        "rl_model_150_steps.zip",
+        "rl_model_200_steps.zip",
+        "rl_model_replay_buffer_150_steps.pkl",
+        "rl_model_replay_buffer_200_steps.pkl",
+    ]
+    with pytest.raises(ValueError, match="keep_last must be >= 1"):
+        CheckpointWithBufferCallback(50, str(tmp_path), keep_last=0)
+
+
+def test_checkpoint_buffer_path_names():
+    assert checkpoint_buffer_path("run/rl_model_1500_steps.zip") == pathlib.Path("run/rl_model_replay_buffer_1500_steps.pkl")
+    assert checkpoint_buffer_path("run/best_model.zip") is None
+    assert checkpoint_buffer_path("run/rl_model_replay_buffer_1500_steps.zip") is None
+
+
+@pytest.mark.slow
+def test_zoo_save_freq_checkpoints_the_buffer_and_resumes_from_the_pair(tmp_path):
+    config = tmp_path / "tiny.yml"
+    block = {"n_timesteps": 150, **{k: v for k, v in TINY_ALGO_KWARGS.items() if k != "policy_kwargs"}}
+    block["policy_kwargs"] = "dict(deter_size=16, stoch_size=4, rssm_hidden_size=16, hidden_size=16, cnn_depth=4)"
+    config.write_text(yaml.safe_dump({"Pendulum-v1": {**block, "policy": "MlpPolicy"}}))
+    zoo = [sys.executable, "-m", "sb3_dbd.zoo", "train", "--algo", "dbd", "--env", "Pendulum-v1", "--conf-file", str(config)]
+    common = ["-f", str(tmp_path / "logs"), "--eval-freq", "-1", "--seed", "0"]
+    result = subprocess.run(
+        [*zoo, *common, "--save-freq", "50", "--save-replay-buffer"], capture_output=True, text=True, timeout=300
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    run = tmp_path / "logs" / "dbd" / "Pendulum-v1_1"
+    names = set(os.listdir(run))
+    assert {f"rl_model_{n}_steps.zip" for n in (50, 100, 150)} <= names
+    assert {f"rl_model_replay_buffer_{n}_steps.pkl" for n in (50, 100, 150)} <= names
+    resume = ["-i", str(run / "rl_model_100_steps.zip"), "-n", "60"]
+    result = subprocess.run([*zoo, *common, *resume], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert f"Loading the checkpoint's replay buffer {run / 'rl_model_replay_buffer_100_steps.pkl'}" in result.stdout
 
 
 # ---------------------------------------------------------------------- SB3's save/load contract, with DBD
