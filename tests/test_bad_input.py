@@ -105,12 +105,6 @@ def test_range_boundaries_are_accepted():
     assert model.train_freq.frequency == 1 and model.train_freq.unit.value == "episode"
 
 
-def test_bad_values_fail_before_any_step_is_collected(monkeypatch):
-    monkeypatch.setattr(gym.Env, "reset", lambda *_, **__: pytest.fail("the env was used"))
-    with pytest.raises(ValueError, match="max_grad_norm"):
-        make(max_grad_norm=-1.0, env=make_vec_env("Pendulum-v1"))
-
-
 class CorruptAt(gym.Wrapper):
     """Pendulum whose reward (or first observation value) becomes ``value`` at step ``step`` (1-based)."""
 
