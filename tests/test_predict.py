@@ -1,8 +1,10 @@
+import gymnasium as gym
 import numpy as np
 import pytest
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.envs import FakeImageEnv
 from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.vec_env import DummyVecEnv
 
 from conftest import TINY_ALGO_KWARGS
 from sb3_dbd import DBD
@@ -89,3 +91,28 @@ def test_image_observations_channel_last_are_accepted():
     assert obs.shape == (64, 64, 3)
     action, state = model.predict(obs, deterministic=True)
     assert action.shape == env.action_space.shape and state[0].shape == (1, 16)
+
+
+# Versions of stable-baselines3's tests/test_predict.py (test_auto_wrap, test_predict) with DBD in place of SAC/TD3.
+@pytest.mark.parametrize("env_id", ["Pendulum-v1", "MountainCarContinuous-v0"])
+def test_sb3_auto_wrap(env_id):
+    model = DBD("MlpPolicy", gym.make(env_id), **{**TINY_ALGO_KWARGS, "learning_starts": 50, "train_freq": 8})
+    model.learn(100)
+    assert model.get_env().num_envs == 1 and model._n_updates > 0
+
+
+@pytest.mark.parametrize("env_id", ["Pendulum-v1", "MountainCarContinuous-v0"])
+def test_sb3_predict(env_id):
+    env = gym.make(env_id)
+    vec_env = DummyVecEnv([lambda: gym.make(env_id) for _ in range(2)])
+    model = DBD("MlpPolicy", env_id, **TINY_ALGO_KWARGS)
+    obs, _ = env.reset(seed=0)
+    action, _ = model.predict(obs)
+    assert isinstance(action, np.ndarray) and action.shape == env.action_space.shape
+    assert env.action_space.contains(action.astype(env.action_space.dtype))
+    vec_env_obs = vec_env.reset()
+    actions, _ = model.predict(vec_env_obs)
+    assert actions.shape == (2, *env.action_space.shape)
+    assert all(env.action_space.contains(a.astype(env.action_space.dtype)) for a in actions)
+    deterministic = [model.predict(vec_env_obs, deterministic=True)[0] for _ in range(2)]
+    np.testing.assert_array_equal(*deterministic)
