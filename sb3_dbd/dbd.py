@@ -67,6 +67,11 @@ def _require(valid: bool, name: str, value: Any, expected: str) -> None:
         raise ValueError(f"{name} must be {expected}, got {value!r}")
 
 
+def _non_finite_fields(batch: SequenceReplayBufferSamples, names: tuple[str, ...]) -> list[str]:
+    """The fields of ``batch`` among ``names`` that hold a NaN or inf."""
+    return [name for name in names if not bool(th.isfinite(getattr(batch, name).float()).all())]
+
+
 @contextmanager
 def frozen(*modules: nn.Module) -> Iterator[None]:
     """Disable parameter gradients of ``modules`` (gradients still flow *through* them to their inputs)."""
@@ -804,15 +809,7 @@ class DBD(OffPolicyAlgorithm):
             return
         bad = [f"{name}={value:.4g}" for name, value in zip(losses, values.tolist(), strict=True) if not np.isfinite(value)]
         message = f"Non-finite loss at update {self._n_updates + 1}: {', '.join(bad)}. Parameters were not updated. "
-        inputs = (
-            []
-            if batch is None
-            else [
-                name
-                for name in ("observations", "actions", "rewards")
-                if not bool(th.isfinite(getattr(batch, name).float()).all())
-            ]
-        )
+        inputs = [] if batch is None else _non_finite_fields(batch, ("observations", "actions", "rewards"))
         if inputs:
             raise ValueError(
                 message + f"The inputs were non-finite: the sampled {' and '.join(inputs)} hold NaN or inf. Check what "
