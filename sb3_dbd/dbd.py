@@ -404,11 +404,13 @@ class DBD(OffPolicyAlgorithm):
         ):
             value = getattr(self, name)
             _require(_is_finite_number(value) and value >= 0, name, value, "a finite number >= 0")
-        for name in ("actor_learning_rate", "critic_learning_rate"):
-            value = getattr(self, name)
-            _require(_is_finite_number(value) and value > 0, name, value, "a finite number > 0")
-        rate = self.learning_rate(1.0) if callable(self.learning_rate) else self.learning_rate
-        _require(_is_finite_number(rate) and rate > 0, "learning_rate", rate, "a finite number > 0 (or a schedule of them)")
+        rates = {
+            "learning_rate": self.learning_rate(1.0) if callable(self.learning_rate) else self.learning_rate,
+            "actor_learning_rate": self.actor_learning_rate,
+            "critic_learning_rate": self.critic_learning_rate,
+        }
+        for name, value in rates.items():  # 0 is allowed: rl_zoo3's enjoy loads models with learning_rate=0
+            _require(_is_finite_number(value) and value >= 0, name, value, "a finite number >= 0")
         norm = self.max_grad_norm
         _require(
             _is_finite_number(norm) and norm > 0, "max_grad_norm", norm, "a finite number > 0 (the clip of the gradient norm)"

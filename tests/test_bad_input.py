@@ -50,10 +50,10 @@ def make(algo=DBD, env="Pendulum-v1", **kwargs):
         ("tau", 0.0, r"in \(0, 1\]"),
         ("return_scale_decay", 1.0, r"in \[0, 1\)"),
         ("bisim_gamma", 1.0, r"in \[0, 1\) or None"),
-        ("learning_rate", 0.0, "a finite number > 0"),
-        ("learning_rate", lambda _: -1e-3, "a finite number > 0"),
-        ("actor_learning_rate", -8e-5, "a finite number > 0"),
-        ("critic_learning_rate", float("inf"), "a finite number > 0"),
+        ("learning_rate", -6e-4, "a finite number >= 0"),
+        ("learning_rate", lambda _: -1e-3, "a finite number >= 0"),
+        ("actor_learning_rate", -8e-5, "a finite number >= 0"),
+        ("critic_learning_rate", float("inf"), "a finite number >= 0"),
         ("kl_free_nats", -1.0, "a finite number >= 0"),
         ("kl_coef", float("inf"), "a finite number >= 0"),
         ("reward_coef", -1.0, "a finite number >= 0"),
@@ -101,6 +101,7 @@ def test_range_boundaries_are_accepted():
         bisim_gamma=0.0,
         buffer_size=np.int64(2000),
         learning_rate=lambda progress: 1e-3 * progress,
+        actor_learning_rate=0.0,  # a frozen actor, as rl_zoo3's enjoy loads models
     )
     assert model.train_freq.frequency == 1 and model.train_freq.unit.value == "episode"
 
