@@ -42,8 +42,9 @@ def remove_stale_temporaries(path: pathlib.Path) -> list[pathlib.Path]:
     """
     removed = []
     prefix, suffix = f".{path.name}.", ".tmp"
-    for candidate in path.parent.glob(f".{path.name}.*.tmp"):
-        pid = candidate.name[len(prefix) : -len(suffix)]
+    for candidate in path.parent.iterdir():  # not glob: the name may hold glob characters
+        name = candidate.name
+        pid = name[len(prefix) : -len(suffix)] if name.startswith(prefix) and name.endswith(suffix) else ""
         if pid.isdigit() and not _pid_alive(int(pid)):
             with contextlib.suppress(FileNotFoundError):  # another process removed it first
                 candidate.unlink()

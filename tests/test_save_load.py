@@ -458,7 +458,7 @@ def dead_pid() -> int:
     return process.pid
 
 
-@pytest.mark.parametrize("name", ["model.zip", "buffer.pkl"])
+@pytest.mark.parametrize("name", ["model.zip", "buffer.pkl", "run[1].zip"])
 def test_a_save_removes_stale_temporaries_of_its_target_only(tmp_path, name):
     model = DBD("MlpPolicy", "Pendulum-v1", **TINY_ALGO_KWARGS)
     fill(model.replay_buffer, 50, np.random.default_rng(0))
