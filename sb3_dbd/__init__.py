@@ -7,7 +7,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import sb3_dbd.envs  # noqa: F401  (registers the sb3_dbd/... gymnasium ids)
 from sb3_dbd.buffers import SequenceReplayBuffer
-from sb3_dbd.dbd import DBD, Dreamer
+from sb3_dbd.dbd import DBD
+from sb3_dbd.dreamer import Dreamer
 from sb3_dbd.policies import CnnPolicy, DBDPolicy, MlpPolicy
 
 __version__ = "0.1.0"

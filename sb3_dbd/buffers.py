@@ -263,6 +263,28 @@ class SequenceReplayBuffer(ReplayBuffer):
             )
 
     # ------------------------------------------------------------------ sampling
+    def check_compatible(
+        self, observation_space: spaces.Space, action_space: spaces.Space, n_envs: int, sequence_length: int, where: Any
+    ) -> None:
+        """
+        Raise a ``ValueError`` unless this buffer (e.g. one just loaded from ``where``) can feed a model with these
+        spaces, this number of envs and windows of ``sequence_length`` entries.
+        """
+        wanted = (observation_space.shape, np.dtype(observation_space.dtype), action_space.shape, n_envs)
+        held = (self.observation_space.shape, np.dtype(self.observation_space.dtype), self.action_space.shape, self.n_envs)
+        if held != wanted:
+            raise ValueError(
+                f"The replay buffer in {where} holds observations of shape {held[0]} ({held[1]}) and actions of shape "
+                f"{held[2]} from {held[3]} env(s); this model has observations of shape {wanted[0]} ({wanted[1]}) "
+                f"and actions of shape {wanted[2]} from {wanted[3]} env(s). Load it into a model made with the env it "
+                "was collected on."
+            )
+        if self.buffer_size < sequence_length:
+            raise ValueError(
+                f"The replay buffer in {where} holds {self.buffer_size} entries per env, fewer than this model's "
+                f"sequence_length={sequence_length}"
+            )
+
     def window_indices(self, batch_size: int, sequence_length: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """
         Draw windows uniformly among all windows that lie inside one stream, behind its write position.

@@ -1,10 +1,6 @@
-"""Deep Bisimulation Dreaming (DBD) and the Dreamer baseline as SB3 off-policy algorithms."""
+"""Deep Bisimulation Dreaming (DBD) as an SB3 off-policy algorithm."""
 
-import io
-import pathlib
-import pickle
 import warnings
-import zipfile
 from collections import defaultdict
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -22,41 +18,24 @@ from stable_baselines3.common.utils import polyak_update, update_learning_rate
 from torch import nn
 from torch.nn import functional as F
 
-from sb3_dbd import memory, persistence
+from sb3_dbd import memory
 from sb3_dbd.auxiliary import check_auxiliary_losses
 from sb3_dbd.bisimulation import BISIM_LATENTS, BISIM_PAIRINGS, bisimulation_term
 from sb3_dbd.buffers import SequenceReplayBuffer
+from sb3_dbd.checks import check_finite_losses, check_ranges
 from sb3_dbd.losses import kl_loss, lambda_return, return_range, symexp, symlog
+from sb3_dbd.persistence import CrashSafeSaving
 from sb3_dbd.policies import Actor, CnnPolicy, DBDPolicy, MlpPolicy, MultiInputPolicy
 from sb3_dbd.removed_options import migrate_saved_options, migrate_saved_parameters
 from sb3_dbd.type_aliases import LatentState, RSSMState, SequenceReplayBufferSamples
 from sb3_dbd.world_model import WorldModel
 
-__all__ = ["DBD", "Dreamer"]
+__all__ = ["DBD"]
 
 SelfDBD = TypeVar("SelfDBD", bound="DBD")
 
 #: Precisions of the training forward passes: plain float32, or bfloat16 autocast (mixed precision).
 PRECISIONS = ("float32", "bfloat16")
-
-
-def _is_integer(value: Any) -> bool:
-    return isinstance(value, int | np.integer) and not isinstance(value, bool)
-
-
-def _is_finite_number(value: Any) -> bool:
-    return isinstance(value, int | float | np.integer | np.floating) and not isinstance(value, bool) and np.isfinite(value)
-
-
-def _require(valid: bool, name: str, value: Any, expected: str) -> None:
-    """Raise a ``ValueError`` naming the hyperparameter, its valid range and the value given, unless ``valid``."""
-    if not valid:
-        raise ValueError(f"{name} must be {expected}, got {value!r}")
-
-
-def _non_finite_fields(batch: SequenceReplayBufferSamples, names: tuple[str, ...]) -> list[str]:
-    """The fields of ``batch`` among ``names`` that hold a NaN or inf."""
-    return [name for name in names if not bool(th.isfinite(getattr(batch, name).float()).all())]
 
 
 @contextmanager
@@ -72,7 +51,7 @@ def frozen(*modules: nn.Module) -> Iterator[None]:
             parameter.requires_grad_(True)
 
 
-class DBD(OffPolicyAlgorithm):
+class DBD(CrashSafeSaving, OffPolicyAlgorithm):
     """
     Deep Bisimulation Dreaming: a Dreamer-v1 agent whose world model has no observation decoder; its stochastic
     latents are instead regularised so that their L1 distances match a bisimulation metric (eq. 3 of the DBD
@@ -271,85 +250,8 @@ class DBD(OffPolicyAlgorithm):
             self._setup_model()
 
     # ------------------------------------------------------------------ setup
-    def _check_ranges(self) -> None:
-        """
-        The range of every numeric hyperparameter, each error naming the argument and its valid range;
-        ``sequence_length`` first, as other checks compare with it.
-        """
-        for name, minimum in (
-            ("sequence_length", 2),
-            ("batch_size", 1),
-            ("buffer_size", 1),
-            ("learning_starts", 0),
-            ("imagination_horizon", 1),
-            ("target_update_interval", 1),
-        ):
-            value = getattr(self, name)
-            _require(_is_integer(value) and value >= minimum, name, value, f"an integer >= {minimum}")
-        steps = self.gradient_steps
-        _require(_is_integer(steps) and (steps >= 1 or steps == -1), "gradient_steps", steps, "an integer >= 1, or -1")
-        self._check_train_freq()
-        for name in (
-            "kl_free_nats",
-            "kl_coef",
-            "reward_coef",
-            "bisim_coef",
-            "reconstruction_coef",
-            "bisim_reward_scale",
-            "actor_entropy_coef",
-            "exploration_noise",
-        ):
-            value = getattr(self, name)
-            _require(_is_finite_number(value) and value >= 0, name, value, "a finite number >= 0")
-        rates = {
-            "learning_rate": self.learning_rate(1.0) if callable(self.learning_rate) else self.learning_rate,
-            "actor_learning_rate": self.actor_learning_rate,
-            "critic_learning_rate": self.critic_learning_rate,
-        }
-        for name, value in rates.items():  # 0 is allowed: rl_zoo3's enjoy loads models with learning_rate=0
-            _require(_is_finite_number(value) and value >= 0, name, value, "a finite number >= 0")
-        norm = self.max_grad_norm
-        _require(
-            _is_finite_number(norm) and norm > 0, "max_grad_norm", norm, "a finite number > 0 (the clip of the gradient norm)"
-        )
-        for name, low, high, expected in (
-            ("gamma", 0.0, 1.0, "in [0, 1]"),
-            ("td_lambda", 0.0, 1.0, "in [0, 1]"),
-            ("kl_balance", 0.0, 1.0, "in [0, 1]"),
-        ):
-            value = getattr(self, name)
-            _require(_is_finite_number(value) and low <= value <= high, name, value, expected)
-        _require(_is_finite_number(self.tau) and 0.0 < self.tau <= 1.0, "tau", self.tau, "in (0, 1]")
-        decay = self.return_scale_decay
-        _require(_is_finite_number(decay) and 0.0 <= decay < 1.0, "return_scale_decay", decay, "in [0, 1)")
-        if self.bisim_gamma is not None:
-            _require(
-                _is_finite_number(self.bisim_gamma) and 0.0 <= self.bisim_gamma < 1.0,
-                "bisim_gamma",
-                self.bisim_gamma,
-                "in [0, 1) or None",
-            )
-        elif self.bisim_coef > 0 and self.gamma == 1.0:
-            raise ValueError(
-                "gamma=1 cannot be the discount of the bisimulation metric (it must be in [0, 1) there): "
-                "set bisim_gamma < 1 or gamma < 1"
-            )
-
-    def _check_train_freq(self) -> None:
-        frequency = self.train_freq
-        unit = "step"
-        if isinstance(frequency, tuple) and len(frequency) == 2:
-            frequency, unit = frequency
-            unit = getattr(unit, "value", unit)  # SB3's TrainFrequencyUnit, once converted (a loaded model)
-        _require(
-            _is_integer(frequency) and frequency >= 1 and unit in ("step", "episode"),
-            "train_freq",
-            self.train_freq,
-            'an integer >= 1 or a tuple (n >= 1, "step" | "episode")',
-        )
-
     def _check_hyperparameters(self) -> None:
-        self._check_ranges()
+        check_ranges(self)
         for name, choices in (("bisim_pairing", BISIM_PAIRINGS), ("bisim_latent", BISIM_LATENTS)):
             if getattr(self, name) not in choices:
                 raise ValueError(f"{name} must be one of {choices}, got {getattr(self, name)!r}")
@@ -552,24 +454,6 @@ class DBD(OffPolicyAlgorithm):
         loss.backward()
         return th.nn.utils.clip_grad_norm_(module.parameters(), self.max_grad_norm)
 
-    def _check_finite(self, losses: dict[str, th.Tensor], batch: SequenceReplayBufferSamples | None = None) -> None:
-        """
-        Raise before any parameter is changed if a loss is NaN or inf; the message blames the inputs when ``batch``
-        (the sampled windows) holds non-finite values, else the optimisation.
-        """
-        values = th.stack([loss.detach().float() for loss in losses.values()])
-        if bool(th.isfinite(values).all()):
-            return
-        bad = [f"{name}={value:.4g}" for name, value in zip(losses, values.tolist(), strict=True) if not np.isfinite(value)]
-        message = f"Non-finite loss at update {self._n_updates + 1}: {', '.join(bad)}. Parameters were not updated. "
-        inputs = [] if batch is None else _non_finite_fields(batch, ("observations", "actions", "rewards"))
-        if inputs:
-            raise ValueError(
-                message + f"The inputs were non-finite: the sampled {' and '.join(inputs)} hold NaN or inf. Check what "
-                "the replay buffer was filled or normalised with (e.g. VecNormalize statistics, a loaded buffer)."
-            )
-        raise ValueError(message + "The inputs were finite: try a lower learning rate, a smaller bisim_coef or max_grad_norm.")
-
     def _autocast(self) -> th.autocast:
         """The autocast context of the training forward passes (a no-op at ``precision="float32"``)."""
         return th.autocast(self.device.type, dtype=th.bfloat16, enabled=self.precision == "bfloat16")
@@ -586,7 +470,7 @@ class DBD(OffPolicyAlgorithm):
         with self._autocast():
             losses, posterior = self._world_model_losses(batch)
             losses["world_model_loss"] = self._weighted_world_model_loss(losses)
-        self._check_finite(losses, batch)
+        check_finite_losses(losses, self._n_updates + 1, batch)
         model_grad_norm = self._step(self.world_model.optimizer, self.world_model, losses["world_model_loss"])
         self.world_model.optimizer.step()
         metrics = {name: loss.detach() for name, loss in losses.items() if not name.endswith("_clamped")}
@@ -603,7 +487,7 @@ class DBD(OffPolicyAlgorithm):
         """
         with self._autocast():
             behavior = self._behavior_losses(posterior)
-        self._check_finite(behavior)
+        check_finite_losses(behavior, self._n_updates + 1)
         actor_grad_norm = self._step(self.actor.optimizer, self.actor, behavior["actor_loss"])
         self.actor.optimizer.step()
         critic_grad_norm = self._step(self.critic.optimizer, self.critic, behavior["value_loss"])
@@ -730,113 +614,3 @@ class DBD(OffPolicyAlgorithm):
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "world_model.optimizer", "actor.optimizer", "critic.optimizer"], []
-
-    def save(self, path: str | pathlib.Path | io.BufferedIOBase, exclude=None, include=None) -> None:
-        """
-        Save the model; a file path is written atomically (streamed to a temporary file, then renamed), and
-        temporaries of earlier saves to it that were killed are removed (:mod:`sb3_dbd.persistence`).
-        """
-        if isinstance(path, io.BufferedIOBase):
-            super().save(path, exclude=exclude, include=include)
-            return
-        path = pathlib.Path(path)
-        with persistence.atomic_write(path if path.suffix else path.with_suffix(".zip")) as file:
-            super().save(file, exclude=exclude, include=include)  # type: ignore[arg-type]
-
-    def save_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
-        """
-        Pickle the replay buffer, streamed to the file: only the entries stored so far are written and no copy of
-        them is made in memory (:meth:`SequenceReplayBuffer.__getstate__`). A file path is written atomically, as by
-        :meth:`save`.
-        """
-        assert self.replay_buffer is not None, "The replay buffer is not defined"
-        if isinstance(path, io.BufferedIOBase):
-            pickle.dump(self.replay_buffer, path, protocol=pickle.HIGHEST_PROTOCOL)
-            return
-        path = pathlib.Path(path)
-        with persistence.atomic_write(path if path.suffix else path.with_suffix(".pkl")) as file:
-            pickle.dump(self.replay_buffer, file, protocol=pickle.HIGHEST_PROTOCOL)
-
-    def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
-        """
-        Load a replay buffer saved by :meth:`save_replay_buffer`. A corrupt file, or a buffer of other observation
-        or action shapes or another number of envs than this model's, raises a ``ValueError`` and leaves the current
-        buffer in place.
-        """
-        current = self.replay_buffer
-        try:
-            super().load_replay_buffer(path, truncate_last_traj)
-        except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, IndexError) as error:
-            raise ValueError(
-                f"Could not load the replay buffer from {path}: the file is corrupt or truncated ({error})"
-            ) from error
-        loaded, self.replay_buffer = self.replay_buffer, current
-        self._check_loaded_buffer(loaded, path)
-        loaded.sequence_length = self.sequence_length
-        loaded.start_new_episodes()
-        self.replay_buffer = loaded
-
-    def _check_loaded_buffer(self, buffer: ReplayBuffer, path: Any) -> None:
-        if not isinstance(buffer, SequenceReplayBuffer):
-            raise ValueError(
-                f"{path} holds a {type(buffer).__name__}, not a SequenceReplayBuffer saved by {type(self).__name__}"
-            )
-        mine = (self.observation_space.shape, np.dtype(self.observation_space.dtype), self.action_space.shape, self.n_envs)
-        theirs = (
-            buffer.observation_space.shape,
-            np.dtype(buffer.observation_space.dtype),
-            buffer.action_space.shape,
-            buffer.n_envs,
-        )
-        if theirs != mine:
-            raise ValueError(
-                f"The replay buffer in {path} holds observations of shape {theirs[0]} ({theirs[1]}) and actions of shape "
-                f"{theirs[2]} from {theirs[3]} env(s); this model has observations of shape {mine[0]} ({mine[1]}) "
-                f"and actions of shape {mine[2]} from {mine[3]} env(s). Load it into a model made with the env it was "
-                "collected on."
-            )
-        if buffer.buffer_size < self.sequence_length:
-            raise ValueError(
-                f"The replay buffer in {path} holds {buffer.buffer_size} entries per env, fewer than this model's "
-                f"sequence_length={self.sequence_length}"
-            )
-
-    @classmethod
-    def load(cls, path, env=None, device="auto", custom_objects=None, print_system_info=False, force_reset=True, **kwargs):  # type: ignore[override]
-        """
-        SB3's ``load``; a corrupt or truncated file, or the file of another algorithm's model (e.g. ``SAC``), raises
-        a ``ValueError`` naming it.
-        """
-        persistence.check_policy_module(path, "sb3_dbd", cls.__name__)
-        try:
-            return super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
-        except (zipfile.BadZipFile, EOFError, KeyError, pickle.UnpicklingError, RuntimeError, AssertionError) as error:
-            raise ValueError(
-                f"Could not load a {cls.__name__} model from {path}: the file is corrupt or truncated ({error})"
-            ) from error
-
-
-class Dreamer(DBD):
-    """
-    The Dreamer (v1) baseline: the same agent with a convolutional observation decoder trained by pixel
-    reconstruction and no bisimulation term (``reconstruction_coef=1``, ``bisim_coef=0``). Any other
-    :class:`DBD` argument is accepted; a non-zero ``bisim_coef`` gives the hybrid.
-
-    :param policy: The policy (see :class:`DBD`).
-    :param env: The environment.
-    :param bisim_coef: Weight of the bisimulation loss (0).
-    :param reconstruction_coef: Weight of the reconstruction loss (1).
-    :param kwargs: Other :class:`DBD` arguments.
-    """
-
-    _tb_log_name: ClassVar[str] = "Dreamer"
-
-    def __init__(
-        self,
-        policy: str | type[DBDPolicy],
-        env: GymEnv | str | None,
-        bisim_coef: float = 0.0,
-        reconstruction_coef: float = 1.0,
-        **kwargs: Any,
-    ):
-        super().__init__(policy, env, bisim_coef=bisim_coef, reconstruction_coef=reconstruction_coef, **kwargs)

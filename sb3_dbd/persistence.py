@@ -7,11 +7,21 @@ import io
 import json
 import os
 import pathlib
+import pickle
 import zipfile
 from collections.abc import Iterator
 from typing import BinaryIO
 
-__all__ = ["atomic_write", "check_policy_module", "remove_stale_temporaries", "saved_policy_module", "temporary_path"]
+from sb3_dbd.buffers import SequenceReplayBuffer
+
+__all__ = [
+    "CrashSafeSaving",
+    "atomic_write",
+    "check_policy_module",
+    "remove_stale_temporaries",
+    "saved_policy_module",
+    "temporary_path",
+]
 
 
 def temporary_path(path: pathlib.Path, pid: int | None = None) -> pathlib.Path:
@@ -135,3 +145,76 @@ def check_policy_module(path: str | pathlib.Path | io.BufferedIOBase, package: s
     raise ValueError(
         f"{path} holds {holds} (its policy class comes from {module}), not a {algo_name} model: load it with {use}"
     )
+
+
+class CrashSafeSaving:
+    """
+    The saving and loading of :class:`~sb3_dbd.DBD`, on top of SB3's (the class comes before ``OffPolicyAlgorithm``
+    in its bases): files are written atomically and streamed, and every file that cannot be loaded into the model
+    raises a ``ValueError`` that says why.
+    """
+
+    def save(self, path: str | pathlib.Path | io.BufferedIOBase, exclude=None, include=None) -> None:
+        """
+        Save the model; a file path is written atomically (streamed to a temporary file, then renamed), and
+        temporaries of earlier saves to it that were killed are removed (:mod:`sb3_dbd.persistence`).
+        """
+        if isinstance(path, io.BufferedIOBase):
+            super().save(path, exclude=exclude, include=include)
+            return
+        path = pathlib.Path(path)
+        with atomic_write(path if path.suffix else path.with_suffix(".zip")) as file:
+            super().save(file, exclude=exclude, include=include)  # type: ignore[arg-type]
+
+    def save_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
+        """
+        Pickle the replay buffer, streamed to the file: only the entries stored so far are written and no copy of
+        them is made in memory (:meth:`SequenceReplayBuffer.__getstate__`). A file path is written atomically, as by
+        :meth:`save`.
+        """
+        assert self.replay_buffer is not None, "The replay buffer is not defined"
+        if isinstance(path, io.BufferedIOBase):
+            pickle.dump(self.replay_buffer, path, protocol=pickle.HIGHEST_PROTOCOL)
+            return
+        path = pathlib.Path(path)
+        with atomic_write(path if path.suffix else path.with_suffix(".pkl")) as file:
+            pickle.dump(self.replay_buffer, file, protocol=pickle.HIGHEST_PROTOCOL)
+
+    def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
+        """
+        Load a replay buffer saved by :meth:`save_replay_buffer`. A corrupt file, or a buffer of other observation
+        or action shapes or another number of envs than this model's, raises a ``ValueError`` and leaves the current
+        buffer in place.
+        """
+        current = self.replay_buffer
+        try:
+            super().load_replay_buffer(path, truncate_last_traj)
+        except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, IndexError) as error:
+            raise ValueError(
+                f"Could not load the replay buffer from {path}: the file is corrupt or truncated ({error})"
+            ) from error
+        loaded, self.replay_buffer = self.replay_buffer, current
+        if not isinstance(loaded, SequenceReplayBuffer):
+            raise ValueError(
+                f"{path} holds a {type(loaded).__name__}, not a SequenceReplayBuffer saved by {type(self).__name__}"
+            )
+        loaded.check_compatible(self.observation_space, self.action_space, self.n_envs, self.sequence_length, where=path)
+        loaded.sequence_length = self.sequence_length
+        loaded.start_new_episodes()
+        self.replay_buffer = loaded
+
+    @classmethod
+    def load(  # type: ignore[override]
+        cls, path, env=None, device="auto", custom_objects=None, print_system_info=False, force_reset=True, **kwargs
+    ):  # type: ignore[override]
+        """
+        SB3's ``load``; a corrupt or truncated file, or the file of another algorithm's model (e.g. ``SAC``), raises
+        a ``ValueError`` naming it.
+        """
+        check_policy_module(path, "sb3_dbd", cls.__name__)
+        try:
+            return super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
+        except (zipfile.BadZipFile, EOFError, KeyError, pickle.UnpicklingError, RuntimeError, AssertionError) as error:
+            raise ValueError(
+                f"Could not load a {cls.__name__} model from {path}: the file is corrupt or truncated ({error})"
+            ) from error

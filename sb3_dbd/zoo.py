@@ -52,7 +52,8 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_dbd import hyperparams_opt
 from sb3_dbd.callbacks import CheckpointWithBufferCallback, HeldOutEvalCallback, ProgressCSVCallback, checkpoint_buffer_path
-from sb3_dbd.dbd import DBD, Dreamer
+from sb3_dbd.dbd import DBD
+from sb3_dbd.dreamer import Dreamer
 from sb3_dbd.zoo_keys import ZOO_KEYS
 
 __all__ = [
