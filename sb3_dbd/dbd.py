@@ -756,14 +756,34 @@ class DBD(OffPolicyAlgorithm):
         """The autocast context of the training forward passes (a no-op at ``precision="float32"``)."""
         return th.autocast(self.device.type, dtype=th.bfloat16, enabled=self.precision == "bfloat16")
 
-    def _gradient_step(self, batch: SequenceReplayBufferSamples) -> dict[str, th.Tensor]:
+    def _world_model_step(self, batch: SequenceReplayBufferSamples) -> tuple[dict[str, th.Tensor], RSSMState]:
+        """
+        One world-model update: every world-model loss of :meth:`_world_model_losses`, weighted, then one step of
+        the world-model optimizer. Used by :meth:`_gradient_step` and by world-model-only fitting
+        (:func:`sb3_dbd.representation.fit_world_model`).
+
+        :param batch: ``B`` windows of length ``T``.
+        :return: ``(metrics, posterior)``: the detached losses (``world_model_loss`` is the weighted sum),
+            ``model_grad_norm`` and ``latent_l1_norm``, and the posterior states ``(B, T, ·)`` (not detached).
+        """
         with self._autocast():
             losses, posterior = self._world_model_losses(batch)
             losses["world_model_loss"] = self._weighted_world_model_loss(losses)
         self._check_finite(losses)
         model_grad_norm = self._step(self.world_model.optimizer, self.world_model, losses["world_model_loss"])
         self.world_model.optimizer.step()
+        metrics = {name: loss.detach() for name, loss in losses.items() if not name.endswith("_clamped")}
+        metrics.update(model_grad_norm=model_grad_norm, latent_l1_norm=posterior.stoch.detach().abs().sum(-1).mean())
+        return metrics, posterior
 
+    def _behavior_step(self, posterior: RSSMState) -> dict[str, th.Tensor]:
+        """
+        One actor step and one critic step on trajectories imagined from ``posterior`` (:meth:`_behavior_losses`),
+        then the target-critic update when it is due.
+
+        :param posterior: Posterior states ``(B, T, ·)`` of :meth:`_world_model_step` (detached here).
+        :return: The detached behaviour losses and metrics, with ``actor_grad_norm`` and ``critic_grad_norm``.
+        """
         with self._autocast():
             behavior = self._behavior_losses(posterior)
         self._check_finite(behavior)
@@ -773,17 +793,16 @@ class DBD(OffPolicyAlgorithm):
         self.critic.optimizer.step()
         if self.uses_target_critic and (self._n_updates + 1) % self.target_update_interval == 0:
             polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
-
-        metrics = {name: loss.detach() for name, loss in {**losses, **behavior}.items() if not name.endswith("_clamped")}
-        metrics.update(
-            model_grad_norm=model_grad_norm,
-            actor_grad_norm=actor_grad_norm,
-            critic_grad_norm=critic_grad_norm,
-            latent_l1_norm=posterior.stoch.detach().abs().sum(-1).mean(),
-        )
+        metrics = {name: value.detach() for name, value in behavior.items()}
+        metrics.update(actor_grad_norm=actor_grad_norm, critic_grad_norm=critic_grad_norm)
         if self.normalize_returns:
             metrics["return_scale"] = self.actor.return_scale.clone()
         return metrics
+
+    def _gradient_step(self, batch: SequenceReplayBufferSamples) -> dict[str, th.Tensor]:
+        """One update: :meth:`_world_model_step` on ``batch``, then :meth:`_behavior_step` from its posterior."""
+        metrics, posterior = self._world_model_step(batch)
+        return {**metrics, **self._behavior_step(posterior)}
 
     def train(self, gradient_steps: int, batch_size: int = 50) -> None:
         """
