@@ -1,0 +1,336 @@
+"""Does the latent ignore the distractors? World models fitted on paired renders, scored on held-out videos.
+
+For each env and seed a paired dataset is collected (:func:`sb3_dbd.datasets.collect_paired`: one cartpole
+trajectory under two training videos A, B and a held-out video C; cached under ``OUT/datasets`` and reused), plus a
+second, held-out trajectory for scoring. Each model of :data:`MODELS` fits its world model alone on the A and B
+renders (:func:`sb3_dbd.representation.fit_world_model`, the update :meth:`DBD.train` takes, without actor and critic),
+and is scored before and after fitting (:func:`sb3_dbd.representation.evaluate_representation`).
+
+Writes ``OUT/results.json`` (per env and model: mean, std and values over seeds of every metric), ``OUT/README.md``
+(a table per env), ``OUT/<env>-metrics.png`` (bars per metric) and ``OUT/<env>-scatter.png`` (latent L1 distance
+against an on-data bisimulation distance, the first seed, as Figure 2a of the paper).
+
+``--time-steps N`` measures instead: seconds per gradient step of each model, per evaluation and per collected
+entry at the chosen sizes, and prints the estimated time of the full run.
+
+Usage::
+
+    python scripts/benchmark_representation.py --env cartpole-swingup --models dreamer dbd dbd-paper hybrid reward-only \\
+        --seeds 0 1 2 --out docs/results/representation
+    python scripts/benchmark_representation.py --env cartpole-swingup --time-steps 5 --out /tmp/representation
+    python scripts/benchmark_representation.py --quick --out /tmp/representation-quick
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import platform
+import sys
+import time
+from typing import Any
+
+import matplotlib
+import numpy as np
+
+matplotlib.use("Agg")  # figures are only written to files
+from matplotlib.figure import Figure
+
+from sb3_dbd import DBD, Dreamer
+from sb3_dbd.datasets import PairedDataset, collect_paired, parse_env_id
+from sb3_dbd.representation import bisimulation_scatter, evaluate_representation, fit_world_model
+
+#: eq. 3 of the paper as written: the posterior sample, γ = 0.99, reward scale 1, the partner's next state under the
+#: row's action, 3 free nats, plain KL.
+PAPER_EQ3: dict[str, Any] = dict(
+    bisim_latent="sample",
+    gamma=0.99,
+    bisim_gamma=None,
+    bisim_reward_scale=1.0,
+    bisim_pairing="same_action",
+    kl_free_nats=3.0,
+    kl_balance=0.5,
+)
+#: name -> (algorithm class, keyword arguments); every other argument is the class default at run time.
+MODELS: dict[str, tuple[type[DBD], dict[str, Any]]] = {
+    "dreamer": (Dreamer, {}),  # reconstruction, no bisimulation
+    "dbd": (DBD, {}),  # DBD's defaults
+    "dbd-paper": (DBD, PAPER_EQ3),
+    "hybrid": (Dreamer, {"bisim_coef": 0.5}),  # reconstruction plus DBD's default bisimulation term
+    "reward-only": (DBD, {"bisim_coef": 0.0}),  # decoder-free, no bisimulation
+}
+#: Metrics in the README table and the bar figure, with the direction that is better.
+TABLE_METRICS = {
+    "invariance_ratio": "lower",
+    "state_sensitivity": "higher",
+    "untrained_state_sensitivity": "reference",
+    "trajectory_invariance_ratio": "lower",
+    "probe_r2_transfer": "higher",
+    "probe_r2_train_video": "higher",
+    "reward_error_heldout": "lower",
+    "order_distance": "lower",
+    "rank_correlation": "higher",
+}
+#: Sizes of the full run: one env, five models, three seeds within 60 minutes on the 2-core machine.
+FULL = dict(
+    train_steps=3000,
+    eval_steps=1000,
+    gradient_steps=600,
+    batch_size=16,
+    sequence_length=32,
+    deter_size=128,
+    stoch_size=24,
+    hidden_size=128,
+    cnn_depth=16,
+    rank_samples=300,
+    scatter_pairs=1000,
+    scatter_horizon=30,
+)
+#: Sizes of ``--quick``: seconds, for the test of this script.
+QUICK = dict(
+    train_steps=40,
+    eval_steps=30,
+    gradient_steps=2,
+    batch_size=2,
+    sequence_length=8,
+    deter_size=16,
+    stoch_size=4,
+    hidden_size=16,
+    cnn_depth=4,
+    rank_samples=20,
+    scatter_pairs=50,
+    scatter_horizon=5,
+)
+EVAL_SEED_OFFSET = 1000  # the held-out trajectory of seed s is collected with seed s + 1000
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=argparse.RawTextHelpFormatter)
+    parser.add_argument("--env", nargs="+", default=["cartpole-swingup"], help="tasks, 'domain-task'")
+    parser.add_argument("--models", nargs="+", default=list(MODELS), choices=list(MODELS), help="models of MODELS")
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2], help="seeds (dataset, network, sampling)")
+    parser.add_argument("--out", type=pathlib.Path, required=True, help="output folder")
+    parser.add_argument("--quick", action="store_true", help="tiny networks and datasets (seconds; for the test)")
+    parser.add_argument("--time-steps", type=int, default=0, help="only time N gradient steps per model and estimate")
+    parser.add_argument("--action-repeat", type=int, default=8, help="environment steps per agent step (8)")
+    parser.add_argument("--size", type=int, default=64, help="image height and width (64)")
+    parser.add_argument("--device", default="cpu", help="torch device (cpu)")
+    for name, value in FULL.items():
+        flag = "--" + name.replace("_", "-")
+        parser.add_argument(flag, type=int, default=None, help=f"default {value} ({QUICK[name]} with --quick)")
+    args = parser.parse_args(argv)
+    sizes = QUICK if args.quick else FULL
+    for name, value in sizes.items():
+        if getattr(args, name) is None:
+            setattr(args, name, value)
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    for env_id in args.env:
+        try:
+            parse_env_id(env_id)
+        except ValueError as error:
+            parser.error(f"--env: {error}")
+    if args.train_steps < args.sequence_length:
+        parser.error(f"--train-steps ({args.train_steps}) must be at least --sequence-length ({args.sequence_length})")
+    return args
+
+
+def model_kwargs(args: argparse.Namespace, seed: int) -> dict[str, Any]:
+    """Keyword arguments shared by every model: the sizes of ``args`` and the seed."""
+    policy_kwargs = dict(
+        deter_size=args.deter_size,
+        stoch_size=args.stoch_size,
+        rssm_hidden_size=args.hidden_size,
+        hidden_size=args.hidden_size,
+        cnn_depth=args.cnn_depth,
+    )
+    return dict(
+        batch_size=args.batch_size,
+        sequence_length=args.sequence_length,
+        buffer_size=args.sequence_length,  # the algorithm's own buffer is never filled
+        policy_kwargs=policy_kwargs,
+        seed=seed,
+        device=args.device,
+    )
+
+
+def make_model(name: str, env, args: argparse.Namespace, seed: int) -> DBD:
+    algorithm, kwargs = MODELS[name]
+    return algorithm("CnnPolicy", env, **{**model_kwargs(args, seed), **kwargs})
+
+
+def dataset(args: argparse.Namespace, env_id: str, n_steps: int, seed: int) -> PairedDataset:
+    """The paired dataset of ``env_id`` and ``seed``, from ``OUT/datasets`` when it was collected before."""
+    path = args.out / "datasets" / f"{env_id}-ar{args.action_repeat}-size{args.size}-n{n_steps}-seed{seed}.npz"
+    if path.is_file():
+        return PairedDataset.load(path)
+    paired = collect_paired(env_id, n_steps, seed=seed, action_repeat=args.action_repeat, size=args.size)
+    paired.save(path)
+    return paired
+
+
+def make_env(env_id: str, args: argparse.Namespace):
+    from sb3_dbd.envs import make_dmc_env
+
+    domain, task = parse_env_id(env_id)
+    return make_dmc_env(domain, task, distractor="video", action_repeat=args.action_repeat, size=args.size)
+
+
+def run_one(name: str, env, fit: PairedDataset, heldout: PairedDataset, args: argparse.Namespace, seed: int) -> dict:
+    """Fit one model on ``fit`` and score it on ``heldout``, before and after: metric name -> value, and the scatter."""
+    model = make_model(name, env, args, seed)
+    untrained = evaluate_representation(model, fit, heldout, n_rank_samples=args.rank_samples, seed=seed)
+    start = time.perf_counter()
+    history = fit_world_model(model, fit, args.gradient_steps)
+    fit_seconds = time.perf_counter() - start
+    metrics = evaluate_representation(model, fit, heldout, n_rank_samples=args.rank_samples, seed=seed)
+    for key in ("state_sensitivity", "invariance_ratio", "trajectory_state_sensitivity", "trajectory_invariance_ratio"):
+        metrics[f"untrained_{key}"] = untrained[key]
+    tail = max(1, args.gradient_steps // 10)
+    metrics.update({f"final_{key}": float(np.mean(values[-tail:])) for key, values in history.items()})
+    metrics["seconds_per_step"] = fit_seconds / args.gradient_steps
+    latent, bisim = bisimulation_scatter(
+        model, heldout, n_pairs=args.scatter_pairs, horizon=min(args.scatter_horizon, len(heldout) - 2), seed=seed
+    )
+    return {"metrics": metrics, "scatter": (latent, bisim)}
+
+
+def summarise(values: list[float]) -> dict[str, Any]:
+    array = np.asarray(values, dtype=np.float64)
+    std = float(array.std(ddof=1)) if len(array) > 1 else 0.0
+    return {"mean": float(array.mean()), "std": std, "values": [float(v) for v in array]}
+
+
+def write_readme(path: pathlib.Path, results: dict, config: dict) -> None:
+    lines = ["# Representation benchmark", "", f"Command: `{config['command']}`", ""]
+    lines += [
+        f"Datasets of {config['train_steps']} entries (fit) and {config['eval_steps']} (scored) at action repeat "
+        f"{config['action_repeat']}; {config['gradient_steps']} world-model updates of batch {config['batch_size']} × "
+        f"{config['sequence_length']}; seeds {config['seeds']}; mean ± std over seeds. Machine: {config['machine']}.",
+        "",
+    ]
+    for env_id, models in results.items():
+        lines += [f"## {env_id}", "", "| model | " + " | ".join(TABLE_METRICS) + " |"]
+        lines.append("|---" * (len(TABLE_METRICS) + 1) + "|")
+        for name, metrics in models.items():
+            cells = [f"{metrics[m]['mean']:.3g} ± {metrics[m]['std']:.2g}" for m in TABLE_METRICS]
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        better = ", ".join(f"{m}: {d}" for m, d in TABLE_METRICS.items())
+        lines += ["", f"Better is: {better}.", "", f"![metrics]({env_id}-metrics.png)", f"![scatter]({env_id}-scatter.png)"]
+        lines.append("")
+    path.write_text("\n".join(lines))
+
+
+def plot_metrics(path: pathlib.Path, env_id: str, models: dict) -> None:
+    names = list(models)
+    figure = Figure(figsize=(3.2 * 3, 2.6 * 3), layout="constrained")
+    for axis, metric in zip(figure.subplots(3, 3).flat, TABLE_METRICS, strict=True):
+        means = [models[n][metric]["mean"] for n in names]
+        stds = [models[n][metric]["std"] for n in names]
+        axis.bar(range(len(names)), means, yerr=stds, color=[f"C{i}" for i in range(len(names))], capsize=3)
+        axis.set_xticks(range(len(names)), names, rotation=30, fontsize=7)
+        axis.set_title(f"{metric} ({TABLE_METRICS[metric]})", fontsize=8)
+    figure.suptitle(f"{env_id}: metrics on held-out videos (mean ± std over seeds)")
+    figure.savefig(path, dpi=110)
+
+
+def plot_scatter(path: pathlib.Path, env_id: str, scatters: dict[str, tuple[np.ndarray, np.ndarray]]) -> None:
+    figure = Figure(figsize=(3.0 * len(scatters), 3.0), layout="constrained")
+    axes = np.atleast_1d(figure.subplots(1, len(scatters)))
+    for axis, (name, (latent, bisim)) in zip(axes, scatters.items(), strict=True):
+        axis.scatter(bisim, latent, s=3, alpha=0.4)
+        axis.set_title(name, fontsize=9)
+        axis.set_xlabel("bisimulation distance (on data)", fontsize=8)
+    axes[0].set_ylabel("latent L1 distance (held-out video)", fontsize=8)
+    figure.suptitle(f"{env_id}: pairs of held-out steps")
+    figure.savefig(path, dpi=110)
+
+
+def machine() -> str:
+    return f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.2f}"
+
+
+def time_models(args: argparse.Namespace) -> dict:
+    """Seconds per gradient step, per evaluation and per collected entry, and the estimated full-run time."""
+    env_id = args.env[0]
+    start = time.perf_counter()
+    n_collect = max(args.sequence_length * 2, 200)
+    fit = collect_paired(env_id, n_collect, seed=0, action_repeat=args.action_repeat, size=args.size)
+    collect_seconds = (time.perf_counter() - start) / n_collect
+    heldout = fit
+    env = make_env(env_id, args)
+    timing = {"seconds_per_entry_collected": collect_seconds, "models": {}}
+    for name in args.models:
+        model = make_model(name, env, args, seed=0)
+        fit_world_model(model, fit, 1)  # warm-up: first-call allocations
+        start = time.perf_counter()
+        fit_world_model(model, fit, args.time_steps)
+        step = (time.perf_counter() - start) / args.time_steps
+        start = time.perf_counter()
+        evaluate_representation(model, fit, heldout, n_rank_samples=args.rank_samples)
+        evaluation = (time.perf_counter() - start) * (args.train_steps + args.eval_steps) / (2 * n_collect)
+        timing["models"][name] = {"seconds_per_step": step, "seconds_per_evaluation": evaluation}
+        print(f"{name:12s} {step:7.3f} s/step  evaluation ≈ {evaluation:6.1f} s", flush=True)
+    per_seed = sum(
+        2 * m["seconds_per_evaluation"] + args.gradient_steps * m["seconds_per_step"] for m in timing["models"].values()
+    )
+    collection = collect_seconds * (args.train_steps + args.eval_steps)
+    timing["estimated_seconds_per_env"] = len(args.seeds) * (per_seed + collection)
+    timing["machine"] = machine()
+    print(
+        f"collection {collect_seconds * 1e3:.1f} ms/entry; estimated full run per env ({len(args.models)} models, "
+        f"{len(args.seeds)} seeds, {args.gradient_steps} steps): {timing['estimated_seconds_per_env'] / 60:.1f} min "
+        f"[{timing['machine']}]"
+    )
+    return timing
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    if args.time_steps:
+        timing = time_models(args)
+        (args.out / "timing.json").write_text(json.dumps({"args": _config(args, argv), **timing}, indent=2))
+        return
+    results: dict[str, dict[str, dict]] = {}
+    for env_id in args.env:
+        env = make_env(env_id, args)
+        per_model: dict[str, list[dict[str, float]]] = {name: [] for name in args.models}
+        scatters: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        for seed in args.seeds:
+            fit = dataset(args, env_id, args.train_steps, seed)
+            heldout = dataset(args, env_id, args.eval_steps, seed + EVAL_SEED_OFFSET)
+            for name in args.models:
+                run = run_one(name, env, fit, heldout, args, seed)
+                per_model[name].append(run["metrics"])
+                scatters.setdefault(name, run["scatter"])
+                metrics = run["metrics"]
+                print(
+                    f"{env_id} {name} seed {seed}: invariance {metrics['invariance_ratio']:.3f}, probe transfer "
+                    f"{metrics['probe_r2_transfer']:.3f}, {metrics['seconds_per_step']:.3f} s/step",
+                    flush=True,
+                )
+        env.close()
+        results[env_id] = {
+            name: {key: summarise([run[key] for run in runs]) for key in runs[0]} for name, runs in per_model.items()
+        }
+        plot_metrics(args.out / f"{env_id}-metrics.png", env_id, results[env_id])
+        plot_scatter(args.out / f"{env_id}-scatter.png", env_id, scatters)
+    config = _config(args, argv)
+    (args.out / "results.json").write_text(json.dumps({"config": config, "results": results}, indent=2))
+    write_readme(args.out / "README.md", results, config)
+    print(f"Wrote {args.out / 'results.json'} and {args.out / 'README.md'}")
+
+
+def _config(args: argparse.Namespace, argv: list[str] | None) -> dict[str, Any]:
+    config = {key: (str(value) if isinstance(value, pathlib.Path) else value) for key, value in vars(args).items()}
+    config["models"] = {name: {"class": MODELS[name][0].__name__, **MODELS[name][1]} for name in args.models}
+    config["command"] = " ".join(["python", "scripts/benchmark_representation.py", *(sys.argv[1:] if argv is None else argv)])
+    config["machine"] = machine()
+    return config
+
+
+if __name__ == "__main__":
+    main()
