@@ -100,8 +100,10 @@ def other_indices(n: int, rng: np.random.Generator) -> np.ndarray:
     if n < 2:
         raise ValueError(f"Need at least 2 steps to pair each with another, got {n}")
     permutation = rng.permutation(n)
-    fixed = np.flatnonzero(permutation == np.arange(n))
-    permutation[fixed] = (fixed + 1) % n
+    for index in np.flatnonzero(permutation == np.arange(n)):
+        if permutation[index] == index:  # still fixed: swap with the next position (both then move)
+            following = (index + 1) % n
+            permutation[[index, following]] = permutation[[following, index]]
     return permutation
 
 
