@@ -256,7 +256,7 @@ def time_models(args: argparse.Namespace) -> dict:
     """Seconds per gradient step, per evaluation and per collected entry, and the estimated full-run time."""
     env_id = args.env[0]
     start = time.perf_counter()
-    n_collect = max(args.sequence_length * 2, 200)
+    n_collect = max(args.sequence_length * 2, min(args.train_steps, 200))
     fit = collect_paired(env_id, n_collect, seed=0, action_repeat=args.action_repeat, size=args.size)
     collect_seconds = (time.perf_counter() - start) / n_collect
     heldout = fit

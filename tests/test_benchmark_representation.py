@@ -1,0 +1,108 @@
+"""scripts/benchmark_representation.py: the model table, the CLI and a --quick run end to end."""
+
+import importlib.util
+import inspect
+import json
+import pathlib
+import sys
+
+import numpy as np
+import pytest
+
+from sb3_dbd import DBD
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+ENV = "cartpole-swingup"
+
+
+@pytest.fixture(scope="module")
+def bench():
+    spec = importlib.util.spec_from_file_location(
+        "benchmark_representation_script", ROOT / "scripts" / "benchmark_representation.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    yield module
+    sys.modules.pop(spec.name, None)
+
+
+def test_quick_run_writes_results_table_and_figures(bench, tmp_path, monkeypatch):
+    bench.main(["--quick", "--out", str(tmp_path), "--models", "reward-only", "--seeds", "0", "1"])
+    output = json.loads((tmp_path / "results.json").read_text())
+    results = output["results"][ENV]
+    assert list(results) == ["reward-only"]
+    for metrics in results.values():
+        assert set(bench.TABLE_METRICS) <= set(metrics)
+        for summary in metrics.values():
+            values = np.array(summary["values"])
+            assert len(values) == 2
+            assert summary["mean"] == pytest.approx(values.mean())
+            assert summary["std"] == pytest.approx(values.std(ddof=1))
+    assert output["config"]["models"]["reward-only"] == {"class": "DBD", "bisim_coef": 0.0}
+    assert output["config"]["gradient_steps"] == bench.QUICK["gradient_steps"]
+    readme = (tmp_path / "README.md").read_text()
+    assert f"## {ENV}" in readme and "| reward-only | " in readme
+    for figure in (f"{ENV}-metrics.png", f"{ENV}-scatter.png"):
+        assert (tmp_path / figure).read_bytes()[:8] == PNG_MAGIC
+    datasets = sorted(path.name for path in (tmp_path / "datasets").iterdir())
+    assert datasets == [f"{ENV}-ar8-size64-n{n}-seed{seed}.npz" for n, seed in ((30, 1000), (30, 1001), (40, 0), (40, 1))]
+
+    # A rerun reuses the cached datasets: nothing is collected again.
+    def no_collection(*args, **kwargs):
+        raise AssertionError("collect_paired was called although the dataset is cached")
+
+    monkeypatch.setattr(bench, "collect_paired", no_collection)
+    bench.main(["--quick", "--out", str(tmp_path), "--models", "reward-only", "--seeds", "1"])
+    rerun = json.loads((tmp_path / "results.json").read_text())["results"][ENV]["reward-only"]
+    assert rerun["invariance_ratio"]["values"] == [results["reward-only"]["invariance_ratio"]["values"][1]]  # seeded
+
+
+def test_model_table(bench, tmp_path):
+    assert list(bench.MODELS) == ["dreamer", "dbd", "dbd-paper", "hybrid", "reward-only"]
+    args = bench.parse_args(["--quick", "--out", str(tmp_path)])
+    env = bench.make_env(ENV, args)
+    models = {name: bench.make_model(name, env, args, seed=0) for name in bench.MODELS}
+    env.close()
+    defaults = {name: p.default for name, p in inspect.signature(DBD.__init__).parameters.items()}
+    for name in ("bisim_coef", "bisim_latent", "bisim_reward_scale", "kl_free_nats", "gamma", "bisim_pairing"):
+        assert getattr(models["dbd"], name) == defaults[name]  # "dbd" is whatever DBD's defaults are
+    paper = models["dbd-paper"]
+    assert (paper.bisim_latent, paper.gamma, paper.bisim_gamma, paper.bisim_reward_scale) == ("sample", 0.99, None, 1.0)
+    assert (paper.bisim_pairing, paper.kl_free_nats, paper.kl_balance) == ("same_action", 3.0, 0.5)
+    assert paper.bisim_coef > 0 and paper.world_model.decoder is None
+    assert models["dreamer"].bisim_coef == 0 and models["dreamer"].world_model.decoder is not None
+    assert models["hybrid"].bisim_coef > 0 and models["hybrid"].world_model.decoder is not None
+    assert models["reward-only"].bisim_coef == 0 and models["reward-only"].world_model.decoder is None
+    for model in models.values():
+        assert model.batch_size == bench.QUICK["batch_size"] and model.sequence_length == bench.QUICK["sequence_length"]
+        assert model.policy.deter_size == bench.QUICK["deter_size"]
+
+
+def test_arguments(bench, tmp_path, capsys):
+    args = bench.parse_args(["--out", str(tmp_path)])
+    assert {name: getattr(args, name) for name in bench.FULL} == bench.FULL
+    assert args.env == [ENV] and args.models == list(bench.MODELS) and args.seeds == [0, 1, 2]
+    assert args.action_repeat == 8
+    args = bench.parse_args(["--quick", "--out", str(tmp_path), "--gradient-steps", "7"])
+    assert args.gradient_steps == 7 and args.train_steps == bench.QUICK["train_steps"]
+    for bad, message in (
+        (["--env", "cartpole"], "env_id must name"),
+        (["--batch-size", "0"], "--batch-size must be >= 1"),
+        (["--models", "dbc"], "invalid choice"),
+        (["--train-steps", "10"], "must be at least --sequence-length"),
+    ):
+        with pytest.raises(SystemExit):
+            bench.parse_args(["--out", str(tmp_path), *bad])
+        assert message in capsys.readouterr().err
+
+
+def test_time_steps_estimate(bench, tmp_path, capsys):
+    bench.main(["--quick", "--out", str(tmp_path), "--models", "dbd", "--seeds", "0", "1", "--time-steps", "1"])
+    timing = json.loads((tmp_path / "timing.json").read_text())
+    step = timing["models"]["dbd"]["seconds_per_step"]
+    assert step > 0 and timing["seconds_per_entry_collected"] > 0
+    assert timing["estimated_seconds_per_env"] > 2 * bench.QUICK["gradient_steps"] * step
+    assert "estimated full run per env" in capsys.readouterr().out
+    assert not (tmp_path / "results.json").exists()
