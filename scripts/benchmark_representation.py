@@ -79,7 +79,7 @@ FULL = dict(
     eval_steps=1000,
     gradient_steps=600,
     batch_size=16,
-    sequence_length=32,
+    sequence_length=16,
     deter_size=128,
     stoch_size=24,
     hidden_size=128,
@@ -151,6 +151,7 @@ def model_kwargs(args: argparse.Namespace, seed: int) -> dict[str, Any]:
         sequence_length=args.sequence_length,
         buffer_size=args.sequence_length,  # the algorithm's own buffer is never filled
         policy_kwargs=policy_kwargs,
+        channels_last=True,  # a speed option: the same values, a faster convolution layout
         seed=seed,
         device=args.device,
     )
@@ -252,37 +253,60 @@ def machine() -> str:
     return f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.2f}"
 
 
+class Clock:
+    """Wall-clock and process CPU seconds of a block (CPU time counts every thread of this process)."""
+
+    def __enter__(self) -> Clock:
+        self._wall, self._cpu = time.perf_counter(), time.process_time()
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self.wall, self.cpu = time.perf_counter() - self._wall, time.process_time() - self._cpu
+
+
 def time_models(args: argparse.Namespace) -> dict:
-    """Seconds per gradient step, per evaluation and per collected entry, and the estimated full-run time."""
+    """
+    Seconds per gradient step, per evaluation and per collected entry, and the estimated full-run time.
+
+    Each is measured as wall-clock time (what the run takes on the machine as loaded now) and as process CPU time
+    (all threads), the work itself: on an otherwise idle machine with at least one core the run takes at most its CPU
+    time, so the CPU-time estimate bounds the full run there.
+    """
     env_id = args.env[0]
-    start = time.perf_counter()
     n_collect = max(args.sequence_length * 2, min(args.train_steps, 200))
-    fit = collect_paired(env_id, n_collect, seed=0, action_repeat=args.action_repeat, size=args.size)
-    collect_seconds = (time.perf_counter() - start) / n_collect
-    heldout = fit
+    with Clock() as clock:
+        fit = collect_paired(env_id, n_collect, seed=0, action_repeat=args.action_repeat, size=args.size)
+    timing: dict[str, Any] = {"collection_per_entry": {"wall": clock.wall / n_collect, "cpu": clock.cpu / n_collect}}
+    timing["models"] = {}
     env = make_env(env_id, args)
-    timing = {"seconds_per_entry_collected": collect_seconds, "models": {}}
+    scale = (args.train_steps + args.eval_steps) / (2 * n_collect)  # the evaluation filters both datasets
     for name in args.models:
         model = make_model(name, env, args, seed=0)
         fit_world_model(model, fit, 1)  # warm-up: first-call allocations
-        start = time.perf_counter()
-        fit_world_model(model, fit, args.time_steps)
-        step = (time.perf_counter() - start) / args.time_steps
-        start = time.perf_counter()
-        evaluate_representation(model, fit, heldout, n_rank_samples=args.rank_samples)
-        evaluation = (time.perf_counter() - start) * (args.train_steps + args.eval_steps) / (2 * n_collect)
-        timing["models"][name] = {"seconds_per_step": step, "seconds_per_evaluation": evaluation}
-        print(f"{name:12s} {step:7.3f} s/step  evaluation ≈ {evaluation:6.1f} s", flush=True)
-    per_seed = sum(
-        2 * m["seconds_per_evaluation"] + args.gradient_steps * m["seconds_per_step"] for m in timing["models"].values()
-    )
-    collection = collect_seconds * (args.train_steps + args.eval_steps)
-    timing["estimated_seconds_per_env"] = len(args.seeds) * (per_seed + collection)
+        with Clock() as step:
+            fit_world_model(model, fit, args.time_steps)
+        with Clock() as evaluation:
+            evaluate_representation(model, fit, fit, n_rank_samples=args.rank_samples)
+        timing["models"][name] = {
+            "step": {"wall": step.wall / args.time_steps, "cpu": step.cpu / args.time_steps},
+            "evaluation": {"wall": evaluation.wall * scale, "cpu": evaluation.cpu * scale},
+        }
+        print(
+            f"{name:12s} step {step.wall / args.time_steps:6.3f} s wall, {step.cpu / args.time_steps:6.3f} s CPU; "
+            f"evaluation ≈ {evaluation.wall * scale:5.1f} s wall, {evaluation.cpu * scale:5.1f} s CPU",
+            flush=True,
+        )
+    timing["estimated_seconds_per_env"] = {}
+    for kind in ("wall", "cpu"):
+        per_seed = sum(2 * m["evaluation"][kind] + args.gradient_steps * m["step"][kind] for m in timing["models"].values())
+        collection = timing["collection_per_entry"][kind] * (args.train_steps + args.eval_steps)
+        timing["estimated_seconds_per_env"][kind] = len(args.seeds) * (per_seed + collection)
     timing["machine"] = machine()
+    estimate = timing["estimated_seconds_per_env"]
     print(
-        f"collection {collect_seconds * 1e3:.1f} ms/entry; estimated full run per env ({len(args.models)} models, "
-        f"{len(args.seeds)} seeds, {args.gradient_steps} steps): {timing['estimated_seconds_per_env'] / 60:.1f} min "
-        f"[{timing['machine']}]"
+        f"collection {timing['collection_per_entry']['wall'] * 1e3:.1f} ms/entry wall; estimated full run per env "
+        f"({len(args.models)} models, {len(args.seeds)} seeds, {args.gradient_steps} steps): {estimate['wall'] / 60:.1f} "
+        f"min at this load, at most {estimate['cpu'] / 60:.1f} min of CPU time [{timing['machine']}]"
     )
     return timing
 

@@ -101,8 +101,9 @@ def test_arguments(bench, tmp_path, capsys):
 def test_time_steps_estimate(bench, tmp_path, capsys):
     bench.main(["--quick", "--out", str(tmp_path), "--models", "dbd", "--seeds", "0", "1", "--time-steps", "1"])
     timing = json.loads((tmp_path / "timing.json").read_text())
-    step = timing["models"]["dbd"]["seconds_per_step"]
-    assert step > 0 and timing["seconds_per_entry_collected"] > 0
-    assert timing["estimated_seconds_per_env"] > 2 * bench.QUICK["gradient_steps"] * step
+    for kind in ("wall", "cpu"):
+        step = timing["models"]["dbd"]["step"][kind]
+        assert step > 0 and timing["collection_per_entry"][kind] > 0 and timing["models"]["dbd"]["evaluation"][kind] > 0
+        assert timing["estimated_seconds_per_env"][kind] > 2 * bench.QUICK["gradient_steps"] * step
     assert "estimated full run per env" in capsys.readouterr().out
     assert not (tmp_path / "results.json").exists()
