@@ -40,7 +40,13 @@ from matplotlib.figure import Figure
 
 from sb3_dbd import DBD, Dreamer
 from sb3_dbd.datasets import PairedDataset, collect_paired, parse_env_id
-from sb3_dbd.representation import bisimulation_scatter, evaluate_representation, fit_world_model
+from sb3_dbd.representation import (
+    bisimulation_scatter,
+    dataset_buffer,
+    evaluate_representation,
+    fit_world_model,
+    model_images,
+)
 
 #: eq. 3 of the paper as written: the posterior sample, γ = 0.99, reward scale 1, the partner's next state under the
 #: row's action, 3 free nats, plain KL.
@@ -268,9 +274,11 @@ def time_models(args: argparse.Namespace) -> dict:
     """
     Seconds per gradient step, per evaluation and per collected entry, and the estimated full-run time.
 
-    Each is measured as wall-clock time (what the run takes on the machine as loaded now) and as process CPU time
-    (all threads), the work itself: on an otherwise idle machine with at least one core the run takes at most its CPU
-    time, so the CPU-time estimate bounds the full run there.
+    The models take turns, one update each per round, and the fastest of the ``--time-steps`` rounds is the figure
+    (the least disturbed by other work on a shared machine). Each is measured as wall-clock time (what the run takes
+    on the machine as loaded now) and as process CPU time (all threads), the work itself: on an otherwise idle
+    machine with at least one core the run takes at most its CPU time, so the CPU-time estimate bounds the full run
+    there.
     """
     env_id = args.env[0]
     n_collect = max(args.sequence_length * 2, min(args.train_steps, 200))
@@ -279,20 +287,29 @@ def time_models(args: argparse.Namespace) -> dict:
     timing: dict[str, Any] = {"collection_per_entry": {"wall": clock.wall / n_collect, "cpu": clock.cpu / n_collect}}
     timing["models"] = {}
     env = make_env(env_id, args)
+    models = {name: make_model(name, env, args, seed=0) for name in args.models}
+    first = next(iter(models.values()))
+    channels_first = model_images(first, fit.observations["A"][:1]).shape[1] == 3
+    buffer = dataset_buffer(fit, sequence_length=args.sequence_length, device=first.device, channels_first=channels_first)
+    steps: dict[str, list[Clock]] = {name: [] for name in models}
+    for round_ in range(args.time_steps + 1):  # the models take turns; round 0 is a warm-up
+        for name, model in models.items():
+            with Clock() as clock:
+                model._world_model_step(buffer.sample(args.batch_size))
+            if round_ > 0:
+                steps[name].append(clock)
     scale = (args.train_steps + args.eval_steps) / (2 * n_collect)  # the evaluation filters both datasets
-    for name in args.models:
-        model = make_model(name, env, args, seed=0)
-        fit_world_model(model, fit, 1)  # warm-up: first-call allocations
-        with Clock() as step:
-            fit_world_model(model, fit, args.time_steps)
+    for name, model in models.items():
         with Clock() as evaluation:
             evaluate_representation(model, fit, fit, n_rank_samples=args.rank_samples)
+        step = {kind: min(getattr(clock, kind) for clock in steps[name]) for kind in ("wall", "cpu")}
         timing["models"][name] = {
-            "step": {"wall": step.wall / args.time_steps, "cpu": step.cpu / args.time_steps},
+            "step": step,
+            "step_median": {kind: float(np.median([getattr(c, kind) for c in steps[name]])) for kind in ("wall", "cpu")},
             "evaluation": {"wall": evaluation.wall * scale, "cpu": evaluation.cpu * scale},
         }
         print(
-            f"{name:12s} step {step.wall / args.time_steps:6.3f} s wall, {step.cpu / args.time_steps:6.3f} s CPU; "
+            f"{name:12s} step {step['wall']:6.3f} s wall, {step['cpu']:6.3f} s CPU (fastest of {args.time_steps}); "
             f"evaluation ≈ {evaluation.wall * scale:5.1f} s wall, {evaluation.cpu * scale:5.1f} s CPU",
             flush=True,
         )
