@@ -79,7 +79,8 @@ TABLE_METRICS = {
     "order_distance": "lower",
     "rank_correlation": "higher",
 }
-#: Sizes of the full run: one env, five models, three seeds within 60 minutes on the 2-core machine.
+#: Sizes of the full run: one env, five models, three seeds within 60 minutes on the 2-core machine (``--time-steps``
+#: measures the step, evaluation and collection times at these sizes and prints the estimate).
 FULL = dict(
     train_steps=3000,
     eval_steps=1000,
@@ -109,6 +110,20 @@ QUICK = dict(
     scatter_pairs=50,
     scatter_horizon=5,
 )
+SIZE_HELP = {
+    "train_steps": "entries of the dataset the world models are fitted on",
+    "eval_steps": "entries of the held-out trajectory that is scored",
+    "gradient_steps": "world-model updates per model and seed",
+    "batch_size": "windows per update",
+    "sequence_length": "length of each window",
+    "deter_size": "width of the RSSM's deterministic state h",
+    "stoch_size": "width of the stochastic state s",
+    "hidden_size": "width of the RSSM's and heads' hidden layers",
+    "cnn_depth": "channels of the first encoder (and last decoder) layer",
+    "rank_samples": "held-out steps scored by order_distance and rank_correlation",
+    "scatter_pairs": "pairs of held-out steps in the scatter figure",
+    "scatter_horizon": "rewards after each step summed into the scatter's bisimulation distance",
+}
 EVAL_SEED_OFFSET = 1000  # the held-out trajectory of seed s is collected with seed s + 1000
 
 
@@ -125,7 +140,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--device", default="cpu", help="torch device (cpu)")
     for name, value in FULL.items():
         flag = "--" + name.replace("_", "-")
-        parser.add_argument(flag, type=int, default=None, help=f"default {value} ({QUICK[name]} with --quick)")
+        parser.add_argument(flag, type=int, default=None, help=f"{SIZE_HELP[name]} ({value}; {QUICK[name]} with --quick)")
     args = parser.parse_args(argv)
     sizes = QUICK if args.quick else FULL
     for name, value in sizes.items():
