@@ -84,7 +84,7 @@ TABLE_METRICS = {
 FULL = dict(
     train_steps=3000,
     eval_steps=1000,
-    gradient_steps=200,
+    gradient_steps=800,
     batch_size=16,
     sequence_length=16,
     deter_size=128,
@@ -291,9 +291,8 @@ def time_models(args: argparse.Namespace) -> dict:
 
     The models take turns, one update each per round, and the fastest of the ``--time-steps`` rounds is the figure
     (the least disturbed by other work on a shared machine). Each is measured as wall-clock time (what the run takes
-    on the machine as loaded now) and as process CPU time (all threads), the work itself: on an otherwise idle
-    machine with at least one core the run takes at most its CPU time, so the CPU-time estimate bounds the full run
-    there.
+    on the machine as loaded now) and as process CPU time summed over torch's threads (the work itself, whatever
+    the load; with both cores to itself the run takes about half of it on the 2-core machine).
     """
     env_id = args.env[0]
     n_collect = max(args.sequence_length * 2, min(args.train_steps, 200))
@@ -338,7 +337,7 @@ def time_models(args: argparse.Namespace) -> dict:
     print(
         f"collection {timing['collection_per_entry']['wall'] * 1e3:.1f} ms/entry wall; estimated full run per env "
         f"({len(args.models)} models, {len(args.seeds)} seeds, {args.gradient_steps} steps): {estimate['wall'] / 60:.1f} "
-        f"min at this load, at most {estimate['cpu'] / 60:.1f} min of CPU time [{timing['machine']}]"
+        f"min at this load, {estimate['cpu'] / 60:.1f} min of CPU time (all threads) [{timing['machine']}]"
     )
     return timing
 

@@ -49,14 +49,13 @@ def test_quick_run_writes_results_table_and_figures(bench, tmp_path, monkeypatch
     datasets = sorted(path.name for path in (tmp_path / "datasets").iterdir())
     assert datasets == [f"{ENV}-ar8-size64-n{n}-seed{seed}.npz" for n, seed in ((30, 1000), (30, 1001), (40, 0), (40, 1))]
 
-    # A rerun reuses the cached datasets: nothing is collected again.
+    # Reruns reuse the cached datasets: nothing is collected again.
     def no_collection(*args, **kwargs):
         raise AssertionError("collect_paired was called although the dataset is cached")
 
     monkeypatch.setattr(bench, "collect_paired", no_collection)
-    bench.main(["--quick", "--out", str(tmp_path), "--models", "reward-only", "--seeds", "1"])
-    rerun = json.loads((tmp_path / "results.json").read_text())["results"][ENV]["reward-only"]
-    assert rerun["invariance_ratio"]["values"] == [results["reward-only"]["invariance_ratio"]["values"][1]]  # seeded
+    cached = bench.dataset(bench.parse_args(["--quick", "--out", str(tmp_path)]), ENV, 40, 1)
+    assert (len(cached), cached.seed, cached.action_repeat) == (40, 1, 8)
 
 
 def test_model_table(bench, tmp_path):

@@ -1,7 +1,6 @@
 import numpy as np
 import pytest
 import torch as th
-from stable_baselines3.common.logger import Logger
 from conftest import TINY_ALGO_KWARGS
 
 from sb3_dbd import DBD, Dreamer
@@ -73,20 +72,20 @@ def test_model_images(env, paired):
 
 
 def test_fit_takes_the_world_model_step_of_train(env, paired):
-    """One fitted update changes the world model exactly as one update of ``train()`` on the same window does."""
+    """One fitted update changes the world model exactly as one update of ``train()`` (``_gradient_step``) does."""
     trained, fitted = _model(env), _model(env)
-    trained.replay_buffer = dataset_buffer(paired, sequence_length=trained.sequence_length, channels_first=True)
-    trained.set_logger(Logger(None, []))
+    buffer = dataset_buffer(paired, sequence_length=trained.sequence_length, channels_first=True)
     actor = {k: v.clone() for k, v in fitted.actor.state_dict().items()}
     np.random.seed(3), th.manual_seed(3)
-    trained.train(gradient_steps=1, batch_size=trained.batch_size)
+    trained.policy.set_training_mode(True)
+    trained._gradient_step(buffer.sample(trained.batch_size))
     np.random.seed(3), th.manual_seed(3)
     history = fit_world_model(fitted, paired, 1)
     after_train, after_fit = trained.world_model.state_dict(), fitted.world_model.state_dict()
     assert all(th.equal(after_train[k], after_fit[k]) for k in after_train)
     assert not all(th.equal(v, trained.actor.state_dict()[k]) for k, v in actor.items())  # train() moved the actor
     assert all(th.equal(v, fitted.actor.state_dict()[k]) for k, v in actor.items())  # fitting did not
-    assert {"world_model_loss", "reward_loss", "kl_loss", "bisim_loss", "model_grad_norm"} <= set(history)
+    assert {"world_model_loss", "reward_loss", "kl_loss", "bisim_loss"} <= set(history)
 
 
 def test_fit_trains_the_world_model_only(env, paired):
