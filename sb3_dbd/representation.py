@@ -20,6 +20,7 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.utils import update_learning_rate
+from tqdm.auto import trange
 
 from sb3_dbd.buffers import SequenceReplayBuffer
 from sb3_dbd.datasets import HELDOUT_VIEW, TRAINING_VIEWS, PairedDataset
@@ -128,6 +129,7 @@ def fit_world_model(
     *,
     views: Sequence[str] = TRAINING_VIEWS,
     batch_size: int | None = None,
+    progress_bar: bool = False,
 ) -> dict[str, np.ndarray]:
     """
     Fit the world model of ``model`` on the dataset's renders for ``gradient_steps`` updates of
@@ -139,6 +141,7 @@ def fit_world_model(
     :param gradient_steps: number of updates ``K``, ``>= 1``
     :param views: the views trained on (default: the two training videos)
     :param batch_size: windows per update (default ``model.batch_size``)
+    :param progress_bar: show a progress bar of the updates
     :return: every logged metric of each update (``world_model_loss``, ``reward_loss``, ...), arrays of shape ``(K,)``
     """
     if not isinstance(gradient_steps, int | np.integer) or gradient_steps < 1:
@@ -152,7 +155,7 @@ def fit_world_model(
     update_learning_rate(model.world_model.optimizer, model.lr_schedule(model._current_progress_remaining))
     history: dict[str, list[th.Tensor]] = defaultdict(list)
     try:
-        for _ in range(gradient_steps):
+        for _ in trange(gradient_steps, desc="world-model updates", disable=not progress_bar):
             metrics, _ = model._world_model_step(buffer.sample(batch_size or model.batch_size))
             for name, value in metrics.items():
                 history[name].append(value)

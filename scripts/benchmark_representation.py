@@ -34,6 +34,7 @@ from typing import Any
 
 import matplotlib
 import numpy as np
+import torch as th
 
 matplotlib.use("Agg")  # figures are only written to files
 from matplotlib.figure import Figure
@@ -138,6 +139,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--action-repeat", type=int, default=8, help="environment steps per agent step (8)")
     parser.add_argument("--size", type=int, default=64, help="image height and width (64)")
     parser.add_argument("--device", default="cpu", help="torch device (cpu)")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch intra-op threads (default: torch's). On the shared 2-core machine with other work running, an "
+        "update took 5 s with 2 threads and 0.3 s with 1",
+    )
     for name, value in FULL.items():
         flag = "--" + name.replace("_", "-")
         parser.add_argument(flag, type=int, default=None, help=f"{SIZE_HELP[name]} ({value}; {QUICK[name]} with --quick)")
@@ -148,6 +156,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
             setattr(args, name, value)
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if args.threads is not None and args.threads < 1:
+        parser.error(f"--threads must be >= 1, got {args.threads}")
     for env_id in args.env:
         try:
             parse_env_id(env_id)
@@ -205,7 +215,7 @@ def run_one(name: str, env, fit: PairedDataset, heldout: PairedDataset, args: ar
     model = make_model(name, env, args, seed)
     untrained = evaluate_representation(model, fit, heldout, n_rank_samples=args.rank_samples, seed=seed)
     start = time.perf_counter()
-    history = fit_world_model(model, fit, args.gradient_steps)
+    history = fit_world_model(model, fit, args.gradient_steps, progress_bar=not args.quick)
     fit_seconds = time.perf_counter() - start
     metrics = evaluate_representation(model, fit, heldout, n_rank_samples=args.rank_samples, seed=seed)
     for key in ("state_sensitivity", "invariance_ratio", "trajectory_state_sensitivity", "trajectory_invariance_ratio"):
@@ -271,7 +281,10 @@ def plot_scatter(path: pathlib.Path, env_id: str, scatters: dict[str, tuple[np.n
 
 
 def machine() -> str:
-    return f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.2f}"
+    return (
+        f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, {th.get_num_threads()} torch threads, "
+        f"load {os.getloadavg()[0]:.2f}"
+    )
 
 
 class Clock:
@@ -323,7 +336,8 @@ def time_models(args: argparse.Namespace) -> dict:
             "evaluation": {"wall": evaluation.wall * scale, "cpu": evaluation.cpu * scale},
         }
         print(
-            f"{name:12s} step {step['wall']:6.3f} s wall, {step['cpu']:6.3f} s CPU (fastest of {args.time_steps}); "
+            f"{name:12s} step {step['wall']:6.3f} s wall, {step['cpu']:6.3f} s CPU (fastest of {args.time_steps}; "
+            f"median {timing['models'][name]['step_median']['wall']:.3f} s wall); "
             f"evaluation ≈ {evaluation.wall * scale:5.1f} s wall, {evaluation.cpu * scale:5.1f} s CPU",
             flush=True,
         )
@@ -344,6 +358,8 @@ def time_models(args: argparse.Namespace) -> dict:
 
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
+    if args.threads is not None:
+        th.set_num_threads(args.threads)
     args.out.mkdir(parents=True, exist_ok=True)
     if args.time_steps:
         timing = time_models(args)

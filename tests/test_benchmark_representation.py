@@ -89,6 +89,7 @@ def test_arguments(bench, tmp_path, capsys):
     for bad, message in (
         (["--env", "cartpole"], "env_id must name"),
         (["--batch-size", "0"], "--batch-size must be >= 1"),
+        (["--threads", "0"], "--threads must be >= 1"),
         (["--models", "dbc"], "invalid choice"),
         (["--train-steps", "10"], "must be at least --sequence-length"),
     ):
