@@ -341,17 +341,23 @@ def time_models(args: argparse.Namespace) -> dict:
             f"evaluation ≈ {evaluation.wall * scale:5.1f} s wall, {evaluation.cpu * scale:5.1f} s CPU",
             flush=True,
         )
-    timing["estimated_seconds_per_env"] = {}
-    for kind in ("wall", "cpu"):
-        per_seed = sum(2 * m["evaluation"][kind] + args.gradient_steps * m["step"][kind] for m in timing["models"].values())
-        collection = timing["collection_per_entry"][kind] * (args.train_steps + args.eval_steps)
-        timing["estimated_seconds_per_env"][kind] = len(args.seeds) * (per_seed + collection)
+    collection = {
+        kind: timing["collection_per_entry"][kind] * (args.train_steps + args.eval_steps) for kind in ("wall", "cpu")
+    }
+    for key, step_key in (("estimated_seconds_per_env", "step"), ("estimated_seconds_per_env_median", "step_median")):
+        timing[key] = {}
+        for kind in ("wall", "cpu"):
+            per_seed = sum(
+                2 * m["evaluation"][kind] + args.gradient_steps * m[step_key][kind] for m in timing["models"].values()
+            )
+            timing[key][kind] = len(args.seeds) * (per_seed + collection[kind])
     timing["machine"] = machine()
-    estimate = timing["estimated_seconds_per_env"]
+    estimate, median = timing["estimated_seconds_per_env"], timing["estimated_seconds_per_env_median"]
     print(
         f"collection {timing['collection_per_entry']['wall'] * 1e3:.1f} ms/entry wall; estimated full run per env "
         f"({len(args.models)} models, {len(args.seeds)} seeds, {args.gradient_steps} steps): {estimate['wall'] / 60:.1f} "
-        f"min at this load, {estimate['cpu'] / 60:.1f} min of CPU time (all threads) [{timing['machine']}]"
+        f"min from the fastest steps ({median['wall'] / 60:.1f} min from the median steps) at this load, "
+        f"{estimate['cpu'] / 60:.1f} min of CPU time (all threads) [{timing['machine']}]"
     )
     return timing
 

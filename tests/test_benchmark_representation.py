@@ -105,5 +105,6 @@ def test_time_steps_estimate(bench, tmp_path, capsys):
         step = timing["models"]["dbd"]["step"][kind]
         assert step > 0 and timing["collection_per_entry"][kind] > 0 and timing["models"]["dbd"]["evaluation"][kind] > 0
         assert timing["estimated_seconds_per_env"][kind] > 2 * bench.QUICK["gradient_steps"] * step
+        assert timing["estimated_seconds_per_env_median"][kind] >= timing["estimated_seconds_per_env"][kind]
     assert "estimated full run per env" in capsys.readouterr().out
     assert not (tmp_path / "results.json").exists()
