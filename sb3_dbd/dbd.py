@@ -40,6 +40,7 @@ from sb3_dbd.losses import (
     symlog,
 )
 from sb3_dbd.policies import Actor, CnnPolicy, DBDPolicy, MlpPolicy, MultiInputPolicy
+from sb3_dbd.progress import update_steps
 from sb3_dbd.type_aliases import LatentState, RSSMState, SequenceReplayBufferSamples
 from sb3_dbd.world_model import WorldModel
 
@@ -794,7 +795,7 @@ class DBD(OffPolicyAlgorithm):
         learning_rate = self.lr_schedule(self._current_progress_remaining)
         update_learning_rate(self.world_model.optimizer, learning_rate)
         history: dict[str, list[th.Tensor]] = defaultdict(list)
-        for _ in range(gradient_steps):
+        for _ in update_steps(self, gradient_steps, show_bar=getattr(self, "_show_update_bar", False)):
             batch = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
             for name, value in self._gradient_step(batch).items():
                 history[name].append(value)  # kept on the device: one transfer per train() call
@@ -851,6 +852,7 @@ class DBD(OffPolicyAlgorithm):
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfDBD:
+        self._show_update_bar = progress_bar  # read by train(): a bar over each update phase
         return super().learn(
             total_timesteps=total_timesteps,
             callback=callback,
