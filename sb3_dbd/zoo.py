@@ -33,7 +33,9 @@ import json
 import os
 import random
 import runpy
+import signal
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
@@ -55,7 +57,10 @@ __all__ = [
     "RUN_INFO_ENV",
     "ExperimentManager",
     "ZooConfigError",
+    "check_callback_kwargs",
     "check_hyperparameters",
+    "check_policy_kwargs",
+    "config_scale",
     "enjoy",
     "main",
     "record",
@@ -73,6 +78,8 @@ RUN_INFO_ENV = "SB3_DBD_RUN_INFO"
 CLI_KEYS = {"tensorboard_log": "--tensorboard-log", "seed": "--seed", "verbose": "--verbose", "device": "--device"}
 # Keys rl_zoo3 turns into ``action_noise`` after the check.
 NOISE_KEYS = ("noise_type", "noise_std")
+# Policy constructor arguments that the algorithm passes itself.
+POLICY_ARGUMENTS = {"observation_space", "action_space", "lr_schedule"}
 
 
 class ZooConfigError(ValueError):
@@ -126,13 +133,64 @@ def check_hyperparameters(algo_class: type, hyperparams: dict[str, Any], where: 
         elif key in NOISE_KEYS:
             problems.append(f"'{key}' is not supported by {algo_class.__name__} (use exploration_noise)")
         else:
-            close = difflib.get_close_matches(key, [*valid, *ZOO_KEYS], n=1)
-            problems.append(f"unknown key '{key}'" + (f" (did you mean '{close[0]}'?)" if close else ""))
+            problems.append(_unknown_key(key, [*valid, *ZOO_KEYS]))
     if problems:
         raise ZooConfigError(
             f"Invalid hyperparameters for {algo_class.__name__} in {where}: {'; '.join(problems)}.\n"
             f"Valid keys: rl_zoo3's {', '.join(ZOO_KEYS)}, and the constructor arguments {', '.join(sorted(valid))}."
         )
+
+
+def _unknown_key(key: str, valid: Sequence[str]) -> str:
+    close = difflib.get_close_matches(key, valid, n=1)
+    return f"unknown key '{key}'" + (f" (did you mean '{close[0]}'?)" if close else "")
+
+
+def _check_keys(given: dict[str, Any], valid: set[str], what: str) -> None:
+    """:raises ZooConfigError: Naming ``what``, each key of ``given`` not in ``valid`` with a close match, and ``valid``."""
+    unknown = sorted(set(given) - valid)
+    if unknown:
+        problems = "; ".join(_unknown_key(key, sorted(valid)) for key in unknown)
+        raise ZooConfigError(f"Invalid {what}: {problems}.\nValid keys: {', '.join(sorted(valid))}.")
+
+
+def check_policy_kwargs(algo_class: type[BaseAlgorithm], policy: Any, policy_kwargs: Any, where: str) -> None:
+    """
+    Reject ``policy_kwargs`` keys that the policy's constructor does not take.
+
+    :param algo_class: The algorithm class (its ``policy_aliases`` resolve a policy name).
+    :param policy: The YAML's ``policy``: a name such as ``"CnnPolicy"`` or a class.
+    :param policy_kwargs: The ``policy_kwargs`` after rl_zoo3 evaluated them (a dict).
+    :param where: Description of the source (file and block) for the message.
+    :raises ZooConfigError: Naming the offending keys, close matches and the valid keys.
+    """
+    policy_class = algo_class.policy_aliases.get(policy, policy) if isinstance(policy, str) else policy
+    if not isinstance(policy_kwargs, dict) or not isinstance(policy_class, type):
+        return
+    valid = constructor_parameters(policy_class) - POLICY_ARGUMENTS
+    _check_keys(policy_kwargs, valid, f"policy_kwargs for {policy_class.__name__} in {where}")
+
+
+def check_callback_kwargs(callback: Any, where: str) -> None:
+    """
+    Reject keyword arguments of the YAML's ``callback`` entries that the callback classes do not take.
+
+    :param callback: The YAML's ``callback``: a class name, or a list of names and ``{name: {kwargs}}`` entries.
+    :param where: Description of the source (file and block) for the message.
+    :raises ZooConfigError: Naming the callback, the offending keys, close matches and the valid keys.
+    """
+    from rl_zoo3.utils import get_class_by_name
+
+    for entry in callback if isinstance(callback, list) else [callback]:
+        if not (isinstance(entry, dict) and len(entry) == 1):
+            continue
+        ((name, kwargs),) = entry.items()
+        try:
+            callback_class = get_class_by_name(name)
+        except (ImportError, AttributeError, ValueError):
+            continue  # rl_zoo3 reports it
+        if isinstance(kwargs, dict):
+            _check_keys(kwargs, constructor_parameters(callback_class), f"arguments of the callback {name} in {where}")
 
 
 def env_action_repeat(env_id: str, env_kwargs: dict[str, Any] | None = None) -> int | None:
@@ -204,6 +262,7 @@ class ExperimentManager(zoo_exp_manager.ExperimentManager):
 
     def _preprocess_hyperparams(self, hyperparams: dict[str, Any]):
         block_sets_env_kwargs = "env_kwargs" in hyperparams
+        check_callback_kwargs(hyperparams.get("callback"), self._where())
         hyperparams, env_wrapper, callbacks, vec_env_wrapper = super()._preprocess_hyperparams(hyperparams)
         if block_sets_env_kwargs and self._eval_env_kwargs_args is None:
             # rl_zoo3 passes a block's env_kwargs on to its evaluation env only when --env-kwargs is given too:
@@ -211,7 +270,9 @@ class ExperimentManager(zoo_exp_manager.ExperimentManager):
             self.eval_env_kwargs = dict(self.env_kwargs)
         if self._trial_policy_kwargs is not None:
             hyperparams["policy_kwargs"] = {**(hyperparams.get("policy_kwargs") or {}), **self._trial_policy_kwargs}
-        check_hyperparameters(rl_zoo3.ALGOS[self.algo], {k: v for k, v in hyperparams.items() if k != "policy"}, self._where())
+        algo_class = rl_zoo3.ALGOS[self.algo]
+        check_hyperparameters(algo_class, {k: v for k, v in hyperparams.items() if k != "policy"}, self._where())
+        check_policy_kwargs(algo_class, hyperparams.get("policy"), hyperparams.get("policy_kwargs"), self._where())
         if not self._save_path_claimed:  # once: Optuna trials come through here again
             self._claim_save_path()  # after the check, so that a rejected config leaves no folder behind
         for callback in callbacks:
@@ -256,6 +317,9 @@ class ExperimentManager(zoo_exp_manager.ExperimentManager):
         if action_repeat is not None:
             info["action_repeat"] = action_repeat
         info.update(n_timesteps=self.n_timesteps, conf_file=self.config)
+        scale = config_scale(self.config)
+        if scale is not None:
+            info["scale"] = scale
         extra = os.environ.get(RUN_INFO_ENV)
         if extra:
             try:
@@ -264,6 +328,27 @@ class ExperimentManager(zoo_exp_manager.ExperimentManager):
                 raise ZooConfigError(f"{RUN_INFO_ENV} must hold a JSON object, got {extra!r} ({error})") from error
         with open(os.path.join(self.save_path, "run.json"), "w") as file:
             json.dump(info, file, indent=2)
+
+    def learn(self, model: BaseAlgorithm) -> None:
+        """rl_zoo3's ``learn``; a Ctrl-C first says what happens next (the end-of-training callbacks, then saving)."""
+        with _interrupt_notice(lambda: self._interrupt_message(model)):
+            super().learn(model)
+
+    def _interrupt_message(self, model: BaseAlgorithm) -> str:
+        self._interrupted = True
+        return (
+            f"\nInterrupted at {model.num_timesteps:,} of {self.n_timesteps:,} agent steps: finishing the callbacks "
+            f"(e.g. a last held-out evaluation), then saving the model to {self._model_path()}. "
+            "Press Ctrl-C again to stop at once without saving."
+        )
+
+    def _model_path(self) -> str:
+        return f"{self.save_path}/{self.env_name}.zip"
+
+    def save_trained_model(self, model: BaseAlgorithm) -> None:
+        super().save_trained_model(model)
+        if getattr(self, "_interrupted", False):
+            print(f"Saved the model at {model.num_timesteps:,} agent steps to {self._model_path()}", flush=True)
 
     def create_callbacks(self) -> None:
         super().create_callbacks()
@@ -281,6 +366,43 @@ class ExperimentManager(zoo_exp_manager.ExperimentManager):
             super().hyperparameters_optimization()
         finally:
             zoo_hyperparams_opt.HYPERPARAMS_SAMPLER[self.algo] = sampler
+
+
+def config_scale(conf_file: str | None) -> str | None:
+    """
+    Scale of a zoo config, from its name: ``zoo_configs/dbd_cpu.yml`` -> ``"cpu"``; an algorithm's own file
+    (``dbd.yml``, ``dreamer.yml``, ``hybrid.yml``) -> ``"full"`` (Dreamer-v1 sizes); ``None`` for other names.
+    """
+    if not conf_file:
+        return None
+    stem = os.path.splitext(os.path.basename(conf_file))[0]
+    algo, _, suffix = stem.partition("_")
+    if algo not in ALGOS:
+        return None
+    return suffix or "full"
+
+
+@contextlib.contextmanager
+def _interrupt_notice(message: Callable[[], str]) -> Iterator[None]:
+    """
+    On the first Ctrl-C (SIGINT), print ``message()`` to stderr and raise ``KeyboardInterrupt`` as usual; a second
+    Ctrl-C then gets Python's default handling. Only in the main thread (elsewhere signals cannot be handled).
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.getsignal(signal.SIGINT)
+
+    def notify(signum, frame) -> None:
+        signal.signal(signal.SIGINT, previous)
+        print(message(), file=sys.stderr, flush=True)
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, notify)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 @contextlib.contextmanager
@@ -327,9 +449,14 @@ def _run(module: str, args: Sequence[str] | None, prog: str) -> None:
     register()
     with _patched_zoo([prog, *args]):
         try:
-            runpy.run_module(module, run_name="__main__", alter_sys=True)
+            # sys.argv[0] stays ``prog``, so that rl_zoo3's usage and errors name the command that was typed.
+            runpy.run_module(module, run_name="__main__", alter_sys=False)
         except ZooConfigError as error:
             _fail(prog, str(error))
+        except ValueError as error:
+            if "not found in gym registry" not in str(error):
+                raise
+            _fail(prog, f"--env {error}")  # rl_zoo3's hint on an env id typo
 
 
 def train(args: Sequence[str] | None = None) -> None:

@@ -4,6 +4,7 @@ import argparse
 import json
 import os
 import shlex
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -119,6 +120,82 @@ def test_train_rejects_unknown_hyperparameters(tmp_path, capsys):
     message = capsys.readouterr().err
     assert "unknown key 'bisim_coeff' (did you mean 'bisim_coef'?)" in message and "typo.yml" in message
     assert not (tmp_path / "logs" / "dbd").exists() or not any((tmp_path / "logs" / "dbd").iterdir())
+
+
+def train_exit(config: Path, tmp_path: Path, capsys, env_id: str = "Pendulum-v1") -> str:
+    """stderr of a zoo training that fails before it starts, checking it exits with status 2."""
+    with pytest.raises(SystemExit) as error:
+        main(["train", "--algo", "dbd", "--env", env_id, "--conf-file", str(config), "-f", str(tmp_path / "logs")])
+    assert error.value.code == 2
+    return capsys.readouterr().err
+
+
+def test_train_rejects_typos_in_policy_kwargs_and_callback_arguments(tmp_path, capsys):
+    policy_kwargs = "dict(deter_size=16, cnn_dept=4)"
+    config = write_config(tmp_path / "policy.yml", "Pendulum-v1", policy="MlpPolicy", policy_kwargs=policy_kwargs)
+    message = train_exit(config, tmp_path, capsys)
+    assert "Invalid policy_kwargs for MlpPolicy in" in message and "policy.yml (block 'Pendulum-v1'" in message
+    assert "unknown key 'cnn_dept' (did you mean 'cnn_depth'?)" in message and "Traceback" not in message
+    callback = [{"sb3_dbd.callbacks.HeldOutEvalCallback": {"eval_frq": 100}}]
+    config = write_config(tmp_path / "callback.yml", "Pendulum-v1", policy="MlpPolicy", callback=callback)
+    message = train_exit(config, tmp_path, capsys)
+    assert "arguments of the callback sb3_dbd.callbacks.HeldOutEvalCallback in" in message and "callback.yml" in message
+    assert "unknown key 'eval_frq' (did you mean 'eval_freq'?)" in message
+
+
+def test_train_reports_an_env_id_typo_in_one_line(tmp_path, capsys):
+    config = write_config(tmp_path / "tiny.yml", "Pendulum-v1", policy="MlpPolicy")
+    message = train_exit(config, tmp_path, capsys, env_id="Pendulum-v2")
+    assert message == "dbd-train: error: --env Pendulum-v2 not found in gym registry, you maybe meant Pendulum-v1?\n"
+
+
+def test_usage_names_the_command(capsys):
+    from sb3_dbd.zoo import enjoy, train
+
+    for command, name in ((train, "dbd-train"), (enjoy, "dbd-enjoy")):
+        with pytest.raises(SystemExit) as error:
+            command(["--help"])
+        assert error.value.code == 0
+        assert capsys.readouterr().out.startswith(f"usage: {name} ")
+
+
+def test_config_scale_comes_from_the_file_name():
+    from sb3_dbd.zoo import config_scale
+
+    assert config_scale("zoo_configs/dbd_cpu.yml") == "cpu"
+    assert config_scale("zoo_configs/hybrid_cpu.yml") == "cpu"
+    assert config_scale("zoo_configs/dreamer.yml") == "full"
+    assert config_scale("my_sweep.yml") is None
+    assert config_scale(None) is None
+
+
+def test_ctrl_c_says_what_it_does_and_saves(tmp_path):
+    config = write_config(tmp_path / "tiny.yml", "Pendulum-v1", policy="MlpPolicy", n_timesteps=100_000)
+    command = [sys.executable, "-m", "sb3_dbd.zoo", "train", "--algo", "dbd", "--env", "Pendulum-v1"]
+    command += ["--conf-file", str(config), "-f", "logs", "--num-threads", "1"]
+    process = subprocess.Popen(
+        command,
+        cwd=tmp_path,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
+    try:
+        for line in process.stdout:  # interrupt in the first update phase
+            if line.startswith("Update phase at step"):
+                step = int(line.split()[4].rstrip(":"))
+                process.send_signal(signal.SIGINT)
+                break
+        out, err = process.communicate(timeout=120)
+    finally:
+        process.kill()
+    assert process.returncode == 0, err[-2000:]
+    model = tmp_path / "logs" / "dbd" / "Pendulum-v1_1" / "Pendulum-v1.zip"
+    assert "of 100,000 agent steps: finishing the callbacks (e.g. a last held-out evaluation), then saving the model to" in err
+    assert "logs/dbd/Pendulum-v1_1/Pendulum-v1.zip. Press Ctrl-C again to stop at once without saving." in err
+    assert f"Saved the model at {step} agent steps to logs/dbd/Pendulum-v1_1/Pendulum-v1.zip" in out
+    assert DBD.load(model).num_timesteps == step
 
 
 def test_check_hyperparameters_messages():
