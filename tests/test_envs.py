@@ -339,6 +339,49 @@ def test_bad_video_folders_raise_clear_errors(video_root, tmp_path):
         source(video_root, ["carving pumpkin"])
 
 
+def test_corrupt_clips_are_skipped_with_one_warning(video_root, tmp_path):
+    (video_root / "arranging_flowers" / "broken.mp4").write_bytes(b"\x00 not a video" * 100)
+    (video_root / "blowing glass" / "empty.mp4").write_bytes(b"")
+    (video_root / "blowing glass" / "truncated.mp4").write_bytes((video_root / "blowing glass" / "c.mp4").read_bytes()[:64])
+    kwargs = dict(size=8, frame_budget=1000, cache_dir=tmp_path / "c", progress_bar=False)
+    with pytest.warns(UserWarning) as record:
+        source = FolderVideoSource(video_root, ["arranging flowers", "blowing glass"], **kwargs)
+    assert len(record) == 1
+    message = str(record[0].message)
+    assert "Skipped 3 video clips" in message and "OpenCV cannot decode" in message
+    for name in ("arranging_flowers/broken.mp4", "blowing glass/empty.mp4", "blowing glass/truncated.mp4"):
+        assert name in message
+    assert "Clips kept per category: 'arranging flowers': 2, 'blowing glass': 1" in message
+    assert sorted(source.names) == ["arranging_flowers/a.mp4", "arranging_flowers/b.avi", "blowing glass/c.mp4"]
+    assert source.n_frames == 10 + 10 + 12  # every frame of the clips that decode (the budget is larger)
+
+
+def test_category_without_a_decodable_clip_fails_naming_the_environment_variable(video_root, tmp_path, monkeypatch):
+    (video_root / "brush painting" / "d.mp4").write_bytes(b"\x00" * 500)
+    (video_root / "brush painting" / "e.mp4").write_bytes(b"")
+    monkeypatch.setenv(VIDEO_DIR_ENV, str(video_root))
+    kwargs = dict(size=8, frame_budget=10, cache_dir=tmp_path / "c", progress_bar=False)
+    with pytest.raises(ValueError) as error:
+        make_video_source("test", test_categories=["brush painting"], **kwargs)
+    message = str(error.value)
+    assert "OpenCV cannot decode any clip of category 'brush painting'" in message
+    assert "brush painting/d.mp4" in message and "brush painting/e.mp4" in message
+    assert f"comes from ${VIDEO_DIR_ENV}" in message
+    with pytest.raises(ValueError) as error:  # given as an argument: no mention of the variable
+        make_video_source("test", video_dir=video_root, test_categories=["brush painting"], **kwargs)
+    assert VIDEO_DIR_ENV not in str(error.value)
+
+
+def test_decode_progress_counts_clips_and_frames(video_root, tmp_path, capsys):
+    (video_root / "blowing glass" / "broken.mp4").write_bytes(b"\x00" * 500)
+    with pytest.warns(UserWarning, match="Skipped 1 video clips"):
+        FolderVideoSource(video_root, ["arranging flowers", "blowing glass"], size=8, frame_budget=100, cache_dir=tmp_path)
+    shown = capsys.readouterr().err.replace("\r", "\n").splitlines()[-1]
+    assert "Decoding" in shown and "kinetics" in shown
+    assert "4/4" in shown and "clip" in shown  # every clip of the two folders
+    assert "3 clips decoded, 1 skipped, 32/100 frames" in shown  # the clips hold fewer frames than the budget
+
+
 def test_unreadable_folder_raises(tmp_path, monkeypatch):
     locked = tmp_path / "locked"
     locked.mkdir()
@@ -356,7 +399,7 @@ def test_unreadable_folder_raises(tmp_path, monkeypatch):
 
 def test_missing_folder_from_environment_variable(monkeypatch, tmp_path):
     monkeypatch.setenv(VIDEO_DIR_ENV, str(tmp_path / "nowhere"))
-    with pytest.raises(FileNotFoundError, match="nowhere does not exist"):
+    with pytest.raises(FileNotFoundError, match=r"nowhere does not exist.*comes from \$SB3_DBD_VIDEO_DIR"):
         make_dmc_env("cartpole", "swingup", distractor="video", size=8)
 
 

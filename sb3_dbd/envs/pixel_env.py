@@ -216,6 +216,7 @@ def make_video_source(
         frame_budget=frame_budget,
         cache_dir=cache_dir,
         progress_bar=progress_bar,
+        origin=f"${VIDEO_DIR_ENV}" if video_dir is None else None,
     )
 
 

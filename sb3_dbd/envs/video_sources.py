@@ -201,9 +201,11 @@ class FolderVideoSource(VideoSource):
     :param grayscale: keep gray frames (the paper) or RGB
     :param frame_budget: total frames to load, split evenly between categories
     :param cache_dir: where to keep decoded frames; ``None`` uses :func:`default_cache_dir`
-    :param progress_bar: show a progress bar while decoding
+    :param progress_bar: show a progress bar while decoding (clips of the folder, frames of the budget)
+    :param origin: where ``root`` came from, named in errors and warnings (e.g. ``"$SB3_DBD_VIDEO_DIR"``)
     :raises FileNotFoundError: ``root`` or a category folder does not exist
-    :raises ValueError: empty or unreadable folders, a category without clips, a clip OpenCV cannot decode
+    :raises ValueError: empty or unreadable folders, a category without clips, or one none of whose clips OpenCV
+        can decode; clips it cannot decode in other categories are skipped with one warning that lists them
     """
 
     def __init__(
@@ -216,8 +218,10 @@ class FolderVideoSource(VideoSource):
         frame_budget: int = DEFAULT_FRAME_BUDGET,
         cache_dir: str | os.PathLike | None = None,
         progress_bar: bool = True,
+        origin: str | None = None,
     ) -> None:
         super().__init__(size, grayscale)
+        self._origin = f" (the video folder {root} comes from {origin})" if origin else ""
         if frame_budget < len(categories) or not categories:
             raise ValueError(
                 f"Need at least one category and one frame per category, got {len(categories)} categories "
@@ -227,7 +231,10 @@ class FolderVideoSource(VideoSource):
         self.categories = tuple(categories)
         self.frame_budget = frame_budget
         self._progress_bar = progress_bar
-        self._clips = self._find_clips()
+        try:
+            self._clips = self._find_clips()
+        except (FileNotFoundError, ValueError) as error:
+            raise type(error)(f"{error}{self._origin}") from error
         params = {"format": _CACHE_FORMAT, "root": str(self.root), "categories": list(self.categories), "size": size}
         params.update(grayscale=grayscale, frame_budget=frame_budget)
         key = hashlib.sha1(json.dumps(params, sort_keys=True).encode()).hexdigest()[:16]
@@ -310,24 +317,53 @@ class FolderVideoSource(VideoSource):
 
     def _build(self) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
         sources = self._sources()
-        videos, names = [], []
+        videos: list[np.ndarray] = []
+        names: list[str] = []
+        skipped: list[str] = []
+        kept: dict[str, int] = {}
         quotas = np.diff(np.linspace(0, self.frame_budget, len(self.categories) + 1).astype(int))
-        bar = tqdm(
-            total=self.frame_budget, desc=f"Decoding videos of {self.root}", unit="frame", disable=not self._progress_bar
-        )
+        total = sum(len(clips) for clips in self._clips.values())
+        bar = tqdm(total=total, desc=f"Decoding {self.root}", unit="clip", disable=not self._progress_bar)
         with bar:
             for category, quota in zip(self.categories, quotas, strict=True):
-                for clip in self._clip_order(category):
+                kept[category] = 0
+                order = self._clip_order(category)
+                for position, clip in enumerate(order):
                     if quota <= 0:
+                        bar.update(len(order) - position)  # the category's share is filled: the rest is not needed
                         break
-                    frames = read_clip(clip, self.size, self.grayscale, int(quota))
-                    videos.append(frames)
-                    names.append(f"{clip.parent.name}/{clip.name}")
-                    quota -= len(frames)
-                    bar.update(len(frames))
+                    name = f"{clip.parent.name}/{clip.name}"
+                    try:
+                        frames = read_clip(clip, self.size, self.grayscale, int(quota))
+                    except ValueError:
+                        skipped.append(name)
+                    else:
+                        videos.append(frames)
+                        names.append(name)
+                        kept[category] += 1
+                        quota -= len(frames)
+                    bar.update(1)
+                    n_frames = sum(len(video) for video in videos)
+                    bar.set_postfix_str(
+                        f"{len(videos)} clips decoded, {len(skipped)} skipped, {n_frames:,}/{self.frame_budget:,} frames"
+                    )
+                if kept[category] == 0:
+                    tried = [f"{clip.parent.name}/{clip.name}" for clip in order]
+                    raise ValueError(
+                        f"OpenCV cannot decode any clip of category {category!r} in {self.root}: {', '.join(tried)} "
+                        f"(empty, truncated or in an unsupported codec); add clips it can play{self._origin}"
+                    )
+        if skipped:
+            counts = ", ".join(f"{category!r}: {count}" for category, count in kept.items())
+            warnings.warn(
+                f"Skipped {len(skipped)} video clips of {self.root} that OpenCV cannot decode (empty, truncated or in "
+                f"an unsupported codec): {', '.join(skipped)}. Clips kept per category: {counts}{self._origin}",
+                stacklevel=4,
+            )
         frames = np.concatenate(videos)
         offsets = np.concatenate([[0], np.cumsum([len(v) for v in videos])]).astype(np.int64)
-        self._write(frames, {"params": self._params, "sources": sources, "names": names, "offsets": offsets.tolist()})
+        manifest = {"params": self._params, "sources": sources, "names": names, "offsets": offsets.tolist()}
+        self._write(frames, {**manifest, "skipped": skipped})
         return frames, offsets, tuple(names)
 
     def _clip_order(self, category: str) -> list[Path]:
