@@ -57,8 +57,8 @@ def _sample_common(trial: optuna.Trial) -> None:
     trial.suggest_float("critic_learning_rate", 2e-5, 1e-3, log=True)
     trial.suggest_categorical("normalize_returns", [False, True])
     trial.suggest_categorical("actor_entropy_coef", [0.0, 3e-4, 3e-3, 3e-2])
-    trial.suggest_categorical("symlog_values", [False, True])
-    trial.suggest_categorical("tau", [1.0, 0.02])
+    if trial.suggest_categorical("tau", [1.0, 0.02]) < 1.0:  # symlog values only with a target critic
+        trial.suggest_categorical("symlog_values", [False, True])
     trial.suggest_float("reward_coef", 0.1, 1000.0, log=True)
     trial.suggest_categorical("kl_free_nats", [0.0, 1.0, 3.0, 5.0])
     trial.suggest_categorical("kl_balance", [0.5, 0.8])
@@ -77,7 +77,7 @@ def sample_dbd_params(trial: optuna.Trial, n_actions: int, n_envs: int, addition
     ``bisim_reward_scale``, ``reward_coef``, ``kl_free_nats``, ``kl_balance``, ``sequence_length``,
     ``imagination_horizon``, ``overshooting_horizon``, ``latent_overshooting_horizon``, ``inverse_dynamics_coef``,
     ``self_prediction_horizon``, ``model_size``, the actor's ``normalize_returns`` and ``actor_entropy_coef``, and the
-    critic's ``symlog_values`` and ``tau`` (1: no target critic, 0.02: a slow one).
+    critic's ``tau`` (1: no target critic, 0.02: a slow one) and, with a target critic, ``symlog_values``.
 
     :param trial: The Optuna trial.
     :param n_actions: Action dimension (unused).

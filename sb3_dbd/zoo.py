@@ -418,6 +418,21 @@ def _patched_zoo(argv: list[str]) -> Iterator[None]:
         sys.argv = original_argv
 
 
+def _print_once(prefix: str) -> Callable[..., None]:
+    """``print`` that skips a line starting with ``prefix`` it printed before (rl_zoo3's record says "Loading" twice)."""
+    printed: set[str] = set()
+
+    def print_once(*values: object, **kwargs: Any) -> None:
+        line = " ".join(map(str, values))
+        if line.startswith(prefix):
+            if line in printed:
+                return
+            printed.add(line)
+        print(*values, **kwargs)
+
+    return print_once
+
+
 def _fail(prog: str, message: str) -> None:
     print(f"{prog}: error: {message}", file=sys.stderr)
     raise SystemExit(2)
@@ -450,7 +465,7 @@ def _run(module: str, args: Sequence[str] | None, prog: str) -> None:
     with _patched_zoo([prog, *args]):
         try:
             # sys.argv[0] stays ``prog``, so that rl_zoo3's usage and errors name the command that was typed.
-            runpy.run_module(module, run_name="__main__", alter_sys=False)
+            runpy.run_module(module, {"print": _print_once("Loading ")}, run_name="__main__", alter_sys=False)
         except ZooConfigError as error:
             _fail(prog, str(error))
         except ValueError as error:

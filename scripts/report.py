@@ -337,8 +337,12 @@ def _plot_metric(ax, metric: Metric, groups: dict, colours: dict[str, str], acti
         if not curves:
             continue
         steps, mean, low, high = aggregate_seeds(curves)
-        ax.plot(steps, mean, color=colours[algo], label=f"{algo} ({len(curves)} seed{'s' * (len(curves) != 1)})")
-        ax.fill_between(steps, low, high, color=colours[algo], alpha=0.25, linewidth=0)
+        label = f"{algo} ({len(curves)} seed{'s' * (len(curves) != 1)})"
+        if len(steps) == 1:  # a line through one point draws nothing: a marker with the seeds' min-max range
+            ax.errorbar(steps, mean, yerr=[mean - low, high - mean], fmt="o", capsize=4, color=colours[algo], label=label)
+        else:
+            ax.plot(steps, mean, color=colours[algo], label=label)
+            ax.fill_between(steps, low, high, color=colours[algo], alpha=0.25, linewidth=0)
         drawn = True
     ax.set_title(metric.label, fontsize=10)
     ax.set_xlabel("agent steps")

@@ -181,3 +181,25 @@ def test_bad_run_json_is_reported(report, tmp_path, capsys):
     (tmp_path / "r" / "run.json").write_text(json.dumps({"seed": 0}))
     assert report.main([str(tmp_path)]) == 2
     assert "lacks the string keys 'algo' and 'env_id'" in capsys.readouterr().err
+
+
+def test_single_point_curves_are_drawn_as_markers(report, tmp_path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    runs = []
+    for seed, value in ((0, 10.0), (1, 30.0)):
+        directory = tmp_path / f"seed_{seed}"
+        directory.mkdir()
+        (directory / "run.json").write_text(json.dumps({"algo": "dbd", "env_id": ENV_ID, "seed": seed}))
+        pd.DataFrame({"time/total_timesteps": [500], "eval/heldout/mean_reward": [value]}).to_csv(directory / "progress.csv")
+        runs.append(report.load_run(directory / "run.json", []))
+    figure, ax = plt.subplots()
+    assert report._plot_metric(ax, report.HELDOUT_RETURN, {("dbd", ENV_ID): runs}, {"dbd": "C0"}, None)
+    (marker,) = [line for line in ax.lines if line.get_marker() == "o"]
+    np.testing.assert_array_equal(marker.get_xydata(), [[500, 20.0]])  # the mean of the two seeds
+    (bar,) = ax.collections  # the seeds' range, 10 to 30
+    np.testing.assert_array_equal(bar.get_segments()[0], [[500, 10.0], [500, 30.0]])
+    plt.close(figure)

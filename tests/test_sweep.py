@@ -71,6 +71,18 @@ def test_sampler_gives_valid_constructor_kwargs(sampler, algo_class, bisim):
         study.tell(trial, 0.0)
 
 
+@pytest.mark.parametrize("sampler", [sample_dbd_params, sample_dreamer_params, sample_hybrid_params])
+def test_samplers_propose_symlog_values_only_with_a_target_critic(sampler):
+    study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0), direction="maximize")
+    combinations = set()
+    for _ in range(40):
+        trial = study.ask()
+        kwargs = sampler(trial, n_actions=1, n_envs=1, additional_args={})
+        combinations.add((kwargs["tau"], kwargs.get("symlog_values", False)))
+        study.tell(trial, 0.0)
+    assert combinations == {(1.0, False), (0.02, False), (0.02, True)}
+
+
 def test_samplers_are_registered():
     register()
     for algo in ("dbd", "dreamer", "hybrid"):

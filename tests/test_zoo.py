@@ -96,7 +96,8 @@ def test_enjoy_runs_the_trained_model(trained):
 
 def test_record_writes_a_video(trained):
     command = [sys.executable, "-m", "sb3_dbd.zoo", "record", "--algo", "dbd", "--env", PIXEL_ID, "-f", "logs"]
-    run([*command, "-n", "20", "-o", "videos"], cwd=trained)
+    result = run([*command, "-n", "20", "-o", "videos"], cwd=trained)
+    assert result.stdout.count("Loading logs/dbd/") == 1  # rl_zoo3 prints it twice
     videos = list((trained / "videos").glob("*.mp4"))
     assert len(videos) == 1 and videos[0].stat().st_size > 0
 
