@@ -6,7 +6,8 @@ observations enlarged. Writes an MP4 or GIF (by extension) and optionally a stil
 
 Usage::
 
-    python scripts/record_env.py --out cartpole.mp4 --png docs/images/distracted_cartpole.png
+    python scripts/record_env.py                   # writes videos/distracted_cartpole.mp4
+    python scripts/record_env.py --out cartpole.gif --png docs/images/distracted_cartpole.png
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from PIL import Image
 
 from sb3_dbd.envs import make_dmc_env
 
+DEFAULT_OUT = Path("videos/distracted_cartpole.mp4")
 PANELS = (("clean", {"distractor": "none"}), ("train videos", {"split": "train"}), ("test videos", {"split": "test"}))
 
 
@@ -130,13 +132,15 @@ def main() -> None:
     parser.add_argument("--render-size", type=int, default=256)
     parser.add_argument("--colour", action="store_true", help="colour backgrounds instead of grayscale")
     parser.add_argument("--video-dir", default=None, help="Kinetics-style folder (default: $SB3_DBD_VIDEO_DIR or built-in)")
-    parser.add_argument("--out", type=Path, default=None, help="video file (.mp4 or .gif)")
+    parser.add_argument(
+        "--out", type=Path, default=None, help=f"video file (.mp4 or .gif; default: {DEFAULT_OUT} without --png)"
+    )
     parser.add_argument("--png", type=Path, default=None, help="still image of one step")
     parser.add_argument("--png-step", type=int, default=60, help="which step the still shows")
     parser.add_argument("--fps", type=int, default=25)
     args = parser.parse_args()
     if args.out is None and args.png is None:
-        parser.error("give --out and/or --png")
+        args.out = DEFAULT_OUT
     frames = record_side_by_side(
         args.domain,
         args.task,

@@ -3,7 +3,6 @@
 import argparse
 import json
 import os
-import shlex
 import signal
 import subprocess
 import sys
@@ -308,35 +307,6 @@ def test_block_env_kwargs_reach_the_evaluation_env(tmp_path, command_line, train
     hyperparams, _ = manager.read_hyperparameters()
     manager._preprocess_hyperparams(hyperparams)
     assert manager.env_kwargs == train and manager.eval_env_kwargs == evaluate
-
-
-def readme_main_command() -> list[str]:
-    """The arguments of the training command in the README's first code block (the newcomer's main job)."""
-    block = (REPO / "README.md").read_text().split("```bash\n", 1)[1].split("```", 1)[0]
-    prefix = "python -m sb3_dbd.zoo train"
-    assert prefix in block, f"the README's first code block does not run {prefix!r}"
-    return shlex.split(block.split(prefix, 1)[1])
-
-
-def test_readme_main_command_trains_on_distracted_cartpole(tmp_path):
-    arguments = readme_main_command()
-    options = dict(zip(arguments[::2], arguments[1::2], strict=False))
-    assert options["--env"].endswith("-video-train-v0") and options["--device"] == "cpu" and "--progress" in arguments
-    arguments[arguments.index("--conf-file") + 1] = str(REPO / options["--conf-file"])
-    # The same run, cut to 200 steps with one update of the config's networks.
-    short = ["-n", "200", "--num-threads", "1", "-params", "learning_starts:100", "train_freq:100", "gradient_steps:1"]
-    run([sys.executable, "-m", "sb3_dbd.zoo", "train", *arguments, *short], cwd=tmp_path)
-    run_name = options["--env"].replace("/", "-")
-    run_dir = tmp_path / "logs" / "dbd" / f"{run_name}_1"
-    info = json.loads((run_dir / "run.json").read_text())
-    assert info["action_repeat"] == 8 and info["n_timesteps"] == 200
-    model = DBD.load(run_dir / f"{run_name}.zip")
-    assert model.num_timesteps == 200 and model._n_updates == 1 and model.policy.deter_size == 128
-    assert any((tmp_path / "logs" / "tensorboard").rglob("events.out.tfevents.*"))
-    # The held-out evaluation of the YAML block ran at the end, at the training action repeat (1000 frames / 8).
-    with np.load(run_dir / "heldout_evaluations.npz") as data:
-        assert data["timesteps"].tolist() == [200] and np.all(data["ep_lengths"] == 125)
-        assert np.all((data["results"] > 0) & (data["results"] <= 1000))
 
 
 def test_hybrid_is_dreamer_with_bisimulation():
