@@ -252,6 +252,7 @@ class ExperimentManager(zoo_exp_manager.ExperimentManager):
 
     _trial_policy_kwargs: dict[str, Any] | None = None
     _save_path_claimed = False
+    _interrupted = False  # by Ctrl-C
 
     def load_trial(self, storage: str, study_name: str, trial_id: int | None = None, convert: bool = True) -> dict[str, Any]:
         params = super().load_trial(storage, study_name, trial_id, convert)
@@ -347,7 +348,7 @@ class ExperimentManager(zoo_exp_manager.ExperimentManager):
 
     def save_trained_model(self, model: BaseAlgorithm) -> None:
         super().save_trained_model(model)
-        if getattr(self, "_interrupted", False):
+        if self._interrupted:
             print(f"Saved the model at {model.num_timesteps:,} agent steps to {self._model_path()}", flush=True)
 
     def create_callbacks(self) -> None:

@@ -12,8 +12,11 @@ medians.
 
 Settings:
 
-- ``threads=N``: ``torch.set_num_threads(N)`` (torch's default is one intra-op thread per core);
-- ``passive``: also ``OMP_WAIT_POLICY=PASSIVE`` (idle OpenMP workers sleep instead of spinning).
+- ``threads=N``: ``torch.set_num_threads(N)`` (torch's default is one intra-op thread per core), with
+  ``OMP_WAIT_POLICY`` unset (libgomp's default: an idle worker spins before it sleeps);
+- ``passive``: 2 threads and ``OMP_WAIT_POLICY=PASSIVE`` (idle workers sleep at once), which ``import sb3_dbd``
+  sets when the variable is unset. The child imports torch before ``sb3_dbd``, so the variable is what the setting
+  says.
 
 Usage::
 
@@ -73,6 +76,7 @@ def measure(setting: str, competitors: int, warmup: int, steps: int) -> float:
     name, _, value = setting.partition("=")
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([os.path.dirname(os.path.abspath(__file__)), os.getcwd()]))
     threads = int(value) if name == "threads" else 2
+    env.pop("OMP_WAIT_POLICY", None)  # libgomp's default: idle workers spin before they sleep
     if name == "passive":
         env["OMP_WAIT_POLICY"] = "PASSIVE"
     rivals = [
