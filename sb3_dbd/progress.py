@@ -27,8 +27,9 @@ def update_steps(model: BaseAlgorithm, gradient_steps: int, show_bar: bool = Fal
     :return: The step indices ``0 .. gradient_steps - 1``.
     """
     verbose = model.verbose >= 1
+    steps = f"{gradient_steps} gradient step{'s' * (gradient_steps != 1)}"
     if verbose:
-        print(f"Update phase at step {model.num_timesteps:,}: {gradient_steps} gradient steps")
+        print(f"Update phase at step {model.num_timesteps:,}: {steps}")
     progress = _progress() if show_bar else contextlib.nullcontext()
     start = time.perf_counter()
     with progress:
@@ -40,7 +41,7 @@ def update_steps(model: BaseAlgorithm, gradient_steps: int, show_bar: bool = Fal
     if verbose:
         seconds = time.perf_counter() - start
         rate = gradient_steps / seconds if seconds > 0 else float("inf")
-        print(f"Update phase done: {gradient_steps} gradient steps in {seconds:.1f} s ({rate:.2f} steps/s)")
+        print(f"Update phase done: {steps} in {seconds:.1f} s ({rate:.2f} steps/s)")
 
 
 def _progress() -> Progress:

@@ -60,3 +60,10 @@ def test_update_bar_closes_when_a_step_fails(terminal):
                 raise RuntimeError("diverged")
     steps.close()
     assert "2/5" not in terminal.getvalue() and "1/5" in terminal.getvalue()
+
+
+def test_one_step_phase_reads_in_the_singular(capsys):
+    dbd = model(verbose=1)
+    capsys.readouterr()
+    list(update_steps(dbd, 1))
+    assert capsys.readouterr().out.splitlines()[0] == "Update phase at step 0: 1 gradient step"
