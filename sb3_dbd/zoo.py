@@ -11,8 +11,10 @@ rl_zoo3's own ``train`` / ``enjoy`` / ``record_video`` entry points unchanged, s
 (also installed as ``dbd-train``, ``dbd-enjoy`` and ``dbd-record``). Compared with plain rl_zoo3, training
 
 - requires ``--conf-file`` and checks it exists, and rejects hyperparameters that are neither constructor arguments
-  of the algorithm nor rl_zoo3 keys, with a clear message (exit status 2);
-- writes ``progress.csv`` (SB3 CSV logger) and ``run.json`` (``algo``, ``env_id``, ``seed``, ...; extra fields from
+  of the algorithm nor rl_zoo3 keys, ``policy_kwargs`` the policy does not take and callback arguments the callback
+  does not take, with a "did you mean" naming the YAML block (exit status 2); an ``--env`` typo is one line;
+- on Ctrl-C says what it does next (the end-of-training callbacks, then saving) and where the model goes;
+- writes ``progress.csv`` (SB3 CSV logger) and ``run.json`` (``algo``, ``env_id``, ``seed``, ``scale``, ...; extra fields from
   the JSON object in the ``SB3_DBD_RUN_INFO`` environment variable) into the run folder, the layout read by
   ``scripts/report.py``;
 - gives each run its own numbered folder even when several start at once with the same ``-f`` (rl_zoo3 would give
