@@ -11,7 +11,7 @@ ORDER = (
     "import builtins, os\n"
     "real_import = builtins.__import__\n"
     "def spy(name, *args, **kwargs):\n"
-    "    if name == 'torch' and 'seen' not in globals():\n"
+    "    if name.split('.')[0] == 'torch' and 'seen' not in globals():\n"
     "        globals()['seen'] = os.environ.get('OMP_WAIT_POLICY')\n"
     "    return real_import(name, *args, **kwargs)\n"
     "builtins.__import__ = spy\n"
