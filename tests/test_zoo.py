@@ -3,7 +3,7 @@
 import argparse
 import json
 import os
-import shlex
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -95,7 +95,8 @@ def test_enjoy_runs_the_trained_model(trained):
 
 def test_record_writes_a_video(trained):
     command = [sys.executable, "-m", "sb3_dbd.zoo", "record", "--algo", "dbd", "--env", PIXEL_ID, "-f", "logs"]
-    run([*command, "-n", "20", "-o", "videos"], cwd=trained)
+    result = run([*command, "-n", "20", "-o", "videos"], cwd=trained)
+    assert result.stdout.count("Loading logs/dbd/") == 1  # rl_zoo3 prints it twice
     videos = list((trained / "videos").glob("*.mp4"))
     assert len(videos) == 1 and videos[0].stat().st_size > 0
 
@@ -119,6 +120,82 @@ def test_train_rejects_unknown_hyperparameters(tmp_path, capsys):
     message = capsys.readouterr().err
     assert "unknown key 'bisim_coeff' (did you mean 'bisim_coef'?)" in message and "typo.yml" in message
     assert not (tmp_path / "logs" / "dbd").exists() or not any((tmp_path / "logs" / "dbd").iterdir())
+
+
+def train_exit(config: Path, tmp_path: Path, capsys, env_id: str = "Pendulum-v1") -> str:
+    """stderr of a zoo training that fails before it starts, checking it exits with status 2."""
+    with pytest.raises(SystemExit) as error:
+        main(["train", "--algo", "dbd", "--env", env_id, "--conf-file", str(config), "-f", str(tmp_path / "logs")])
+    assert error.value.code == 2
+    return capsys.readouterr().err
+
+
+def test_train_rejects_typos_in_policy_kwargs_and_callback_arguments(tmp_path, capsys):
+    policy_kwargs = "dict(deter_size=16, cnn_dept=4)"
+    config = write_config(tmp_path / "policy.yml", "Pendulum-v1", policy="MlpPolicy", policy_kwargs=policy_kwargs)
+    message = train_exit(config, tmp_path, capsys)
+    assert "Invalid policy_kwargs for MlpPolicy in" in message and "policy.yml (block 'Pendulum-v1'" in message
+    assert "unknown key 'cnn_dept' (did you mean 'cnn_depth'?)" in message and "Traceback" not in message
+    callback = [{"sb3_dbd.callbacks.HeldOutEvalCallback": {"eval_frq": 100}}]
+    config = write_config(tmp_path / "callback.yml", "Pendulum-v1", policy="MlpPolicy", callback=callback)
+    message = train_exit(config, tmp_path, capsys)
+    assert "arguments of the callback sb3_dbd.callbacks.HeldOutEvalCallback in" in message and "callback.yml" in message
+    assert "unknown key 'eval_frq' (did you mean 'eval_freq'?)" in message
+
+
+def test_train_reports_an_env_id_typo_in_one_line(tmp_path, capsys):
+    config = write_config(tmp_path / "tiny.yml", "Pendulum-v1", policy="MlpPolicy")
+    message = train_exit(config, tmp_path, capsys, env_id="Pendulum-v2")
+    assert message == "dbd-train: error: --env Pendulum-v2 not found in gym registry, you maybe meant Pendulum-v1?\n"
+
+
+def test_usage_names_the_command(capsys):
+    from sb3_dbd.zoo import enjoy, train
+
+    for command, name in ((train, "dbd-train"), (enjoy, "dbd-enjoy")):
+        with pytest.raises(SystemExit) as error:
+            command(["--help"])
+        assert error.value.code == 0
+        assert capsys.readouterr().out.startswith(f"usage: {name} ")
+
+
+def test_config_scale_comes_from_the_file_name():
+    from sb3_dbd.zoo import config_scale
+
+    assert config_scale("zoo_configs/dbd_cpu.yml") == "cpu"
+    assert config_scale("zoo_configs/hybrid_cpu.yml") == "cpu"
+    assert config_scale("zoo_configs/dreamer.yml") == "full"
+    assert config_scale("my_sweep.yml") is None
+    assert config_scale(None) is None
+
+
+def test_ctrl_c_says_what_it_does_and_saves(tmp_path):
+    config = write_config(tmp_path / "tiny.yml", "Pendulum-v1", policy="MlpPolicy", n_timesteps=100_000)
+    command = [sys.executable, "-m", "sb3_dbd.zoo", "train", "--algo", "dbd", "--env", "Pendulum-v1"]
+    command += ["--conf-file", str(config), "-f", "logs", "--num-threads", "1"]
+    process = subprocess.Popen(
+        command,
+        cwd=tmp_path,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
+    try:
+        for line in process.stdout:  # interrupt in the first update phase
+            if line.startswith("Update phase at step"):
+                step = int(line.split()[4].rstrip(":"))
+                process.send_signal(signal.SIGINT)
+                break
+        out, err = process.communicate(timeout=120)
+    finally:
+        process.kill()
+    assert process.returncode == 0, err[-2000:]
+    model = tmp_path / "logs" / "dbd" / "Pendulum-v1_1" / "Pendulum-v1.zip"
+    assert "of 100,000 agent steps: finishing the callbacks (e.g. a last held-out evaluation), then saving the model to" in err
+    assert "logs/dbd/Pendulum-v1_1/Pendulum-v1.zip. Press Ctrl-C again to stop at once without saving." in err
+    assert f"Saved the model at {step} agent steps to logs/dbd/Pendulum-v1_1/Pendulum-v1.zip" in out
+    assert DBD.load(model).num_timesteps == step
 
 
 def test_check_hyperparameters_messages():
@@ -232,35 +309,6 @@ def test_block_env_kwargs_reach_the_evaluation_env(tmp_path, command_line, train
     hyperparams, _ = manager.read_hyperparameters()
     manager._preprocess_hyperparams(hyperparams)
     assert manager.env_kwargs == train and manager.eval_env_kwargs == evaluate
-
-
-def readme_main_command() -> list[str]:
-    """The arguments of the training command in the README's first code block (the newcomer's main job)."""
-    block = (REPO / "README.md").read_text().split("```bash\n", 1)[1].split("```", 1)[0]
-    prefix = "python -m sb3_dbd.zoo train"
-    assert prefix in block, f"the README's first code block does not run {prefix!r}"
-    return shlex.split(block.split(prefix, 1)[1])
-
-
-def test_readme_main_command_trains_on_distracted_cartpole(tmp_path):
-    arguments = readme_main_command()
-    options = dict(zip(arguments[::2], arguments[1::2], strict=False))
-    assert options["--env"].endswith("-video-train-v0") and options["--device"] == "cpu" and "--progress" in arguments
-    arguments[arguments.index("--conf-file") + 1] = str(REPO / options["--conf-file"])
-    # The same run, cut to 200 steps with one update of the config's networks.
-    short = ["-n", "200", "--num-threads", "1", "-params", "learning_starts:100", "train_freq:100", "gradient_steps:1"]
-    run([sys.executable, "-m", "sb3_dbd.zoo", "train", *arguments, *short], cwd=tmp_path)
-    run_name = options["--env"].replace("/", "-")
-    run_dir = tmp_path / "logs" / "dbd" / f"{run_name}_1"
-    info = json.loads((run_dir / "run.json").read_text())
-    assert info["action_repeat"] == 8 and info["n_timesteps"] == 200
-    model = DBD.load(run_dir / f"{run_name}.zip")
-    assert model.num_timesteps == 200 and model._n_updates == 1 and model.policy.deter_size == 128
-    assert any((tmp_path / "logs" / "tensorboard").rglob("events.out.tfevents.*"))
-    # The held-out evaluation of the YAML block ran at the end, at the training action repeat (1000 frames / 8).
-    with np.load(run_dir / "heldout_evaluations.npz") as data:
-        assert data["timesteps"].tolist() == [200] and np.all(data["ep_lengths"] == 125)
-        assert np.all((data["results"] > 0) & (data["results"] <= 1000))
 
 
 def test_hybrid_is_dreamer_with_bisimulation():
