@@ -10,6 +10,7 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.save_util import load_from_zip_file
@@ -26,7 +27,7 @@ from sb3_dbd.checks import check_finite_losses, check_ranges
 from sb3_dbd.losses import kl_loss, lambda_return, return_range, symexp, symlog
 from sb3_dbd.persistence import CrashSafeSaving
 from sb3_dbd.policies import Actor, CnnPolicy, DBDPolicy, MlpPolicy, MultiInputPolicy
-from sb3_dbd.progress import update_steps
+from sb3_dbd.progress import ProgressBarCallback, update_steps
 from sb3_dbd.removed_options import migrate_saved_options, migrate_saved_parameters
 from sb3_dbd.type_aliases import LatentState, RSSMState, SequenceReplayBufferSamples
 from sb3_dbd.world_model import WorldModel
@@ -557,6 +558,13 @@ class DBD(CrashSafeSaving, OffPolicyAlgorithm):
             self._last_latent = None
             self.replay_buffer.start_new_episodes()
         return result
+
+    def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
+        """SB3's, with the env-step bar of :class:`sb3_dbd.progress.ProgressBarCallback` (time left at the average rate)."""
+        if progress_bar:
+            callback = [*(callback if isinstance(callback, list) else [] if callback is None else [callback])]
+            callback.append(ProgressBarCallback())
+        return super()._init_callback(callback, progress_bar=False)
 
     def _sample_action(self, learning_starts: int, action_noise=None, n_envs: int = 1) -> tuple[np.ndarray, np.ndarray]:
         """

@@ -1,20 +1,72 @@
-"""Progress of the update phase: the gradient steps that one ``train()`` call runs after a round of env steps.
+"""Progress of training: the env-step bar and the update phase.
 
 SB3's progress bar counts env steps, so it reaches 100 % before the last round of gradient steps and stands still
 while any round runs. :func:`update_steps` shows that phase: a second bar over its gradient steps when ``learn()`` was
-called with ``progress_bar=True``, and a line when it starts and ends at ``verbose >= 1``.
+called with ``progress_bar=True``, and a line when it starts and ends at ``verbose >= 1``. The env-step bar
+(:class:`ProgressBarCallback`) gives the time left at the run's average rate, update phases included, rather than
+rich's rate over the last seconds, which swings between a round of env steps and a round of updates.
 """
 
 from __future__ import annotations
 
 import contextlib
+import datetime
 import time
 from collections.abc import Iterator
 
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    ProgressColumn,
+    Task,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
+from rich.text import Text
+from stable_baselines3.common import callbacks
 from stable_baselines3.common.base_class import BaseAlgorithm
+from tqdm.rich import tqdm
 
-__all__ = ["update_steps"]
+__all__ = ["AverageTimeRemainingColumn", "ProgressBarCallback", "average_time_remaining", "update_steps"]
+
+
+def average_time_remaining(elapsed: float, completed: float, total: float) -> float | None:
+    """
+    Seconds left if the rest runs at the average rate so far: ``elapsed · (total − completed) / completed``.
+
+    :return: The seconds, or ``None`` before anything is completed.
+    """
+    if completed <= 0 or elapsed <= 0:
+        return None
+    return elapsed * max(total - completed, 0.0) / completed
+
+
+class AverageTimeRemainingColumn(ProgressColumn):
+    """A rich column: the time left at the task's average rate since it started (:func:`average_time_remaining`)."""
+
+    def render(self, task: Task) -> Text:
+        seconds = None if task.total is None else average_time_remaining(task.elapsed or 0.0, task.completed, task.total)
+        text = "-:--:--" if seconds is None else str(datetime.timedelta(seconds=round(seconds)))
+        return Text(text, style="progress.remaining")
+
+
+class ProgressBarCallback(callbacks.ProgressBarCallback):
+    """SB3's env-step bar, with the time left at the run's average rate (:class:`AverageTimeRemainingColumn`)."""
+
+    def _on_training_start(self) -> None:
+        columns = (
+            "[progress.percentage]{task.percentage:>4.0f}%",
+            BarColumn(bar_width=None),
+            MofNCompleteColumn(),
+            "[",
+            TimeElapsedColumn(),
+            "<",
+            AverageTimeRemainingColumn(),
+            "]",
+        )
+        self.pbar = tqdm(total=self.locals["total_timesteps"] - self.model.num_timesteps, progress=columns)
 
 
 def update_steps(model: BaseAlgorithm, gradient_steps: int, show_bar: bool = False) -> Iterator[int]:

@@ -4,10 +4,12 @@ import re
 import pytest
 import rich
 from rich.console import Console
+from rich.progress import Task, TaskID
+from stable_baselines3.common import callbacks
 
 from conftest import TINY_ALGO_KWARGS
 from sb3_dbd import DBD
-from sb3_dbd.progress import update_steps
+from sb3_dbd.progress import AverageTimeRemainingColumn, ProgressBarCallback, average_time_remaining, update_steps
 
 
 @pytest.fixture
@@ -67,3 +69,35 @@ def test_one_step_phase_reads_in_the_singular(capsys):
     capsys.readouterr()
     list(update_steps(dbd, 1))
     assert capsys.readouterr().out.splitlines()[0] == "Update phase at step 0: 1 gradient step"
+
+
+def test_average_time_remaining_is_the_average_rate_so_far():
+    assert average_time_remaining(100.0, 250, 1000) == pytest.approx(300.0)  # 2.5 steps/s, 750 steps left
+    assert average_time_remaining(40.0, 1000, 1000) == 0.0
+    assert average_time_remaining(40.0, 1200, 1000) == 0.0  # never negative
+    assert average_time_remaining(0.0, 0, 1000) is None  # nothing done yet: no estimate
+
+
+def test_time_left_counts_the_update_phases_at_the_average_rate():
+    # 100 env steps in 10 s, then a 50 s update phase with no env step: the rate so far is 100 / 60 s.
+    before = average_time_remaining(10.0, 100, 400)
+    during = average_time_remaining(60.0, 100, 400)
+    after = average_time_remaining(70.0, 200, 400)
+    assert (before, during, after) == pytest.approx((30.0, 180.0, 70.0))
+    assert AverageTimeRemainingColumn().render(_task(elapsed=100.0, completed=250, total=1000)).plain == "0:05:00"
+    assert AverageTimeRemainingColumn().render(_task(elapsed=0.0, completed=0, total=1000)).plain == "-:--:--"
+
+
+def test_learn_shows_the_bar_with_the_average_rate_time_left(terminal):
+    dbd = model()
+    callback = dbd._init_callback(None, progress_bar=True)
+    bars = [c for c in callback.callbacks if isinstance(c, callbacks.ProgressBarCallback)]
+    assert [type(bar) for bar in bars] == [ProgressBarCallback]  # ours replaces SB3's, not beside it
+    dbd.learn(100, progress_bar=True)
+    assert "100/100" in terminal.getvalue()
+
+
+def _task(elapsed: float, completed: float, total: float) -> Task:
+    task = Task(TaskID(0), "env steps", total=total, completed=completed, _get_time=lambda: elapsed)
+    task.start_time = 0.0
+    return task

@@ -59,7 +59,7 @@ def run(words: list[str], cwd: Path, timeout: int = 300) -> subprocess.Completed
 
 def run_here(words: list[str], cwd: Path, monkeypatch, capsys) -> str:
     """
-    Run a ``python -m sb3_dbd.zoo ...`` or ``python scripts/NAME.py ...`` README command in this process (what its
+    Run a ``python -m sb3_dbd.zoo ...`` or ``python scripts/<name>.py ...`` README command in this process (what its
     ``__main__`` runs, with ``sys.argv`` set as the shell would; it saves starting an interpreter per command).
 
     :return: What it printed.

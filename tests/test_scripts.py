@@ -21,14 +21,14 @@ COMMANDS = sorted(p.name for p in SCRIPTS.iterdir() if p.suffix in {".py", ".sh"
 KINDS = {"user-facing", "diagnostic", "benchmark", "shared module"}
 
 
-def run(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+def run(*args: str, timeout: float = 300, cwd: Path = REPO) -> subprocess.CompletedProcess:
     """Run ``args`` from the repository root, with this interpreter first on ``PATH`` and the repository importable."""
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH")]))
     env["PATH"] = os.pathsep.join([str(Path(sys.executable).parent), env.get("PATH", "")])
     env.setdefault("MUJOCO_GL", "egl")
     env["OMP_NUM_THREADS"] = "1"  # one torch thread unless a script's --threads says otherwise: tests share the cores
-    return subprocess.run(args, cwd=REPO, env=env, capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(args, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
 
 
 def run_script(name: str, *args: str) -> str:
@@ -174,10 +174,13 @@ def test_record_env_writes_the_side_by_side_video_and_still(tmp_path):
     assert np.asarray(Image.open(still)).shape == (2 * 48, 3 * 48, 3)
 
 
-def test_record_env_asks_for_an_output():
-    result = run(sys.executable, str(SCRIPTS / "record_env.py"), "--steps", "3")
-    assert result.returncode == 2
-    assert "give --out and/or --png" in result.stderr
+def test_record_env_with_only_png_writes_no_video(tmp_path):
+    still = tmp_path / "still.png"
+    args = ("--steps", "2", "--size", "48", "--render-size", "48", "--png", str(still))
+    result = run(sys.executable, str(SCRIPTS / "record_env.py"), *args, cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert still.stat().st_size > 0
+    assert not (tmp_path / "videos").exists()  # the default video is written only when neither output is given
 
 
 @pytest.mark.skipif(th.cuda.is_available(), reason="on a CUDA machine the script runs its full benchmarks")
