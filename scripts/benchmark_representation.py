@@ -60,6 +60,14 @@ PAPER_EQ3: dict[str, Any] = dict(
     kl_free_nats=3.0,
     kl_balance=0.5,
 )
+#: The metric on the posterior mean, the prior trained by an unclamped, balanced KL (no free nats, DreamerV2's
+#: α = 0.8), at DBC's weight scaled down to 0.05: the setting that learns Pendulum (zoo_configs/dbd_cpu.yml).
+MEAN_LATENT: dict[str, Any] = dict(bisim_latent="mean", bisim_coef=0.05, kl_free_nats=0.0, kl_balance=0.8)
+#: DBC's released form on the posterior mean: ``|Δr| + γ·W2`` (reward scale 1/(1 − γ) = 100), each state's next state
+#: under its own stored action, DBC's weight 0.5.
+DBC_RELEASED: dict[str, Any] = dict(
+    bisim_latent="mean", bisim_reward_scale=100.0, bisim_pairing="own_action", bisim_coef=0.5, gamma=0.99
+)
 #: name -> (algorithm class, keyword arguments); every other argument is the class default at run time.
 MODELS: dict[str, tuple[type[DBD], dict[str, Any]]] = {
     "dreamer": (Dreamer, {}),  # reconstruction, no bisimulation
@@ -67,6 +75,9 @@ MODELS: dict[str, tuple[type[DBD], dict[str, Any]]] = {
     "dbd-paper": (DBD, PAPER_EQ3),
     "hybrid": (Dreamer, {"bisim_coef": 0.5}),  # reconstruction plus DBD's default bisimulation term
     "reward-only": (DBD, {"bisim_coef": 0.0}),  # decoder-free, no bisimulation
+    # Candidates for DBD's default formulation:
+    "dbd-mean": (DBD, MEAN_LATENT),
+    "dbd-dbc": (DBD, DBC_RELEASED),
 }
 #: Metrics in the README table and the bar figure, with the direction that is better.
 TABLE_METRICS = {

@@ -59,7 +59,7 @@ def test_quick_run_writes_results_table_and_figures(bench, tmp_path, monkeypatch
 
 
 def test_model_table(bench, tmp_path):
-    assert list(bench.MODELS) == ["dreamer", "dbd", "dbd-paper", "hybrid", "reward-only"]
+    assert list(bench.MODELS) == ["dreamer", "dbd", "dbd-paper", "hybrid", "reward-only", "dbd-mean", "dbd-dbc"]
     args = bench.parse_args(["--quick", "--out", str(tmp_path)])
     env = bench.make_env(ENV, args)
     models = {name: bench.make_model(name, env, args, seed=0) for name in bench.MODELS}
@@ -74,6 +74,11 @@ def test_model_table(bench, tmp_path):
     assert models["dreamer"].bisim_coef == 0 and models["dreamer"].world_model.decoder is not None
     assert models["hybrid"].bisim_coef > 0 and models["hybrid"].world_model.decoder is not None
     assert models["reward-only"].bisim_coef == 0 and models["reward-only"].world_model.decoder is None
+    mean = models["dbd-mean"]
+    assert (mean.bisim_latent, mean.bisim_coef, mean.kl_free_nats, mean.kl_balance) == ("mean", 0.05, 0.0, 0.8)
+    dbc = models["dbd-dbc"]
+    assert (dbc.bisim_latent, dbc.bisim_reward_scale, dbc.bisim_pairing, dbc.bisim_coef) == ("mean", 100.0, "own_action", 0.5)
+    assert mean.world_model.decoder is None and dbc.world_model.decoder is None
     for model in models.values():
         assert model.batch_size == bench.QUICK["batch_size"] and model.sequence_length == bench.QUICK["sequence_length"]
         assert model.policy.deter_size == bench.QUICK["deter_size"]
