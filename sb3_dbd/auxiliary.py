@@ -12,10 +12,10 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
-import numpy as np
 import torch as th
 from torch import nn
 
+from sb3_dbd.checks import is_finite_number, is_integer
 from sb3_dbd.losses import self_prediction_loss, shift_left
 from sb3_dbd.torch_layers import build_mlp
 from sb3_dbd.type_aliases import RSSMState, SequenceReplayBufferSamples
@@ -77,7 +77,7 @@ class AuxiliaryLoss(nn.Module):
         :param sequence_length: Length of the training windows (``None``: not known here).
         """
         coef = params.get("coef", 1.0)
-        if isinstance(coef, bool) or not isinstance(coef, int | float | np.number) or not 0 <= coef < np.inf:
+        if not (is_finite_number(coef) and coef >= 0):
             raise ValueError(f"auxiliary_losses[{cls.name!r}]['coef'] must be a finite number >= 0, got {coef!r}")
 
     def loss(
@@ -137,7 +137,7 @@ class SelfPrediction(AuxiliaryLoss):
     def check(cls, params: dict[str, Any], sequence_length: int | None) -> None:
         super().check(params, sequence_length)
         horizon = params["horizon"]
-        if isinstance(horizon, bool) or not isinstance(horizon, int | np.integer) or horizon < 1:
+        if not (is_integer(horizon) and horizon >= 1):
             raise ValueError(f"auxiliary_losses['self_prediction']['horizon'] must be an integer >= 1, got {horizon!r}")
         if sequence_length is not None and horizon >= sequence_length:
             raise ValueError(
