@@ -89,14 +89,15 @@ class DBD(CrashSafeSaving, OffPolicyAlgorithm):
     :param bisim_coef: Weight of the bisimulation loss (0.5, DBC's weight; 0: no bisimulation term).
     :param reconstruction_coef: Weight of the observation reconstruction loss (0: no decoder is built; 1 in the
         Dreamer baseline; both non-zero gives the hybrid).
-    :param bisim_pairing: ``"same_action"`` (default, the paper: the partner's next state is predicted under the
-        row's own action) or ``"own_action"`` (DBC's released code: each state under its own stored action).
+    :param bisim_pairing: ``"own_action"`` (default, DBC's released code: each state with its own stored action,
+        reward and next state) or ``"same_action"`` (the paper: the partner's next state and reward are predicted under
+        the row's action).
     :param bisim_gamma: Discount ``c_T`` of the bisimulation metric ``(1 − c_T)·k·|Δr| + c_T·W2`` (None: ``gamma``, as
         the paper; a separate value as in Kemertas & Aumentado-Armstrong 2021).
-    :param bisim_reward_scale: Factor ``k`` on the rewards in that metric (1.0: the paper; ``1/(1 − c_T)`` gives
-        DBC's released ``|Δr| + c_T·W2``).
-    :param bisim_latent: Latent the bisimulation loss regularises: ``"sample"`` (default, the paper's posterior
-        sample) or ``"mean"`` (the posterior mean).
+    :param bisim_reward_scale: Factor ``k`` on the rewards in that metric (100: ``1/(1 − c_T)`` gives DBC's released
+        ``|Δr| + c_T·W2``; the paper's eq. 3 is ``k = 1``).
+    :param bisim_latent: Latent the bisimulation loss regularises: ``"mean"`` (default, the posterior mean) or
+        ``"sample"`` (the paper's reparameterised posterior sample).
     :param auxiliary_losses: Auxiliary world-model losses beside the paper's, ``{name: {parameter: value}}``, e.g.
         ``{"self_prediction": {"horizon": 5}}`` (None: none; :mod:`sb3_dbd.auxiliary`). Each is logged as
         ``train/<name>_loss``.
@@ -122,7 +123,7 @@ class DBD(CrashSafeSaving, OffPolicyAlgorithm):
     :param replay_buffer_kwargs: Extra replay buffer keyword arguments.
     :param policy_kwargs: Architecture, Dreamer v1's by default: ``deter_size`` (200), ``stoch_size`` (30),
         ``rssm_hidden_size`` (200), ``hidden_size`` (400), ``cnn_depth`` (32), ``activation_fn`` (ELU), ``net_arch``,
-        ``use_continuation`` (:class:`DBDPolicy`).
+        ``use_continuation`` (False, as Dreamer v1 on DMC, which has no terminal states; :class:`DBDPolicy`).
     :param stats_window_size: Window size for the rollout logging averages (100).
     :param tensorboard_log: TensorBoard log directory (None: no logging).
     :param verbose: 0 none, 1 info, 2 debug.
@@ -165,10 +166,10 @@ class DBD(CrashSafeSaving, OffPolicyAlgorithm):
         reward_coef: float = 1.0,
         bisim_coef: float = 0.5,
         reconstruction_coef: float = 0.0,
-        bisim_pairing: str = "same_action",
+        bisim_pairing: str = "own_action",
         bisim_gamma: float | None = None,
-        bisim_reward_scale: float = 1.0,
-        bisim_latent: str = "sample",
+        bisim_reward_scale: float = 100.0,
+        bisim_latent: str = "mean",
         auxiliary_losses: dict[str, dict[str, Any]] | None = None,
         actor_entropy_coef: float = 0.0,
         normalize_returns: bool = False,
@@ -204,7 +205,8 @@ class DBD(CrashSafeSaving, OffPolicyAlgorithm):
             gradient_steps=gradient_steps,
             replay_buffer_class=replay_buffer_class,
             replay_buffer_kwargs=replay_buffer_kwargs,
-            policy_kwargs=policy_kwargs,
+            # Stated, so that a saved model says it: models saved before this default had a continuation head.
+            policy_kwargs={"use_continuation": False, **(policy_kwargs or {})},
             stats_window_size=stats_window_size,
             tensorboard_log=tensorboard_log,
             verbose=verbose,
@@ -248,6 +250,7 @@ class DBD(CrashSafeSaving, OffPolicyAlgorithm):
         self.keep_freed_memory = keep_freed_memory
         self._last_latent: LatentState | None = None
         self._waiting_for_window = False
+        self._warned_termination = False
         if _init_setup_model:
             self._setup_model()
 
@@ -380,6 +383,7 @@ class DBD(CrashSafeSaving, OffPolicyAlgorithm):
             losses["bisim_loss"] = bisimulation_term(
                 self.world_model.rssm, posterior, prior_mean, prior_std, batch, gamma,
                 pairing=self.bisim_pairing, latent=self.bisim_latent, reward_scale=self.bisim_reward_scale,
+                reward_head=self.world_model.reward,
             )  # fmt: skip
         if self.world_model.decoder is not None:
             losses["reconstruction_loss"] = self.world_model.reconstruction_loss(features, observations)
@@ -467,7 +471,9 @@ class DBD(CrashSafeSaving, OffPolicyAlgorithm):
 
         :param batch: ``B`` windows of length ``T``.
         :return: ``(metrics, posterior)``: the detached losses (``world_model_loss`` is the weighted sum),
-            ``model_grad_norm`` and ``latent_l1_norm``, and the posterior states ``(B, T, ·)`` (not detached).
+            ``model_grad_norm``, ``latent_l1_norm`` (mean L1 norm of the posterior samples) and
+            ``latent_mean_spread`` (mean L1 distance of the posterior means from their batch average: a collapse of the
+            means shows here, below the samples' noise), and the posterior states ``(B, T, ·)`` (not detached).
         """
         with self._autocast():
             losses, posterior = self._world_model_losses(batch)
@@ -476,7 +482,12 @@ class DBD(CrashSafeSaving, OffPolicyAlgorithm):
         model_grad_norm = self._step(self.world_model.optimizer, self.world_model, losses["world_model_loss"])
         self.world_model.optimizer.step()
         metrics = {name: loss.detach() for name, loss in losses.items() if not name.endswith("_clamped")}
-        metrics.update(model_grad_norm=model_grad_norm, latent_l1_norm=posterior.stoch.detach().abs().sum(-1).mean())
+        means = posterior.mean.detach().flatten(0, -2)
+        metrics.update(
+            model_grad_norm=model_grad_norm,
+            latent_l1_norm=posterior.stoch.detach().abs().sum(-1).mean(),
+            latent_mean_spread=(means - means.mean(0)).abs().sum(-1).mean(),
+        )
         return metrics, posterior
 
     def _behavior_step(self, posterior: RSSMState) -> dict[str, th.Tensor]:
@@ -588,8 +599,21 @@ class DBD(CrashSafeSaving, OffPolicyAlgorithm):
 
     def _store_transition(self, replay_buffer, buffer_action, new_obs, reward, dones, infos) -> None:
         super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
+        if not self._warned_termination and self.world_model.continuation_head is None:
+            self._warn_if_terminated(dones, infos)
         # new_obs of a finished env is already the first observation of its next episode.
         self._last_episode_starts = np.asarray(dones, dtype=bool).copy()
+
+    def _warn_if_terminated(self, dones: np.ndarray, infos: list[dict[str, Any]]) -> None:
+        """One warning when an episode terminates (not a time limit) and the world model cannot predict it."""
+        if any(done and not info.get("TimeLimit.truncated", False) for done, info in zip(dones, infos, strict=True)):
+            self._warned_termination = True
+            warnings.warn(
+                f"An episode of the env terminated (step {self.num_timesteps}), but the world model has no continuation "
+                "head, so imagination treats every state as non-terminal. For envs that terminate, pass "
+                "policy_kwargs=dict(use_continuation=True).",
+                stacklevel=2,
+            )
 
     def learn(
         self: SelfDBD,
@@ -620,6 +644,7 @@ class DBD(CrashSafeSaving, OffPolicyAlgorithm):
             "critic_target",
             "_last_latent",
             "_waiting_for_window",
+            "_warned_termination",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:

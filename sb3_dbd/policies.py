@@ -109,7 +109,8 @@ class DBDPolicy(BasePolicy):
     :param hidden_size: Width of the reward/value/actor MLPs (400).
     :param cnn_depth: Channels of the first convolution of the image encoder/decoder (32).
     :param use_decoder: Build an observation decoder (Dreamer baseline and hybrid).
-    :param use_continuation: Build a continuation head (episodes that terminate).
+    :param use_continuation: Build a continuation head, for envs whose episodes terminate (False: Dreamer v1 on DMC,
+        which has no terminal states).
     :param auxiliary_losses: Auxiliary world-model losses to build with their heads, ``{name: {parameter: value}}``
         (:mod:`sb3_dbd.auxiliary`; DBD's ``auxiliary_losses``).
     :param actor_learning_rate: Learning rate of the actor (8e-5).
@@ -140,7 +141,7 @@ class DBDPolicy(BasePolicy):
         hidden_size: int = 400,
         cnn_depth: int = 32,
         use_decoder: bool = False,
-        use_continuation: bool = True,
+        use_continuation: bool = False,
         auxiliary_losses: dict[str, dict[str, Any]] | None = None,
         actor_learning_rate: float = 8e-5,
         critic_learning_rate: float = 8e-5,

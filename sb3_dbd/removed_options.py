@@ -3,7 +3,7 @@
 The reasons and figures of each removal are recorded in docs/lab/2026-12-18-lean-api.md. A saved model whose removed
 options are all at their "off" value loads as before; one that used a removed option is refused with a ``ValueError``
 naming it. ``self_prediction_horizon`` / ``self_prediction_coef`` moved into ``auxiliary_losses`` and are migrated,
-head included.
+head included. A model saved when ``use_continuation`` defaulted to True keeps its continuation head.
 """
 
 from typing import Any
@@ -28,11 +28,16 @@ _NEW_HEAD = "world_model.auxiliary.self_prediction.head."
 def migrate_saved_options(attributes: dict[str, Any]) -> None:
     """
     Bring the attributes of a model saved by an earlier version up to date, in place: drop the removed options left
-    off, move ``self_prediction_horizon`` / ``self_prediction_coef`` into ``auxiliary_losses``.
+    off, keep the continuation head of a model saved when it was built by default, move ``self_prediction_horizon`` /
+    ``self_prediction_coef`` into ``auxiliary_losses``.
 
     :param attributes: The algorithm's ``__dict__`` after SB3's ``load`` has filled it from the file.
     :raises ValueError: If the model used a removed option, naming it and what to do.
     """
+    policy_kwargs = attributes.get("policy_kwargs")
+    if isinstance(policy_kwargs, dict) and "use_continuation" not in policy_kwargs:
+        # Saved when the continuation head was built by default.
+        attributes["policy_kwargs"] = {**policy_kwargs, "use_continuation": True}
     horizon = attributes.pop("self_prediction_horizon", 0)
     coef = attributes.pop("self_prediction_coef", 1.0)
     if horizon:

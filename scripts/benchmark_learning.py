@@ -6,6 +6,8 @@
   held-out ``-video-test-`` distractors, next to a uniformly random policy measured in the same run (``--algos
   random``; ``--algos zero`` is the policy that always takes the centre action: on cartpole-balance the pole starts
   upright, and a cart that does not move keeps it up longer than random pushes do).
+- ``cartpole-swingup``: the paper's task, ``sb3_dbd/cartpole-swingup-video-train-v0``, evaluated on the held-out
+  ``-video-test-`` distractors (run it with a ``--zoo-config`` block and ``--env-kwargs "{'action_repeat': 8}"``).
 - ``cartpole-balance-clean``: the same on the clean scene (``sb3_dbd/cartpole-balance-v0``, no distractors).
 - ``cartpole-balance-state``: the same task and agent sizes on dm_control's state vector (cart position, pole angle
   cosine and sine, velocities: shimmy's ``dm_control/cartpole-balance-v0``, flattened) with ``MlpPolicy``, at the
@@ -161,6 +163,11 @@ TASKS = {
         CARTPOLE_PIXELS,
         train_env="sb3_dbd/cartpole-balance-video-train-v0",
         eval_env="sb3_dbd/cartpole-balance-video-test-v0",
+    ),
+    "cartpole-swingup": dict(
+        CARTPOLE_PIXELS,
+        train_env="sb3_dbd/cartpole-swingup-video-train-v0",
+        eval_env="sb3_dbd/cartpole-swingup-video-test-v0",
     ),
     "cartpole-balance-clean": dict(
         CARTPOLE_PIXELS, train_env="sb3_dbd/cartpole-balance-v0", eval_env="sb3_dbd/cartpole-balance-v0"
@@ -357,7 +364,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("task", choices=list(TASKS))
     parser.add_argument("--algos", nargs="+", default=["dbd", "sac"], choices=["dbd", "dreamer", "sac", *BASELINE_POLICIES])
-    parser.add_argument("--steps", type=int, help="agent steps (default: 10k for pendulum, 30k for cartpole-balance)")
+    parser.add_argument("--steps", type=int, help="agent steps (default: 10k for pendulum, 30k for the cartpole tasks)")
     parser.add_argument("--eval-freq", type=int, default=2000)
     parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--seed", type=int, default=0)

@@ -8,7 +8,9 @@ and is scored before and after fitting (:func:`sb3_dbd.representation.evaluate_r
 
 Writes ``OUT/results.json`` (per env and model: mean, std and values over seeds of every metric), ``OUT/README.md``
 (a table per env), ``OUT/<env>-metrics.png`` (bars per metric) and ``OUT/<env>-scatter.png`` (latent L1 distance
-against an on-data bisimulation distance, the first seed, as Figure 2a of the paper).
+against an on-data bisimulation distance, the first seed, as Figure 2a of the paper; its points in
+``OUT/<env>-scatter.npz``). A run merges its envs and models into an earlier ``OUT/results.json`` of the same sizes
+and seeds (``--fresh`` replaces it).
 
 ``--time-steps N`` measures instead: seconds per gradient step of each model, per evaluation and per collected
 entry at the chosen sizes, and prints the estimated time of the full run.
@@ -146,6 +148,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2], help="seeds (dataset, network, sampling)")
     parser.add_argument("--out", type=pathlib.Path, required=True, help="output folder")
     parser.add_argument("--quick", action="store_true", help="tiny networks and datasets (seconds; for the test)")
+    parser.add_argument(
+        "--fresh", action="store_true", help="replace OUT/results.json instead of merging this run's envs and models into it"
+    )
     parser.add_argument("--time-steps", type=int, default=0, help="only time N gradient steps per model and estimate")
     parser.add_argument("--action-repeat", type=int, default=8, help="environment steps per agent step (8)")
     parser.add_argument("--size", type=int, default=64, help="image height and width (64)")
@@ -246,8 +251,10 @@ def summarise(values: list[float]) -> dict[str, Any]:
     return {"mean": float(array.mean()), "std": std, "values": [float(v) for v in array]}
 
 
-def write_readme(path: pathlib.Path, results: dict, config: dict) -> None:
-    lines = ["# Representation benchmark", "", f"Command: `{config['command']}`", ""]
+def write_readme(path: pathlib.Path, results: dict, config: dict, runs: list[dict] | None = None) -> None:
+    commands = [run["command"] for run in (runs or [config])]
+    lines = ["# Representation benchmark", "", "Commands, in order (a later run replaces the models it ran):", ""]
+    lines += [f"    {command}" for command in commands] + [""]
     lines += [
         f"Datasets of {config['train_steps']} entries (fit) and {config['eval_steps']} (scored) at action repeat "
         f"{config['action_repeat']}; {config['gradient_steps']} world-model updates of batch {config['batch_size']} × "
@@ -404,12 +411,65 @@ def main(argv: list[str] | None = None) -> None:
         results[env_id] = {
             name: {key: summarise([run[key] for run in runs]) for key in runs[0]} for name, runs in per_model.items()
         }
-        plot_metrics(args.out / f"{env_id}-metrics.png", env_id, results[env_id])
-        plot_scatter(args.out / f"{env_id}-scatter.png", env_id, scatters)
     config = _config(args, argv)
-    (args.out / "results.json").write_text(json.dumps({"config": config, "results": results}, indent=2))
-    write_readme(args.out / "README.md", results, config)
+    runs = [config]
+    if not args.fresh:
+        results, runs = merge_results(args.out / "results.json", results, config)
+    for env_id in args.env:
+        plot_metrics(args.out / f"{env_id}-metrics.png", env_id, results[env_id])
+        merged = save_scatters(args.out / f"{env_id}-scatter.npz", scatters, fresh=args.fresh)
+        plot_scatter(args.out / f"{env_id}-scatter.png", env_id, merged)
+    (args.out / "results.json").write_text(json.dumps({"config": config, "runs": runs, "results": results}, indent=2))
+    write_readme(args.out / "README.md", results, config, runs)
     print(f"Wrote {args.out / 'results.json'} and {args.out / 'README.md'}")
+
+
+#: Settings that must agree for the results of two runs to sit in one table.
+COMPARABLE = ("train_steps", "eval_steps", "gradient_steps", "batch_size", "sequence_length", "action_repeat", "size", "seeds")
+
+
+def merge_results(path: pathlib.Path, results: dict, config: dict) -> tuple[dict, list[dict]]:
+    """
+    This run's results merged into those of ``path`` (an earlier ``results.json``): its envs and models replace the
+    earlier ones, the rest is kept, models in the order of :data:`MODELS`.
+
+    :return: The merged results and the configs of the runs they come from, this one last.
+    :raises SystemExit: If the earlier run used other sizes or seeds (``--fresh`` starts a new file).
+    """
+    if not path.exists():
+        return results, [config]
+    earlier = json.loads(path.read_text())
+    runs = earlier.get("runs", [earlier["config"]])
+    differing = [key for key in COMPARABLE if runs[-1].get(key) != config.get(key)]
+    if differing:
+        raise SystemExit(
+            f"{path} holds results of a run with other {', '.join(differing)} "
+            f"({', '.join(f'{key}={runs[-1].get(key)!r}' for key in differing)}): merging them into one table would "
+            "compare unlike runs. Pass --fresh to replace the file, or another --out."
+        )
+    merged = earlier["results"]
+    for env_id, models in results.items():
+        combined = {**merged.get(env_id, {}), **models}
+        merged[env_id] = {name: combined[name] for name in sorted(combined, key=_model_order)}
+    return merged, [*runs, config]
+
+
+def _model_order(name: str) -> int:
+    return list(MODELS).index(name) if name in MODELS else len(MODELS)
+
+
+def save_scatters(path: pathlib.Path, scatters: dict[str, tuple[np.ndarray, np.ndarray]], fresh: bool) -> dict:
+    """This run's scatter points merged into those saved at ``path`` (``.npz``), saved back; model -> (latent, bisim)."""
+    merged: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    if path.exists() and not fresh:
+        with np.load(path) as saved:
+            merged = {key.removeprefix("latent/"): (saved[key], saved["bisim/" + key.removeprefix("latent/")])
+                      for key in saved.files if key.startswith("latent/")}  # fmt: skip
+    merged.update(scatters)
+    merged = {name: merged[name] for name in sorted(merged, key=_model_order)}
+    arrays = {f"{kind}/{name}": pair[i] for name, pair in merged.items() for i, kind in enumerate(("latent", "bisim"))}
+    np.savez_compressed(path, **arrays)
+    return merged
 
 
 def _config(args: argparse.Namespace, argv: list[str] | None) -> dict[str, Any]:

@@ -95,6 +95,7 @@ def test_bisim_latent_picks_the_regularised_latent(bisim_latent):
         seed=0,
         bisim_pairing="own_action",
         bisim_latent=bisim_latent,
+        bisim_reward_scale=1.0,
         **TINY_ALGO_KWARGS,
     )
     model.learn(120)

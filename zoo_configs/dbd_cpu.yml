@@ -37,7 +37,9 @@ sb3_dbd/cartpole-swingup-video-train-v0: &dbd-dmc-cpu
   reward_coef: 1.0
   bisim_coef: 0.5                      # weight of the bisimulation loss (DBC: 0.5)
   reconstruction_coef: 0.0             # no decoder
-  bisim_pairing: same_action
+  bisim_latent: mean                   # DBD's default form (docs/algorithm.md): the metric on the posterior mean,
+  bisim_reward_scale: 100.0            # DBC's released |dr| + gamma*W2 (reward scale 1/(1 - gamma)),
+  bisim_pairing: own_action            # each state with its own stored action (DBC's code)
   exploration_noise: 0.3
   max_grad_norm: 100.0
   keep_freed_memory: true             # malloc reuses freed pages: 1.2x faster updates, same values (docs/benchmarks.md)
@@ -69,11 +71,13 @@ sb3_dbd/cartpole-balance-video-train-v0: &dbd-cartpole-balance-cpu
   env_kwargs:
     action_repeat: 8                   # also for rl_zoo3's evaluation, the held-out callback and enjoy
   frame_stack: 3
+  n_timesteps: !!float 2.5e4           # 2e5 frames
   kl_free_nats: 0.0                    # no free nats: the decoder-free posterior carries few nats
   kl_balance: 0.8
   bisim_coef: !!float 2e-5             # 0.05 / 50^2, with the reward term scaled by 50
   bisim_reward_scale: 50.0
   bisim_latent: mean
+  bisim_pairing: same_action           # as measured (the paper's pairing)
   auxiliary_losses:                    # predict the encoder's embeddings 1..5 steps ahead from the prior
     self_prediction: {horizon: 5}
   channels_last: true                  # 1.2-1.4x faster steps on the CPU at this size (docs/benchmarks.md)
@@ -157,5 +161,7 @@ Pendulum-v1:
   kl_balance: 0.8                      # DreamerV2's KL balancing: the prior learns toward the posterior
   bisim_coef: 0.05                     # 0.5 (DBC) held the return near -1000 at 1e4 steps
   bisim_latent: mean                   # the posterior mean: the sample's noise floor made the loss a collapse force
+  bisim_reward_scale: 1.0              # as measured (the paper's scale; DBD's default is 100)
+  bisim_pairing: same_action           # as measured (the paper's pairing; DBD's default is own_action)
   reconstruction_coef: 0.0             # no decoder
   policy_kwargs: "dict(deter_size=64, stoch_size=16, rssm_hidden_size=64, hidden_size=64)"

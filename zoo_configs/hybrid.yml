@@ -26,7 +26,9 @@ sb3_dbd/cartpole-swingup-video-train-v0: &hybrid-dmc
   reward_coef: 1.0
   reconstruction_coef: 1.0
   bisim_coef: 0.5
-  bisim_pairing: same_action
+  bisim_latent: mean                   # DBD's default form (docs/algorithm.md): the metric on the posterior mean,
+  bisim_reward_scale: 100.0            # DBC's released |dr| + gamma*W2 (reward scale 1/(1 - gamma)),
+  bisim_pairing: own_action            # each state with its own stored action (DBC's code)
   exploration_noise: 0.3               # additive Gaussian, no decay
   max_grad_norm: 100.0                 # grad_clip, per optimizer
   # Dreamer v1 sizes (stoch 30, deter 200, RSSM hidden 200, MLP width 400, CNN depth 32); DMC episodes never

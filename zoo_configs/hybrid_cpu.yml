@@ -27,7 +27,9 @@ sb3_dbd/cartpole-swingup-video-train-v0: &hybrid-dmc-cpu
   reward_coef: 1.0
   reconstruction_coef: 1.0
   bisim_coef: 0.5
-  bisim_pairing: same_action
+  bisim_latent: mean                   # DBD's default form (docs/algorithm.md): the metric on the posterior mean,
+  bisim_reward_scale: 100.0            # DBC's released |dr| + gamma*W2 (reward scale 1/(1 - gamma)),
+  bisim_pairing: own_action            # each state with its own stored action (DBC's code)
   exploration_noise: 0.3
   max_grad_norm: 100.0
   keep_freed_memory: true             # malloc reuses freed pages: same values; 1.3x faster at the Dreamer block (docs/benchmarks.md)
