@@ -1,3 +1,5 @@
+import warnings
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -159,6 +161,43 @@ def test_sac_style_net_arch_and_continuation_switch():
     dict_arch = {**TINY_POLICY_KWARGS, "net_arch": dict(pi=[8, 8], qf=[12])}
     model = DBD("MlpPolicy", "Pendulum-v1", **{**TINY_ALGO_KWARGS, "policy_kwargs": dict_arch})
     assert [m.out_features for m in model.critic if isinstance(m, th.nn.Linear)] == [12, 1]
+
+
+class TerminatingEnv(gym.Env):
+    """A vector env whose episodes terminate (not a time limit) after 5 steps."""
+
+    observation_space = gym.spaces.Box(-1.0, 1.0, (3,), np.float32)
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return np.zeros(3, np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        return np.full(3, self.t / 5, np.float32), 1.0, self.t == 5, False, {}
+
+
+def test_no_continuation_head_by_default_as_dreamer_v1_on_dmc(recwarn):
+    model = DBD("MlpPolicy", "Pendulum-v1", **TINY_ALGO_KWARGS)
+    assert model.world_model.continuation_head is None and model.policy_kwargs["use_continuation"] is False
+    model.learn(250)  # Pendulum's episodes end at its time limit (200 steps): truncation, no warning
+    assert "continuation_loss" not in model.logger.name_to_value
+    assert not [w for w in recwarn if "continuation head" in str(w.message)]
+
+
+def test_an_env_that_terminates_without_a_continuation_head_warns_once():
+    model = DBD("MlpPolicy", TerminatingEnv(), **TINY_ALGO_KWARGS)
+    with pytest.warns(UserWarning, match=r"terminated \(step 5\).*use_continuation=True") as record:
+        model.learn(20)
+    assert len([w for w in record if "continuation head" in str(w.message)]) == 1
+    with_head = {**TINY_ALGO_KWARGS, "policy_kwargs": {**TINY_POLICY_KWARGS, "use_continuation": True}}
+    model = DBD("MlpPolicy", TerminatingEnv(), **with_head)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)
+        model.learn(20)
+    assert model.world_model.continuation_head is not None
 
 
 def test_default_hyperparameters_are_dreamer_v1():

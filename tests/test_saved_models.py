@@ -32,6 +32,8 @@ def test_model_saved_before_the_clean_up_predicts_as_before_and_keeps_training(n
     for array, key in zip(state, ("deter", "stoch", "prev_action"), strict=True):
         np.testing.assert_array_equal(array, stored[key])
     assert not any(option in vars(model) for option in (*REMOVED_OPTIONS, "self_prediction_horizon"))
+    # Saved when the continuation head was built by default: it keeps it (and its trained weights).
+    assert model.policy_kwargs["use_continuation"] is True and model.world_model.continuation_head is not None
     assert model._n_updates == 2 and len(model.world_model.optimizer.state_dict()["state"]) > 0
     model.learn(60, reset_num_timesteps=False)
     assert model._n_updates > 2
