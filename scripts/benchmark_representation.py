@@ -30,6 +30,7 @@ import json
 import os
 import pathlib
 import platform
+import subprocess
 import sys
 import time
 from typing import Any
@@ -251,10 +252,13 @@ def summarise(values: list[float]) -> dict[str, Any]:
     return {"mean": float(array.mean()), "std": std, "values": [float(v) for v in array]}
 
 
-def write_readme(path: pathlib.Path, results: dict, config: dict, runs: list[dict] | None = None) -> None:
-    commands = [run["command"] for run in (runs or [config])]
-    lines = ["# Representation benchmark", "", "Commands, in order (a later run replaces the models it ran):", ""]
-    lines += [f"    {command}" for command in commands] + [""]
+def write_readme(
+    path: pathlib.Path, results: dict, config: dict, runs: list[dict] | None = None, provenance: dict | None = None
+) -> None:
+    runs = runs or [config]
+    lines = ["# Representation benchmark", "", "Runs, in order (a later run replaces the models it ran):", ""]
+    lines += [f"{i}. `{run['command']}` (commit {run.get('commit', 'not recorded')})" for i, run in enumerate(runs)]
+    lines.append("")
     lines += [
         f"Datasets of {config['train_steps']} entries (fit) and {config['eval_steps']} (scored) at action repeat "
         f"{config['action_repeat']}; {config['gradient_steps']} world-model updates of batch {config['batch_size']} × "
@@ -262,11 +266,12 @@ def write_readme(path: pathlib.Path, results: dict, config: dict, runs: list[dic
         "",
     ]
     for env_id, models in results.items():
-        lines += [f"## {env_id}", "", "| model | " + " | ".join(TABLE_METRICS) + " |"]
-        lines.append("|---" * (len(TABLE_METRICS) + 1) + "|")
+        lines += [f"## {env_id}", "", "| model | run | " + " | ".join(TABLE_METRICS) + " |"]
+        lines.append("|---" * (len(TABLE_METRICS) + 2) + "|")
         for name, metrics in models.items():
             cells = [f"{metrics[m]['mean']:.3g} ± {metrics[m]['std']:.2g}" for m in TABLE_METRICS]
-            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+            run = (provenance or {}).get(env_id, {}).get(name, len(runs) - 1)
+            lines.append(f"| {name} | {run} | " + " | ".join(cells) + " |")
         better = ", ".join(f"{m}: {d}" for m, d in TABLE_METRICS.items())
         lines += ["", f"Better is: {better}.", "", f"![metrics]({env_id}-metrics.png)", f"![scatter]({env_id}-scatter.png)"]
         lines.append("")
@@ -412,15 +417,16 @@ def main(argv: list[str] | None = None) -> None:
             name: {key: summarise([run[key] for run in runs]) for key in runs[0]} for name, runs in per_model.items()
         }
     config = _config(args, argv)
-    runs = [config]
+    runs, provenance = [config], {env_id: dict.fromkeys(models, 0) for env_id, models in results.items()}
     if not args.fresh:
-        results, runs = merge_results(args.out / "results.json", results, config)
+        results, runs, provenance = merge_results(args.out / "results.json", results, config)
     for env_id in args.env:
         plot_metrics(args.out / f"{env_id}-metrics.png", env_id, results[env_id])
         merged = save_scatters(args.out / f"{env_id}-scatter.npz", scatters, fresh=args.fresh)
         plot_scatter(args.out / f"{env_id}-scatter.png", env_id, merged)
-    (args.out / "results.json").write_text(json.dumps({"config": config, "runs": runs, "results": results}, indent=2))
-    write_readme(args.out / "README.md", results, config, runs)
+    output = {"config": config, "runs": runs, "provenance": provenance, "results": results}
+    (args.out / "results.json").write_text(json.dumps(output, indent=2))
+    write_readme(args.out / "README.md", results, config, runs, provenance)
     print(f"Wrote {args.out / 'results.json'} and {args.out / 'README.md'}")
 
 
@@ -428,18 +434,23 @@ def main(argv: list[str] | None = None) -> None:
 COMPARABLE = ("train_steps", "eval_steps", "gradient_steps", "batch_size", "sequence_length", "action_repeat", "size", "seeds")
 
 
-def merge_results(path: pathlib.Path, results: dict, config: dict) -> tuple[dict, list[dict]]:
+def merge_results(path: pathlib.Path, results: dict, config: dict) -> tuple[dict, list[dict], dict]:
     """
     This run's results merged into those of ``path`` (an earlier ``results.json``): its envs and models replace the
     earlier ones, the rest is kept, models in the order of :data:`MODELS`.
 
-    :return: The merged results and the configs of the runs they come from, this one last.
+    :return: The merged results, the configs of the runs they come from (this one last) and the provenance: env ->
+        model -> index of the run its numbers come from.
     :raises SystemExit: If the earlier run used other sizes or seeds (``--fresh`` starts a new file).
     """
     if not path.exists():
-        return results, [config]
+        return results, [config], {env_id: dict.fromkeys(models, 0) for env_id, models in results.items()}
     earlier = json.loads(path.read_text())
     runs = earlier.get("runs", [earlier["config"]])
+    provenance = earlier.get("provenance", {})
+    for env_id, models in earlier["results"].items():  # files without provenance: the last run of the env
+        last = max((i for i, run in enumerate(runs) if env_id in run.get("env", [])), default=0)
+        provenance[env_id] = {name: provenance.get(env_id, {}).get(name, last) for name in models}
     differing = [key for key in COMPARABLE if runs[-1].get(key) != config.get(key)]
     if differing:
         raise SystemExit(
@@ -451,7 +462,8 @@ def merge_results(path: pathlib.Path, results: dict, config: dict) -> tuple[dict
     for env_id, models in results.items():
         combined = {**merged.get(env_id, {}), **models}
         merged[env_id] = {name: combined[name] for name in sorted(combined, key=_model_order)}
-    return merged, [*runs, config]
+        provenance[env_id] = {name: (len(runs) if name in models else provenance[env_id][name]) for name in merged[env_id]}
+    return merged, [*runs, config], provenance
 
 
 def _model_order(name: str) -> int:
@@ -477,7 +489,21 @@ def _config(args: argparse.Namespace, argv: list[str] | None) -> dict[str, Any]:
     config["models"] = {name: {"class": MODELS[name][0].__name__, **MODELS[name][1]} for name in args.models}
     config["command"] = " ".join(["python", "scripts/benchmark_representation.py", *(sys.argv[1:] if argv is None else argv)])
     config["machine"] = machine()
+    config["commit"] = _commit()
     return config
+
+
+def _commit() -> str:
+    """The repository's commit, with ``+changes`` when the work tree differs from it (``unknown`` outside git)."""
+    root = pathlib.Path(__file__).resolve().parents[1]
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True, check=True)
+        status = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"], cwd=root, capture_output=True, text=True
+        )
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head.stdout.strip() + ("+changes" if status.stdout.strip() else "")
 
 
 if __name__ == "__main__":

@@ -113,3 +113,27 @@ def test_time_steps_estimate(bench, tmp_path, capsys):
         assert timing["estimated_seconds_per_env_median"][kind] >= timing["estimated_seconds_per_env"][kind]
     assert "estimated full run per env" in capsys.readouterr().out
     assert not (tmp_path / "results.json").exists()
+
+
+def test_a_second_run_merges_its_models_with_their_provenance(bench, tmp_path):
+    bench.main(["--quick", "--out", str(tmp_path), "--models", "reward-only", "--seeds", "0"])
+    first = json.loads((tmp_path / "results.json").read_text())["results"][ENV]["reward-only"]
+    bench.main(["--quick", "--out", str(tmp_path), "--models", "dbd", "--seeds", "0"])
+    output = json.loads((tmp_path / "results.json").read_text())
+    assert list(output["results"][ENV]) == ["dbd", "reward-only"]  # the order of MODELS
+    assert output["results"][ENV]["reward-only"] == first
+    assert output["provenance"] == {ENV: {"dbd": 1, "reward-only": 0}}
+    assert [run["models"] for run in output["runs"]] == [
+        {"reward-only": {"class": "DBD", "bisim_coef": 0.0}},
+        {"dbd": {"class": "DBD"}},
+    ]
+    assert all(run["commit"] for run in output["runs"])
+    readme = (tmp_path / "README.md").read_text()
+    assert "0. `python scripts/benchmark_representation.py --quick" in readme and "| dbd | 1 | " in readme
+    with np.load(tmp_path / f"{ENV}-scatter.npz") as scatter:
+        assert sorted(scatter.files) == ["bisim/dbd", "bisim/reward-only", "latent/dbd", "latent/reward-only"]
+    # Runs of other sizes are not mixed into one table; --fresh starts a new file.
+    with pytest.raises(SystemExit, match="other gradient_steps"):
+        bench.main(["--quick", "--out", str(tmp_path), "--models", "dbd", "--seeds", "0", "--gradient-steps", "3"])
+    bench.main(["--quick", "--out", str(tmp_path), "--models", "dbd", "--seeds", "0", "--gradient-steps", "3", "--fresh"])
+    assert list(json.loads((tmp_path / "results.json").read_text())["results"][ENV]) == ["dbd"]
