@@ -13,26 +13,44 @@ Measures, in one run and on one device:
   size, as a speed-up: the variants take turns in ``--rounds`` rounds and the median is reported, so that changes in
   the machine's load hit all of them alike. ``first s`` is the time of the first two steps, which includes compiling.
 
+With ``--baseline naive`` it times instead ``DBD.train()`` (default DBD, float32, updates of one world-model, one
+actor and one critic step) against a straightforward eager Dreamer-v1 update written here (``NaiveDreamer``: the same
+sizes, reward + KL world-model loss, 15 imagined steps and one actor step, no critic), taking turns in one process, at
+Dreamer-v1 size (``dreamer-v1``, batch 50 × 50) and at the quick size (``quick``, batch 16 × 32); it prints the
+median seconds per update of each and their ratio.
+
 Usage::
 
     python scripts/benchmark_train.py                 # both sizes, all variants, CPU (or CUDA when available)
     python scripts/benchmark_train.py --sizes small --steps 10 --rounds 5 --variants float32 bfloat16
+    python scripts/benchmark_train.py --baseline naive --threads 1 --sizes quick dreamer-v1 --steps 2 --rounds 5
 """
 
 import argparse
+import json
+import os
+import platform
+import subprocess
 import time
 from functools import partial
 
 import numpy as np
 import torch as th
 from stable_baselines3.common.envs import FakeImageEnv
+from stable_baselines3.common.logger import Logger
+from torch import nn
+from torch.distributions import Normal, kl_divergence
+from torch.nn import functional as F
 from torch.utils.flop_counter import FlopCounterMode
 
 from benchmark_timing import take_turns
 from sb3_dbd import DBD, Dreamer
+from sb3_dbd.type_aliases import SequenceReplayBufferSamples
 
 SIZES = {
     "dreamer-v1": dict(batch_size=50, sequence_length=50, imagination_horizon=15, policy_kwargs={}),
+    # The quick size of the comparison with the straightforward update: Dreamer-v1 networks, batch 16 × 32.
+    "quick": dict(batch_size=16, sequence_length=32, imagination_horizon=15, policy_kwargs={}),
     "small": dict(
         batch_size=16,
         sequence_length=32,
@@ -76,13 +94,13 @@ def matmul_gflops(device: th.device, dtype: th.dtype = th.float32, n: int = 2048
     return 2 * n**3 * repeats / (time.perf_counter() - start) / 1e9
 
 
-#: Speed options compared with the plain float32 step (the first entry, the baseline).
+#: Speed options compared with the plain float32 step (the first entry, the baseline: contiguous NCHW convolutions).
 VARIANTS = {
-    "float32": {},
+    "float32": dict(channels_last=False),
     "channels_last": dict(channels_last=True),
-    "compile": dict(torch_compile=True),
+    "compile": dict(channels_last=False, torch_compile=True),
     "channels_last+compile": dict(channels_last=True, torch_compile=True),
-    "bfloat16": dict(precision="bfloat16"),
+    "bfloat16": dict(precision="bfloat16", channels_last=False),
     "bfloat16+channels_last": dict(precision="bfloat16", channels_last=True),
     "bfloat16+channels_last+compile": dict(precision="bfloat16", channels_last=True, torch_compile=True),
 }
@@ -132,15 +150,183 @@ def seconds_per_step(model: DBD, steps: int) -> float:
     return (time.perf_counter() - start) / steps
 
 
+# ---------------------------------------------------------------- the straightforward eager update (--baseline naive)
+class NaiveDreamer(nn.Module):
+    """
+    The Dreamer-v1 update as one first writes it in eager PyTorch, decoder-free as DBD is: a 4-conv encoder, an RSSM
+    whose prior and posterior heads run at every step of the loop (``obs_step`` calls ``img_step``, as in
+    ``danijar/dreamer``), a reward head, the reward + KL (free nats) loss, then 15 imagined steps from every posterior
+    state and one actor step on the discounted imagined rewards (no critic: the issue's baseline).
+
+    :param channels: Image channels.
+    :param action_dim: Action dimension.
+    :param depth: Channels of the first convolution (32).
+    :param deter: Width of the GRU state (200).
+    :param stoch: Width of the stochastic state (30).
+    :param hidden: Width of the RSSM's hidden layers (200).
+    :param units: Width of the reward and actor heads (400).
+    """
+
+    def __init__(self, channels: int, action_dim: int, depth=32, deter=200, stoch=30, hidden=200, units=400):
+        super().__init__()
+        layers, last = [], channels
+        for multiplier in (1, 2, 4, 8):
+            layers += [nn.Conv2d(last, multiplier * depth, 4, stride=2), nn.ReLU()]
+            last = multiplier * depth
+        self.encoder = nn.Sequential(*layers, nn.Flatten())
+        embed = 8 * depth * 2 * 2  # 64×64 images: 2×2 after four stride-2 convolutions
+        self.deter, self.stoch = deter, stoch
+        self.img_in = nn.Sequential(nn.Linear(stoch + action_dim, hidden), nn.ELU())
+        self.gru = nn.GRUCell(hidden, deter)
+        self.prior_net = nn.Sequential(nn.Linear(deter, hidden), nn.ELU(), nn.Linear(hidden, 2 * stoch))
+        self.post_net = nn.Sequential(nn.Linear(deter + embed, hidden), nn.ELU(), nn.Linear(hidden, 2 * stoch))
+        feature = deter + stoch
+        self.reward = nn.Sequential(
+            nn.Linear(feature, units), nn.ELU(), nn.Linear(units, units), nn.ELU(), nn.Linear(units, 1)
+        )
+        actor = [nn.Linear(feature, units), nn.ELU()]
+        for _ in range(3):
+            actor += [nn.Linear(units, units), nn.ELU()]
+        self.actor = nn.Sequential(*actor, nn.Linear(units, 2 * action_dim))
+        self.world_model = nn.ModuleList([self.encoder, self.img_in, self.gru, self.prior_net, self.post_net, self.reward])
+        self.model_optimizer = th.optim.Adam(self.world_model.parameters(), lr=6e-4)
+        self.actor_optimizer = th.optim.Adam(self.actor.parameters(), lr=8e-5)
+
+    def gaussian(self, raw: th.Tensor) -> Normal:
+        mean, std = raw.chunk(2, dim=-1)
+        return Normal(mean, F.softplus(std) + 0.1)
+
+    def img_step(self, h: th.Tensor, s: th.Tensor, a: th.Tensor) -> tuple[th.Tensor, Normal]:
+        h = self.gru(self.img_in(th.cat([s, a], -1)), h)
+        return h, self.gaussian(self.prior_net(h))
+
+    def policy(self, features: th.Tensor) -> th.Tensor:
+        mean, std = self.actor(features).chunk(2, dim=-1)
+        return th.tanh(Normal(5 * th.tanh(mean / 5), F.softplus(std + 5.0) + 1e-4).rsample())
+
+    def update(self, batch: SequenceReplayBufferSamples, horizon: int = 15, free_nats: float = 3.0, gamma: float = 0.99):
+        """One world-model step and one actor step on ``batch`` (``B`` windows of length ``T``)."""
+        B, T = batch.rewards.shape
+        images = batch.observations.float() / 255.0 - 0.5
+        embed = self.encoder(images.flatten(0, 1)).view(B, T, -1)
+        h, s = th.zeros(B, self.deter, device=images.device), th.zeros(B, self.stoch, device=images.device)
+        hs, ss, posts, priors = [], [], [], []
+        for t in range(T):
+            keep = (1.0 - batch.is_first[:, t]).unsqueeze(-1)
+            h, prior = self.img_step(h * keep, s * keep, batch.actions[:, t] * keep)
+            post = self.gaussian(self.post_net(th.cat([h, embed[:, t]], -1)))
+            s = post.rsample()
+            hs.append(h), ss.append(s), posts.append(post), priors.append(prior)
+        features = th.cat([th.stack(ss, 1), th.stack(hs, 1)], -1)  # [B, T, stoch + deter]
+        post = Normal(th.stack([p.mean for p in posts], 1), th.stack([p.stddev for p in posts], 1))
+        prior = Normal(th.stack([p.mean for p in priors], 1), th.stack([p.stddev for p in priors], 1))
+        reward_loss = -Normal(self.reward(features).squeeze(-1), 1.0).log_prob(batch.rewards).mean()
+        kl = th.clamp(kl_divergence(post, prior).sum(-1).mean(), min=free_nats)
+        self.model_optimizer.zero_grad()
+        (reward_loss + kl).backward()
+        nn.utils.clip_grad_norm_(self.world_model.parameters(), 100.0)
+        self.model_optimizer.step()
+
+        self.world_model.requires_grad_(False)
+        h, s = th.stack(hs, 1).detach().flatten(0, 1), th.stack(ss, 1).detach().flatten(0, 1)
+        imagined = []
+        for _ in range(horizon):
+            action = self.policy(th.cat([s, h], -1).detach())
+            h, prior = self.img_step(h, s, action)
+            s = prior.rsample()
+            imagined.append(th.cat([s, h], -1))
+        rewards = self.reward(th.stack(imagined)).squeeze(-1)  # [H, N]
+        discounts = gamma ** th.arange(horizon, device=rewards.device).unsqueeze(-1)
+        actor_loss = -(discounts * rewards).sum(0).mean()
+        self.actor_optimizer.zero_grad()
+        actor_loss.backward()
+        nn.utils.clip_grad_norm_(self.actor.parameters(), 100.0)
+        self.actor_optimizer.step()
+        self.world_model.requires_grad_(True)
+        return reward_loss.item(), kl.item(), actor_loss.item()
+
+
+def machine() -> str:
+    """The CPU model and its vector extensions (from ``lscpu``), or the GPU's name."""
+    try:
+        lines = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout.splitlines()
+    except (OSError, subprocess.CalledProcessError):
+        return platform.processor() or platform.machine()
+    fields = dict(line.split(":", 1) for line in lines if ":" in line)
+    flags = fields.get("Flags", "").split()
+    extensions = [f for f in ("avx2", "fma", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile") if f in flags]
+    listed = " ".join(extensions) or "none of avx2/avx512/amx"
+    return f"{fields.get('Model name', '?').strip()}, {os.cpu_count()} cores, flags: {listed}"
+
+
+def load_average() -> str:
+    return "load average " + ", ".join(f"{x:.2f}" for x in os.getloadavg())
+
+
+def compare_with_naive(size_name: str, steps: int, rounds: int, device: str, dbd_kwargs: dict) -> None:
+    """Seconds per update of ``DBD.train()`` and of :class:`NaiveDreamer` at ``size_name``, taking turns."""
+    dbd_kwargs = dict(dbd_kwargs)
+    size = dict(SIZES[size_name], policy_kwargs={**SIZES[size_name]["policy_kwargs"], **dbd_kwargs.pop("policy_kwargs", {})})
+    model = filled_model(DBD, size, device, **dbd_kwargs)
+    model.set_logger(Logger(folder=None, output_formats=[]))
+    buffer, batch_size, policy = model.replay_buffer, model.batch_size, model.policy
+    widths = (policy.cnn_depth, policy.deter_size, policy.stoch_size, policy.rssm_hidden_size, policy.hidden_size)
+    naive = NaiveDreamer(3, buffer.action_dim, *widths).to(device)
+    batch = buffer.sample(batch_size)
+    with FlopCounterMode(display=False) as naive_flops:
+        naive.update(batch, horizon=model.imagination_horizon)
+    with FlopCounterMode(display=False) as dbd_flops:
+        model._gradient_step(batch)
+
+    def time_naive() -> float:
+        start = time.perf_counter()
+        for _ in range(steps):
+            naive.update(buffer.sample(batch_size), horizon=model.imagination_horizon)
+        return (time.perf_counter() - start) / steps
+
+    def time_dbd() -> float:
+        start = time.perf_counter()
+        model.train(steps, batch_size)
+        return (time.perf_counter() - start) / steps
+
+    time_naive(), time_dbd()  # warm-up
+    seconds = take_turns({"naive": time_naive, "dbd": time_dbd}, rounds)
+    ratio = seconds["dbd"] / seconds["naive"]
+    shape = f"B{batch_size}xL{model.sequence_length} H{model.imagination_horizon}"
+    gflop = {"naive": naive_flops.get_total_flops() / 1e9, "dbd": dbd_flops.get_total_flops() / 1e9}
+    print(
+        f"{size_name:<11} {shape:<14} {seconds['naive']:>9.3f} {seconds['dbd']:>9.3f} {ratio:>7.2f}x "
+        f"{gflop['naive']:>9.1f} {gflop['dbd']:>9.1f} {gflop['naive'] / seconds['naive']:>8.1f} "
+        f"{gflop['dbd'] / seconds['dbd']:>8.1f}   ({load_average()})",
+        flush=True,
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--sizes", nargs="+", default=list(SIZES), choices=list(SIZES))
+    parser.add_argument(
+        "--sizes", nargs="+", choices=list(SIZES), help="default: all but quick; with --baseline naive: quick dreamer-v1"
+    )
     parser.add_argument("--algos", nargs="+", default=["dbd"], choices=["dbd", "dreamer"])
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument("--steps", type=int, default=3, help="timed gradient steps per variant and round")
     parser.add_argument("--rounds", type=int, default=3, help="rounds in which the variants take turns (median)")
     parser.add_argument("--device", default="cuda" if th.cuda.is_available() else "cpu")
+    parser.add_argument(
+        "--baseline",
+        default="variants",
+        choices=["variants", "naive"],
+        help="variants: each speed option against float32; naive: DBD.train() against the straightforward update",
+    )
+    parser.add_argument("--threads", type=int, default=th.get_num_threads(), help="torch intra-op threads")
+    parser.add_argument("--dbd-kwargs", type=json.loads, default={}, help="DBD options of --baseline naive, as JSON")
     args = parser.parse_args()
+    th.set_num_threads(args.threads)
+    if args.sizes is None:
+        args.sizes = ["quick", "dreamer-v1"] if args.baseline == "naive" else [s for s in SIZES if s != "quick"]
+    if args.baseline == "naive":
+        main_naive(args)
+        return
 
     device = th.device(args.device)
     name = th.cuda.get_device_name(device) if device.type == "cuda" else f"CPU, {th.get_num_threads()} threads"
@@ -167,6 +353,24 @@ def main() -> None:
                     f"{achieved:>8.1f} {100 * achieved / peak:>11.1f}%",
                     flush=True,
                 )
+
+
+def main_naive(args: argparse.Namespace) -> None:
+    sizes = [s for s in args.sizes if SIZES[s].get("n_channels", 3) == 3]
+    if not sizes:
+        raise SystemExit("--baseline naive compares on 3-channel images: pass --sizes quick, dreamer-v1 or small")
+    device = th.device(args.device)
+    name = th.cuda.get_device_name(device) if device.type == "cuda" else machine()
+    print(f"device: {name}; {th.get_num_threads()} torch threads; torch {th.__version__}; float32")
+    print(f"DBD options: {args.dbd_kwargs or 'defaults'}; {args.steps} updates per turn, median of {args.rounds} rounds")
+    print("ratio = DBD.train() s/update / NaiveDreamer s/update (lower is better; the issue asks <= 0.8x)")
+    print("GFLOP: per update (torch.utils.flop_counter); GFLOP/s: achieved")
+    print(
+        f"{'size':<11} {'shape':<14} {'naive s':>9} {'DBD s':>9} {'ratio':>8} {'naive GF':>9} {'DBD GF':>9} "
+        f"{'naive/s':>8} {'DBD/s':>8}"
+    )
+    for size_name in sizes:
+        compare_with_naive(size_name, args.steps, args.rounds, args.device, args.dbd_kwargs)
 
 
 if __name__ == "__main__":
