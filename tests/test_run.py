@@ -299,12 +299,13 @@ def test_actor_loss_trains_the_actor_through_a_frozen_world_model():
     behavior = model._behavior_losses(posterior)
     for module in (model.world_model, model.actor, model.critic):
         module.zero_grad(set_to_none=True)
-    behavior["actor_loss"].backward()
+    # Each loss's gradient for its own network (DBD._step): the critic's one pass serves both losses.
+    model._step(model.actor.optimizer, model.actor, behavior["actor_loss"], retain_graph=True)
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in model.actor.parameters())
     assert all(p.grad is None for p in model.world_model.parameters())
     assert all(p.grad is None for p in model.critic.parameters())
     assert all(p.requires_grad for p in model.world_model.parameters())  # unfrozen again afterwards
-    behavior["value_loss"].backward()
+    model._step(model.critic.optimizer, model.critic, behavior["value_loss"])
     assert all(p.grad is not None for p in model.critic.parameters())
     assert all(p.grad is None for p in model.world_model.parameters())
 
