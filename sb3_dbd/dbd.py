@@ -443,11 +443,6 @@ class DBD(CrashSafeSaving, OffPolicyAlgorithm):
             "actor_entropy": entropy.mean().detach(),
         }
 
-    def _value(self, critic: nn.Module, features: th.Tensor) -> th.Tensor:
-        """:return: ``V(features)`` of ``critic`` (symexp of its output with ``symlog_values``), ``features.shape[:-1]``"""
-        output = critic(features).squeeze(-1).float()
-        return symexp(output) if self.symlog_values else output
-
     def _update_return_scale(self, returns: th.Tensor) -> th.Tensor:
         """Update the running 5–95% return range ``S`` with this batch and return ``max(1, S)`` (no gradient)."""
         scale = self.actor.return_scale
