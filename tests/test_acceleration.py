@@ -3,6 +3,7 @@ bfloat16 autocast, channels-last convolutions and torch.compile: same losses and
 reuse of freed memory.
 """
 
+import copy
 import platform
 import subprocess
 import sys
@@ -23,15 +24,19 @@ def image_env():
     return FakeImageEnv(screen_height=64, screen_width=64, n_channels=3, discrete=False)
 
 
-def filled_models(algo=DBD, env_fn=image_env, policy="CnnPolicy", **options):
-    """A float32 reference model and one with ``options``, equal parameters, the same replay buffer."""
+def filled_models(algo=DBD, env_fn=image_env, policy="CnnPolicy", reference_options=None, **options):
+    """
+    A float32 reference model (with ``reference_options``) and one with ``options``, equal parameters and optimizer
+    states (copies, not shared tensors), the same replay buffer.
+    """
     kwargs = dict(TINY_ALGO_KWARGS, reconstruction_coef=1.0, bisim_coef=0.5)
-    reference = algo(policy, env_fn(), seed=0, **kwargs)
+    reference = algo(policy, env_fn(), seed=0, **kwargs, **(reference_options or {}))
     reference.learn(120)  # fills the buffer and makes one train() call
     other = algo(policy, env_fn(), seed=0, **kwargs, **options)
     other.policy.load_state_dict(reference.policy.state_dict())
     for name in ("world_model", "actor", "critic"):
-        getattr(other, name).optimizer.load_state_dict(getattr(reference, name).optimizer.state_dict())
+        state = copy.deepcopy(getattr(reference, name).optimizer.state_dict())
+        getattr(other, name).optimizer.load_state_dict(state)
     other.replay_buffer = reference.replay_buffer
     return reference, other
 
@@ -62,7 +67,7 @@ def assert_same_step(reference, other, loss_rtol, cosine_tol, norm_rtol):
 
 
 def test_channels_last_gives_the_float32_step():
-    reference, fast = filled_models(channels_last=True)
+    reference, fast = filled_models(reference_options=dict(channels_last=False), channels_last=True)
     conv = fast.world_model.encoder.cnn[0].weight
     assert conv.is_contiguous(memory_format=th.channels_last) and not conv.is_contiguous()
     assert_same_step(reference, fast, loss_rtol=1e-4, cosine_tol=1e-5, norm_rtol=2e-3)
