@@ -263,8 +263,11 @@ def load_average() -> str:
     return "load average " + ", ".join(f"{x:.2f}" for x in os.getloadavg())
 
 
-def compare_with_naive(size_name: str, steps: int, rounds: int, device: str, dbd_kwargs: dict) -> None:
-    """Seconds per update of ``DBD.train()`` and of :class:`NaiveDreamer` at ``size_name``, taking turns."""
+def compare_with_naive(size_name: str, steps: int, rounds: int, device: str, dbd_kwargs: dict, describe: bool) -> None:
+    """
+    Seconds per update of ``DBD.train()`` and of :class:`NaiveDreamer` at ``size_name``, taking turns; with
+    ``describe``, first a line of DBD's settings.
+    """
     dbd_kwargs = dict(dbd_kwargs)
     size = dict(SIZES[size_name], policy_kwargs={**SIZES[size_name]["policy_kwargs"], **dbd_kwargs.pop("policy_kwargs", {})})
     model = filled_model(DBD, size, device, **dbd_kwargs)
@@ -272,6 +275,16 @@ def compare_with_naive(size_name: str, steps: int, rounds: int, device: str, dbd
     buffer, batch_size, policy = model.replay_buffer, model.batch_size, model.policy
     widths = (policy.cnn_depth, policy.deter_size, policy.stoch_size, policy.rssm_hidden_size, policy.hidden_size)
     naive = NaiveDreamer(3, buffer.action_dim, *widths).to(device)
+    if describe:
+        settings = ("bisim_pairing", "bisim_latent", "bisim_reward_scale", "precision", "channels_last", "torch_compile")
+        described = ", ".join(f"{name}={getattr(model, name)!r}" for name in settings)
+        print(f"DBD: {described}, continuation head: {model.world_model.continuation_head is not None}")
+        print("GFLOP: per update (torch.utils.flop_counter); GFLOP/s: achieved")
+        print(
+            f"{'size':<11} {'shape':<14} {'naive s':>9} {'DBD s':>9} {'ratio':>8} {'naive GF':>9} {'DBD GF':>9} "
+            f"{'naive/s':>8} {'DBD/s':>8}",
+            flush=True,
+        )
     batch = buffer.sample(batch_size)
     with FlopCounterMode(display=False) as naive_flops:
         naive.update(batch, horizon=model.imagination_horizon)
@@ -364,13 +377,8 @@ def main_naive(args: argparse.Namespace) -> None:
     print(f"device: {name}; {th.get_num_threads()} torch threads; torch {th.__version__}; float32")
     print(f"DBD options: {args.dbd_kwargs or 'defaults'}; {args.steps} updates per turn, median of {args.rounds} rounds")
     print("ratio = DBD.train() s/update / NaiveDreamer s/update (lower is better; the issue asks <= 0.8x)")
-    print("GFLOP: per update (torch.utils.flop_counter); GFLOP/s: achieved")
-    print(
-        f"{'size':<11} {'shape':<14} {'naive s':>9} {'DBD s':>9} {'ratio':>8} {'naive GF':>9} {'DBD GF':>9} "
-        f"{'naive/s':>8} {'DBD/s':>8}"
-    )
-    for size_name in sizes:
-        compare_with_naive(size_name, args.steps, args.rounds, args.device, args.dbd_kwargs)
+    for index, size_name in enumerate(sizes):
+        compare_with_naive(size_name, args.steps, args.rounds, args.device, args.dbd_kwargs, describe=index == 0)
 
 
 if __name__ == "__main__":
