@@ -28,9 +28,9 @@ def compile_update(model: "DBD", mode: str | None = None, **compile_kwargs: Any)
     """
     Compile ``model``'s training update in place: :meth:`~sb3_dbd.world_model.WorldModel.embed`, the whole
     :meth:`~sb3_dbd.world_model.RSSM.observe` and :meth:`~sb3_dbd.world_model.RSSM.imagine` loops, and the
-    ``step`` of the world-model, actor and critic optimizers. Parameters, ``state_dict``, the optimizer states and the
-    random numbers drawn are unchanged, so an update gives the eager values up to floating-point reassociation; acting
-    (:meth:`~sb3_dbd.policies.DBDPolicy.predict`) stays eager.
+    ``step`` of the world-model, actor and critic optimizers. Parameters, ``state_dict`` and the optimizer states are
+    unchanged; with the eager random numbers (below) an update gives the eager values up to floating-point
+    reassociation. Acting (:meth:`~sb3_dbd.policies.DBDPolicy.predict`) stays eager.
 
     :param model: A DBD or Dreamer model whose networks are built.
     :param mode: ``torch.compile`` mode: None (its default), ``"default"``, or ``"reduce-overhead"`` /
@@ -67,5 +67,5 @@ def compile_update(model: "DBD", mode: str | None = None, **compile_kwargs: Any)
     world_model.rssm.imagine = th.compile(world_model.rssm.imagine, **kwargs)  # type: ignore[method-assign]
     for network in (world_model, model.actor, model.critic):
         network.optimizer.step = th.compile(network.optimizer.step, **kwargs)  # type: ignore[method-assign]
-    #: The mode of :func:`compile_update` (None: not compiled); kept off the ``state_dict`` and the saved data.
+    #: The mode of :func:`compile_update` (absent: not compiled); kept off the ``state_dict`` and the saved data.
     world_model.compiled_update_mode = mode or "default"
