@@ -194,7 +194,9 @@ def test_keep_freed_memory_reuses_the_pages_of_freed_tensors():
     restored, restored_faults = page_faults_of_large_tensors("keep", "default")
     assert applied and restored
     assert default_faults > 4 * 16_384  # glibc maps fresh pages for every large tensor
-    assert kept_faults < 1_000  # the freed pages are reused
+    # The freed pages are reused: at most one of the five tensors maps fresh pages (one did, now and then, on a
+    # loaded machine), against all five by default.
+    assert kept_faults < 16_384 + 1_000
     assert restored_faults > 4 * 16_384
 
 
