@@ -11,7 +11,7 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_dbd.type_aliases import SequenceReplayBufferSamples
 
-__all__ = ["SequenceReplayBuffer", "available_memory"]
+__all__ = ["SequenceReplayBuffer", "available_memory", "terminations"]
 
 #: The arrays of the storage, first axis time (one row per entry), second axis env.
 STORAGE = ("observations", "actions", "rewards", "is_first", "is_terminal")
@@ -38,6 +38,16 @@ def available_memory() -> int | None:
     except OSError:
         pass
     return None
+
+
+def terminations(done: np.ndarray, infos: list[dict[str, Any]]) -> np.ndarray:
+    """
+    :param done: Episode ends (terminated or truncated), shape ``(n_envs,)``.
+    :param infos: One info dict per env; ``TimeLimit.truncated`` marks a time-limit end.
+    :return: The ends that are terminations, not time limits, shape ``(n_envs,)``.
+    """
+    timeouts = np.array([info.get("TimeLimit.truncated", False) for info in infos], dtype=bool)
+    return np.asarray(done, dtype=bool) & ~timeouts
 
 
 class SequenceReplayBuffer(ReplayBuffer):
@@ -239,8 +249,7 @@ class SequenceReplayBuffer(ReplayBuffer):
         self.n_steps_added += 1
         if not self._allocated:
             self._allocate(obs)
-        timeouts = np.array([info.get("TimeLimit.truncated", False) for info in infos], dtype=bool)
-        terminal = done & ~timeouts if self.handle_timeout_termination else done
+        terminal = terminations(done, infos) if self.handle_timeout_termination else done
 
         if starting.size:
             zeros = np.zeros((starting.size, self.action_dim), dtype=np.float32)

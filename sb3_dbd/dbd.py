@@ -22,7 +22,7 @@ from torch.nn import functional as F
 from sb3_dbd import memory
 from sb3_dbd.auxiliary import check_auxiliary_losses
 from sb3_dbd.bisimulation import BISIM_LATENTS, BISIM_PAIRINGS, bisimulation_term
-from sb3_dbd.buffers import SequenceReplayBuffer
+from sb3_dbd.buffers import SequenceReplayBuffer, terminations
 from sb3_dbd.checks import check_finite_losses, check_ranges
 from sb3_dbd.losses import kl_loss, lambda_return, return_range, symexp, symlog
 from sb3_dbd.persistence import CrashSafeSaving
@@ -611,7 +611,7 @@ class DBD(CrashSafeSaving, OffPolicyAlgorithm):
 
     def _warn_if_terminated(self, dones: np.ndarray, infos: list[dict[str, Any]]) -> None:
         """One warning when an episode terminates (not a time limit) and the world model cannot predict it."""
-        if any(done and not info.get("TimeLimit.truncated", False) for done, info in zip(dones, infos, strict=True)):
+        if terminations(dones, infos).any():
             self._warned_termination = True
             warnings.warn(
                 f"An episode of the env terminated (step {self.num_timesteps}), but the world model has no continuation "
