@@ -27,9 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import pathlib
-import platform
 import subprocess
 import sys
 import time
@@ -41,6 +39,8 @@ import torch as th
 
 matplotlib.use("Agg")  # figures are only written to files
 from matplotlib.figure import Figure
+
+from benchmark_timing import cpu_description, load_average
 
 from sb3_dbd import DBD, Dreamer
 from sb3_dbd.datasets import PairedDataset, collect_paired, parse_env_id
@@ -304,10 +304,7 @@ def plot_scatter(path: pathlib.Path, env_id: str, scatters: dict[str, tuple[np.n
 
 
 def machine() -> str:
-    return (
-        f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, {th.get_num_threads()} torch threads, "
-        f"load {os.getloadavg()[0]:.2f}"
-    )
+    return f"{cpu_description()}, {th.get_num_threads()} torch threads, {load_average()}"
 
 
 class Clock:

@@ -1,6 +1,10 @@
-"""Timing shared by the ``scripts/benchmark_*.py`` comparisons: medians, with the compared paths taking turns."""
+"""Timing shared by the ``scripts/benchmark_*.py`` comparisons: medians, with the compared paths taking turns, and the
+machine they ran on."""
 
 import argparse
+import os
+import platform
+import subprocess
 import time
 from collections.abc import Callable
 
@@ -49,3 +53,21 @@ def compare_ms(baseline: Callable[[], object], ours: Callable[[], object], repea
     """
     medians = take_turns({"baseline": lambda: median_ms(baseline, repeats), "ours": lambda: median_ms(ours, repeats)}, rounds)
     return medians["baseline"], medians["ours"]
+
+
+def cpu_description() -> str:
+    """The CPU model, its core count and its vector extensions (from ``lscpu``; the platform's name without it)."""
+    try:
+        lines = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout.splitlines()
+    except (OSError, subprocess.CalledProcessError):
+        return f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores"
+    fields = dict(line.split(":", 1) for line in lines if ":" in line)
+    flags = fields.get("Flags", "").split()
+    extensions = [f for f in ("avx2", "fma", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile") if f in flags]
+    listed = " ".join(extensions) or "none of avx2/avx512/amx"
+    return f"{fields.get('Model name', '?').strip()}, {os.cpu_count()} cores, flags: {listed}"
+
+
+def load_average() -> str:
+    """The 1-, 5- and 15-minute load averages, for the line of a figure taken on a shared machine."""
+    return "load average " + ", ".join(f"{x:.2f}" for x in os.getloadavg())

@@ -28,9 +28,6 @@ Usage::
 
 import argparse
 import json
-import os
-import platform
-import subprocess
 import time
 from functools import partial
 
@@ -43,7 +40,7 @@ from torch.distributions import Normal, kl_divergence
 from torch.nn import functional as F
 from torch.utils.flop_counter import FlopCounterMode
 
-from benchmark_timing import take_turns
+from benchmark_timing import cpu_description, load_average, take_turns
 from sb3_dbd import DBD, Dreamer
 from sb3_dbd.type_aliases import SequenceReplayBufferSamples
 
@@ -246,23 +243,6 @@ class NaiveDreamer(nn.Module):
         return reward_loss.item(), kl.item(), actor_loss.item()
 
 
-def machine() -> str:
-    """The CPU model and its vector extensions (from ``lscpu``), or the GPU's name."""
-    try:
-        lines = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout.splitlines()
-    except (OSError, subprocess.CalledProcessError):
-        return platform.processor() or platform.machine()
-    fields = dict(line.split(":", 1) for line in lines if ":" in line)
-    flags = fields.get("Flags", "").split()
-    extensions = [f for f in ("avx2", "fma", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile") if f in flags]
-    listed = " ".join(extensions) or "none of avx2/avx512/amx"
-    return f"{fields.get('Model name', '?').strip()}, {os.cpu_count()} cores, flags: {listed}"
-
-
-def load_average() -> str:
-    return "load average " + ", ".join(f"{x:.2f}" for x in os.getloadavg())
-
-
 def compare_with_naive(size_name: str, steps: int, rounds: int, device: str, dbd_kwargs: dict, describe: bool) -> None:
     """
     Seconds per update of ``DBD.train()`` and of :class:`NaiveDreamer` at ``size_name``, taking turns; with
@@ -373,7 +353,7 @@ def main_naive(args: argparse.Namespace) -> None:
     if not sizes:
         raise SystemExit("--baseline naive compares on 3-channel images: pass --sizes quick, dreamer-v1 or small")
     device = th.device(args.device)
-    name = th.cuda.get_device_name(device) if device.type == "cuda" else machine()
+    name = th.cuda.get_device_name(device) if device.type == "cuda" else cpu_description()
     print(f"device: {name}; {th.get_num_threads()} torch threads; torch {th.__version__}; float32")
     print(f"DBD options: {args.dbd_kwargs or 'defaults'}; {args.steps} updates per turn, median of {args.rounds} rounds")
     print("ratio = DBD.train() s/update / NaiveDreamer s/update (lower is better; the issue asks <= 0.8x)")
