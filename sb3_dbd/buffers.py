@@ -11,7 +11,7 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_dbd.type_aliases import SequenceReplayBufferSamples
 
-__all__ = ["SequenceReplayBuffer", "available_memory", "terminations"]
+__all__ = ["SequenceReplayBuffer", "available_memory", "gather_windows", "terminations"]
 
 #: The arrays of the storage, first axis time (one row per entry), second axis env.
 STORAGE = ("observations", "actions", "rewards", "is_first", "is_terminal")
@@ -331,12 +331,46 @@ class SequenceReplayBuffer(ReplayBuffer):
         self, batch_inds: tuple[np.ndarray, np.ndarray], env: VecNormalize | None = None
     ) -> SequenceReplayBufferSamples:
         time_indices, env_indices = batch_inds
-        observations = self._normalize_obs(self.observations[time_indices, env_indices], env)  # [B, T, *obs_shape]
-        rewards = self._normalize_reward(self.rewards[time_indices, env_indices], env)  # [B, T]
+        if env is None:
+            observations = self._to_device(self.observations, time_indices, env_indices)
+            rewards = self._to_device(self.rewards, time_indices, env_indices)
+        else:  # normalised on the host, then copied
+            observations = self.to_torch(self._normalize_obs(self.observations[time_indices, env_indices], env))
+            rewards = self.to_torch(self._normalize_reward(self.rewards[time_indices, env_indices], env).astype(np.float32))
         return SequenceReplayBufferSamples(
-            observations=th.as_tensor(observations, device=self.device),
-            actions=th.as_tensor(self.actions[time_indices, env_indices], device=self.device),
-            rewards=th.as_tensor(np.asarray(rewards, dtype=np.float32), device=self.device),
-            is_first=th.as_tensor(self.is_first[time_indices, env_indices], device=self.device).float(),
-            is_terminal=th.as_tensor(self.is_terminal[time_indices, env_indices], device=self.device).float(),
+            observations=observations,  # [B, T, *obs_shape]
+            actions=self._to_device(self.actions, time_indices, env_indices),
+            rewards=rewards,  # [B, T]
+            is_first=self._to_device(self.is_first, time_indices, env_indices).float(),
+            is_terminal=self._to_device(self.is_terminal, time_indices, env_indices).float(),
         )
+
+    def _to_device(self, storage: np.ndarray, time_indices: np.ndarray, env_indices: np.ndarray) -> th.Tensor:
+        """
+        The windows ``storage[time_indices, env_indices]`` on the buffer's device. For a CUDA device they are gathered
+        straight into pinned host memory and copied asynchronously (``non_blocking``), so sampling neither waits for
+        the GPU's queued work nor stages the copy through pageable memory.
+        """
+        if self.device.type != "cuda":
+            return th.as_tensor(gather_windows(storage, time_indices, env_indices), device=self.device)
+        shape = (*time_indices.shape, *storage.shape[2:])
+        staging = th.empty(shape, dtype=th.from_numpy(storage[:0]).dtype, pin_memory=True)
+        gather_windows(storage, time_indices, env_indices, out=staging.numpy())
+        # PyTorch's pinned-memory allocator reuses `staging` only once this copy has completed.
+        return staging.to(self.device, non_blocking=True)
+
+
+def gather_windows(
+    storage: np.ndarray, time_indices: np.ndarray, env_indices: np.ndarray, out: np.ndarray | None = None
+) -> np.ndarray:
+    """
+    ``storage[time_indices, env_indices]`` in one pass, written into ``out`` when it is given.
+
+    :param storage: A storage array, shape ``(buffer_size, n_envs, *item_shape)``.
+    :param time_indices: Rows of each window, shape ``(B, T)``.
+    :param env_indices: Stream of each window, shape ``(B, 1)``.
+    :param out: Array of shape ``(B, T, *item_shape)`` and the storage's dtype to write into, or ``None``.
+    :return: The windows, shape ``(B, T, *item_shape)`` (``out`` when given).
+    """
+    rows = storage.reshape(-1, *storage.shape[2:])  # a view: entry (t, e) is row t * n_envs + e
+    return np.take(rows, time_indices * storage.shape[1] + env_indices, axis=0, out=out)

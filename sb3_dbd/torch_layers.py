@@ -12,6 +12,20 @@ from torch.nn import functional as F
 
 __all__ = ["ConvDecoder", "ConvEncoder", "MlpDecoder", "MlpEncoder", "build_mlp"]
 
+# Activations whose backward pass needs only their output, so they may overwrite their input.
+_IN_PLACE_SAFE = (nn.ReLU, nn.ELU)
+
+
+def in_place(activation_fn: type[nn.Module]) -> nn.Module:
+    """
+    ``activation_fn()``, computed in place where its gradient needs only its output (ReLU, ELU).
+
+    After a convolution this saves a fresh activation-sized tensor per layer (the convolution keeps its input, not its
+    output, for the backward pass). Values are unchanged; so are ReLU's gradients, and ELU's up to rounding (they are
+    computed from its output).
+    """
+    return activation_fn(inplace=True) if activation_fn in _IN_PLACE_SAFE else activation_fn()
+
 
 def build_mlp(input_dim: int, hidden_sizes: list[int], output_dim: int, activation_fn: type[nn.Module]) -> nn.Sequential:
     """
@@ -57,7 +71,7 @@ class ConvEncoder(BaseFeaturesExtractor):
         layers: list[nn.Module] = []
         in_channels = channels
         for multiplier in (1, 2, 4, 8):
-            layers += [nn.Conv2d(in_channels, multiplier * cnn_depth, kernel_size=4, stride=2), activation_fn()]
+            layers += [nn.Conv2d(in_channels, multiplier * cnn_depth, kernel_size=4, stride=2), in_place(activation_fn)]
             in_channels = multiplier * cnn_depth
         self.cnn = nn.Sequential(*layers, nn.Flatten())
 

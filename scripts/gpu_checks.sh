@@ -5,6 +5,8 @@
 # - updates/s of DBD's update at Dreamer-v1 size (batch 50 x 50, horizon 15, 64x64x3): eager float32, eager
 #   bfloat16, compiled bfloat16 (sb3_dbd.compiled_update.compile_update) and graphed bfloat16 (the same with
 #   mode="reduce-overhead": CUDA graphs); the goal is >= 40 updates/s;
+# - milliseconds per B50 x L50 replay sample onto the GPU: through pinned memory, copied asynchronously (the
+#   buffer's path), against a pageable copy;
 # - agent steps/s of the distracted pixel env (cartpole swingup, video distractors, action repeat 2);
 # - a 2-minute DBD learn() on sb3_dbd/cartpole-swingup-video-train-v0 with the fastest update that ran, as env
 #   frames/s end to end (the goal, 1M frames in an hour, is 278 frames/s).
@@ -15,7 +17,7 @@
 # Usage: bash scripts/gpu_checks.sh [OUT_DIR]     (default runs/gpu)
 set -euo pipefail
 if [[ "${1:-}" == "-h" || "${1:-}" == "--help" ]]; then
-    sed -n '2,15p' "$0" | sed 's/^# \{0,1\}//'
+    sed -n '2,17p' "$0" | sed 's/^# \{0,1\}//'
     exit 0
 fi
 out=${1:-runs/gpu}
@@ -84,6 +86,35 @@ if kind == "updates":
         shape="B50xL50 H15, 64x64x3, deter 200, stoch 30, width 400, depth 32",
         peak_memory_gib=th.cuda.max_memory_allocated() / 2**30,
     )
+elif kind == "sampling":
+    from benchmark_train import SIZES, filled_model
+    from sb3_dbd import DBD
+    from sb3_dbd.buffers import STORAGE, gather_windows
+
+    buffer = filled_model(DBD, SIZES["dreamer-v1"], "cuda").replay_buffer
+    rounds = int(args[0])
+
+    def pageable() -> list:  # numpy gather, then th.as_tensor(..., device): a synchronous pageable copy
+        indices = buffer.window_indices(50)
+        return [th.as_tensor(gather_windows(getattr(buffer, name), *indices), device="cuda") for name in STORAGE]
+
+    def pinned() -> list:  # the buffer's sample: gathered into pinned memory, copied asynchronously
+        return list(buffer.sample(50))
+
+    state = np.random.get_state()
+    reference = pageable()
+    np.random.set_state(state)
+    result["values_equal"] = all(
+        th.equal(a.float(), b.float()) for a, b in zip(reference, pinned(), strict=True)
+    )
+    for name, sample in (("pageable", pageable), ("pinned", pinned)) * 2:  # taking turns, the second pair counts
+        th.cuda.synchronize()
+        start = time.perf_counter()
+        for _ in range(rounds):
+            sample()
+        th.cuda.synchronize()
+        result[f"{name}_ms_per_sample"] = 1e3 * (time.perf_counter() - start) / rounds
+    result["shape"] = "B50xL50, 64x64x3 uint8 observations"
 elif kind == "env":
     import gymnasium as gym
 
@@ -147,8 +178,9 @@ PY
 
 measure updates_eager_float32 40 updates float32 eager 10
 measure updates_eager_bfloat16 40 updates bfloat16 eager 20
-measure updates_compiled_bfloat16 100 updates bfloat16 default 40
-measure updates_graphed_bfloat16 100 updates bfloat16 reduce-overhead 40
+measure updates_compiled_bfloat16 90 updates bfloat16 default 40
+measure updates_graphed_bfloat16 90 updates bfloat16 reduce-overhead 40
+measure sampling 20 sampling 50
 measure env_steps 25 env 12
 
 # The learning run with the fastest update that ran.
@@ -175,7 +207,7 @@ from pathlib import Path
 
 out = Path(sys.argv[1])
 names = ["updates_eager_float32", "updates_eager_bfloat16", "updates_compiled_bfloat16", "updates_graphed_bfloat16",
-         "env_steps", "learn"]
+         "sampling", "env_steps", "learn"]
 figures = {name: json.loads((out / f"{name}.json").read_text()) for name in names}
 figures["device"] = (out / "device.txt").read_text().strip()
 (out / "gpu_checks.json").write_text(json.dumps(figures, indent=2))

@@ -2,9 +2,10 @@ import pickle
 
 import numpy as np
 import pytest
+import torch as th
 from gymnasium import spaces
 
-from sb3_dbd.buffers import SequenceReplayBuffer
+from sb3_dbd.buffers import SequenceReplayBuffer, gather_windows
 
 OBS_SPACE = spaces.Box(-np.inf, np.inf, (1,), np.float32)
 ACTION_SPACE = spaces.Box(-1, 1, (1,), np.float32)
@@ -103,6 +104,56 @@ def test_env_streams_are_separate():
     assert np.all((values < 1000).all(axis=1) | (values >= 1000).all(axis=1))
     # env 0 ends an episode every 4 steps, env 1 every 6: 3 and 2 extra first entries
     np.testing.assert_array_equal(buffer.stream_sizes(), [12 + 3, 12 + 2])
+
+
+def test_gather_windows_is_fancy_indexing_and_writes_into_out():
+    # entry (t, e) holds 10·t + e, so every gathered value names the row and stream it came from
+    storage = (10 * np.arange(6)[:, None] + np.arange(3)[None, :]).astype(np.float32)[..., None, None].repeat(2, axis=3)
+    time_indices, env_indices = np.array([[0, 1, 2], [3, 4, 5]]), np.array([[2], [0]])
+    windows = gather_windows(storage, time_indices, env_indices)
+    np.testing.assert_array_equal(windows[..., 0, 0], [[2, 12, 22], [30, 40, 50]])
+    np.testing.assert_array_equal(windows, storage[time_indices, env_indices])
+    out = np.empty((2, 3, 1, 2), np.float32)
+    assert gather_windows(storage, time_indices, env_indices, out=out) is out
+    np.testing.assert_array_equal(out, windows)
+
+
+def test_samples_equal_the_stored_windows():
+    np.random.seed(3)
+    buffer = make_buffer(buffer_size=40, n_envs=2, sequence_length=4)
+    for step in range(15):
+        obs = np.array([[step], [1000 + step]], np.float32)
+        buffer.add(obs, obs + 1, np.full((2, 1), 0.01 * step), np.array([step, -step]), np.array([step == 7, False]), [{}, {}])
+    state = np.random.get_state()
+    time_indices, env_indices = buffer.window_indices(8)
+    np.random.set_state(state)
+    batch = buffer.sample(8)
+    for name in ("observations", "actions", "rewards", "is_first", "is_terminal"):
+        expected = getattr(buffer, name)[time_indices, env_indices].astype(np.float32)
+        np.testing.assert_array_equal(getattr(batch, name).numpy().astype(np.float32), expected, err_msg=name)
+
+
+def test_samples_are_normalised_by_a_vec_normalize_env():
+    import gymnasium as gym
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    np.random.seed(4)
+    env = VecNormalize(DummyVecEnv([lambda: gym.make("Pendulum-v1")]), clip_obs=100.0, clip_reward=100.0)
+    env.obs_rms.mean, env.obs_rms.var = np.array([1.0, 2.0, 3.0]), np.array([4.0, 4.0, 4.0])
+    env.ret_rms.var = np.array(16.0)
+    space = spaces.Box(-np.inf, np.inf, (3,), np.float32)
+    buffer = SequenceReplayBuffer(20, space, ACTION_SPACE, "cpu", sequence_length=3)
+    for step in range(8):
+        obs = np.full((1, 3), step, np.float32)
+        buffer.add(obs, obs + 1, np.zeros((1, 1)), np.array([2.0 * step]), np.array([False]), [{}])
+    state = np.random.get_state()
+    time_indices, env_indices = buffer.window_indices(4)
+    np.random.set_state(state)
+    batch = buffer.sample(4, env=env)
+    stored_obs, stored_rewards = buffer.observations[time_indices, env_indices], buffer.rewards[time_indices, env_indices]
+    np.testing.assert_allclose(batch.observations.numpy(), (stored_obs - [1.0, 2.0, 3.0]) / np.sqrt(4.0 + 1e-8), rtol=1e-6)
+    np.testing.assert_allclose(batch.rewards.numpy(), stored_rewards / np.sqrt(16.0 + 1e-8), rtol=1e-6)
+    assert batch.rewards.dtype == th.float32
 
 
 def test_storage_is_lazy_and_about_one_observation_per_step():

@@ -2,9 +2,10 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
+from torch import nn
 from torch.nn import functional as F
 
-from sb3_dbd.torch_layers import ConvEncoder, MlpEncoder
+from sb3_dbd.torch_layers import ConvEncoder, MlpEncoder, in_place
 
 
 def _reference_encoding(encoder: ConvEncoder, images: th.Tensor) -> th.Tensor:
@@ -51,6 +52,33 @@ def test_conv_encoder_accepts_channels_last_input():
     encoder = ConvEncoder(spaces.Box(0, 255, (3, 64, 64), np.uint8), cnn_depth=4)
     images = th.rand(4, 3, 64, 64)
     th.testing.assert_close(encoder(images.contiguous(memory_format=th.channels_last)), encoder(images))
+
+
+@pytest.mark.parametrize("activation_fn", [nn.ReLU, nn.ELU, nn.Tanh])
+def test_conv_encoder_activations_in_place_give_the_same_values_and_gradients(activation_fn):
+    th.manual_seed(3)
+    encoder = ConvEncoder(spaces.Box(0, 255, (3, 64, 64), np.uint8), cnn_depth=4, activation_fn=activation_fn).double()
+    activations = [layer for layer in encoder.cnn if isinstance(layer, activation_fn)]
+    assert len(activations) == 4
+    assert all(getattr(layer, "inplace", False) == (activation_fn is not nn.Tanh) for layer in activations)
+    images = th.rand(3, 3, 64, 64, dtype=th.float64)
+
+    def values_and_gradients():
+        features = encoder(images)
+        return [features, *th.autograd.grad(features.square().sum(), list(encoder.parameters()))]
+
+    in_place_results = values_and_gradients()
+    for layer in activations:
+        layer.inplace = False
+    # ReLU's results are identical; ELU's in-place gradient is computed from its output, equal up to rounding.
+    tolerance = 0 if activation_fn is nn.ReLU else 1e-12
+    for result, expected in zip(in_place_results, values_and_gradients(), strict=True):
+        th.testing.assert_close(result, expected, rtol=tolerance, atol=tolerance)
+
+
+def test_in_place_only_where_the_gradient_needs_only_the_output():
+    assert in_place(nn.ReLU).inplace and in_place(nn.ELU).inplace
+    assert not hasattr(in_place(nn.Tanh), "inplace") and not in_place(nn.SiLU).inplace
 
 
 @pytest.mark.parametrize(
