@@ -17,13 +17,15 @@ With ``--baseline naive`` it times instead ``DBD.train()`` (default DBD, float32
 actor and one critic step) against a straightforward eager Dreamer-v1 update written here (``NaiveDreamer``: the same
 sizes, reward + KL world-model loss, 15 imagined steps and one actor step, no critic), taking turns in one process, at
 Dreamer-v1 size (``dreamer-v1``, batch 50 × 50) and at the quick size (``quick``, batch 16 × 32); it prints the
-median seconds per update of each and their ratio.
+median seconds per update of each and their ratio; with ``--profile``, then the CPU time of one update of each by
+operator group (convolutions, matrix products, activations, copies, optimizer, the rest).
 
 Usage::
 
     python scripts/benchmark_train.py                 # both sizes, all variants, CPU (or CUDA when available)
     python scripts/benchmark_train.py --sizes small --steps 10 --rounds 5 --variants float32 bfloat16
     python scripts/benchmark_train.py --baseline naive --threads 1 --sizes quick dreamer-v1 --steps 2 --rounds 5
+    python scripts/benchmark_train.py --baseline naive --threads 1 --sizes quick --profile
 """
 
 import argparse
@@ -243,10 +245,48 @@ class NaiveDreamer(nn.Module):
         return reward_loss.item(), kl.item(), actor_loss.item()
 
 
-def compare_with_naive(size_name: str, steps: int, rounds: int, device: str, dbd_kwargs: dict, describe: bool) -> None:
+# Operator groups of --profile: an aten operator belongs to the first group one of whose names it is, or begins with
+# followed by "_" (the convolutions: every operator whose name holds "convolution").
+OPERATOR_GROUPS = (
+    ("convolution backward", ()),
+    ("convolution forward", ()),
+    ("matrix products", ("mm", "addmm", "bmm", "matmul", "linear", "_addmm_activation")),
+    ("ELU", ("elu",)),
+    ("ReLU", ("relu", "clamp_min", "threshold")),  # relu runs as clamp_min, its backward as threshold_backward
+    ("other activations", ("sigmoid", "tanh", "softplus", "exp", "log")),
+    ("copies", ("copy_", "cat", "stack", "clone", "contiguous", "to", "_to_copy")),
+    ("optimizer", ("_foreach", "adam", "addcdiv", "lerp")),
+)
+
+
+def operator_group(name: str) -> str:
+    """The group of ``OPERATOR_GROUPS`` an aten operator (``aten::addmm``) belongs to, else ``"the rest"``."""
+    short = name.removeprefix("aten::")
+    if "convolution" in short:  # convolution, _convolution, mkldnn_convolution, convolution_backward, ...
+        return "convolution backward" if "backward" in short else "convolution forward"
+    for group, prefixes in OPERATOR_GROUPS[2:]:
+        if any(short == prefix or short.startswith(prefix + "_") for prefix in prefixes):  # addmm, addmm_, elu_backward
+            return group
+    return "the rest"
+
+
+def profile_by_group(run) -> dict[str, float]:
+    """Seconds of CPU time (own time of each operator, ``torch.profiler``) per operator group of one call of ``run``."""
+    with th.profiler.profile(activities=[th.profiler.ProfilerActivity.CPU]) as profiler:
+        run()
+    seconds: dict[str, float] = dict.fromkeys([group for group, _ in OPERATOR_GROUPS] + ["the rest"], 0.0)
+    for event in profiler.key_averages():
+        if event.key.startswith("aten::"):
+            seconds[operator_group(event.key)] += event.self_cpu_time_total / 1e6
+    return seconds
+
+
+def compare_with_naive(
+    size_name: str, steps: int, rounds: int, device: str, dbd_kwargs: dict, describe: bool, profile: bool = False
+) -> None:
     """
     Seconds per update of ``DBD.train()`` and of :class:`NaiveDreamer` at ``size_name``, taking turns; with
-    ``describe``, first a line of DBD's settings.
+    ``describe``, first a line of DBD's settings; with ``profile``, then where one update of each spends its time.
     """
     dbd_kwargs = dict(dbd_kwargs)
     size = dict(SIZES[size_name], policy_kwargs={**SIZES[size_name]["policy_kwargs"], **dbd_kwargs.pop("policy_kwargs", {})})
@@ -293,6 +333,14 @@ def compare_with_naive(size_name: str, steps: int, rounds: int, device: str, dbd
         f"{gflop['dbd'] / seconds['dbd']:>8.1f}   ({load_average()})",
         flush=True,
     )
+    if profile:
+        profiles = {"naive": profile_by_group(time_naive), "dbd": profile_by_group(time_dbd)}
+        print(f"  profile of {steps} update(s), own CPU time of the aten operators (torch.profiler), s per update:")
+        print(f"  {'operators':<22} {'naive s':>9} {'DBD s':>9}")
+        for group in profiles["dbd"]:
+            print(f"  {group:<22} {profiles['naive'][group] / steps:>9.3f} {profiles['dbd'][group] / steps:>9.3f}")
+        totals = {name: sum(groups.values()) / steps for name, groups in profiles.items()}
+        print(f"  {'all':<22} {totals['naive']:>9.3f} {totals['dbd']:>9.3f}", flush=True)
 
 
 def main() -> None:
@@ -313,6 +361,9 @@ def main() -> None:
     )
     parser.add_argument("--threads", type=int, default=th.get_num_threads(), help="torch intra-op threads")
     parser.add_argument("--dbd-kwargs", type=json.loads, default={}, help="DBD options of --baseline naive, as JSON")
+    parser.add_argument(
+        "--profile", action="store_true", help="with --baseline naive: where one update of each spends its time"
+    )
     args = parser.parse_args()
     th.set_num_threads(args.threads)
     if args.sizes is None:
@@ -358,7 +409,9 @@ def main_naive(args: argparse.Namespace) -> None:
     print(f"DBD options: {args.dbd_kwargs or 'defaults'}; {args.steps} updates per turn, median of {args.rounds} rounds")
     print("ratio = DBD.train() s/update / NaiveDreamer s/update (lower is better; the issue asks <= 0.8x)")
     for index, size_name in enumerate(sizes):
-        compare_with_naive(size_name, args.steps, args.rounds, args.device, args.dbd_kwargs, describe=index == 0)
+        compare_with_naive(
+            size_name, args.steps, args.rounds, args.device, args.dbd_kwargs, describe=index == 0, profile=args.profile
+        )
 
 
 if __name__ == "__main__":

@@ -168,7 +168,8 @@ def run_benchmark(*args):
 
 
 def test_benchmark_times_dbd_against_the_straightforward_update():
-    result = run_benchmark("--baseline", "naive", "--sizes", "small", "--steps", "1", "--rounds", "1", "--threads", "1")
+    args = ("--baseline", "naive", "--sizes", "small", "--steps", "1", "--rounds", "1", "--threads", "1", "--profile")
+    result = run_benchmark(*args)
     assert result.returncode == 0, result.stderr[-3000:]
     assert "1 torch threads" in result.stdout and "ratio = DBD.train() s/update / NaiveDreamer s/update" in result.stdout
     rows = [line.split() for line in result.stdout.splitlines() if line.startswith("small ")]
@@ -176,6 +177,16 @@ def test_benchmark_times_dbd_against_the_straightforward_update():
     naive_s, dbd_s, ratio, naive_gflop, dbd_gflop = rows[0][3:8]
     assert float(ratio.rstrip("x")) == pytest.approx(float(dbd_s) / float(naive_s), abs=0.011)
     assert 0 < float(naive_gflop) < float(dbd_gflop)  # DBD also trains a critic and the bisimulation term
+    # The profile: seconds per operator group for each update, and their sums.
+    lines = result.stdout.splitlines()
+    start = lines.index("  operators                naive s     DBD s")
+    groups = {line[:24].strip(): [float(value) for value in line[24:].split()] for line in lines[start + 1 : start + 11]}
+    assert list(groups)[:3] == ["convolution backward", "convolution forward", "matrix products"]
+    assert list(groups)[-2:] == ["the rest", "all"]
+    for column in (0, 1):
+        total = sum(values[column] for name, values in groups.items() if name != "all")
+        assert groups["all"][column] == pytest.approx(total, abs=0.006)
+        assert groups["convolution forward"][column] > 0 and groups["matrix products"][column] > 0
 
 
 def test_benchmark_naive_baseline_needs_rgb_sizes():
