@@ -245,27 +245,26 @@ class NaiveDreamer(nn.Module):
         return reward_loss.item(), kl.item(), actor_loss.item()
 
 
-# Operator groups of --profile: an aten operator belongs to the first group one of whose names it is, or begins with
-# followed by "_" (the convolutions: every operator whose name holds "convolution").
-OPERATOR_GROUPS = (
-    ("convolution backward", ()),
-    ("convolution forward", ()),
-    ("matrix products", ("mm", "addmm", "bmm", "matmul", "linear", "_addmm_activation")),
-    ("ELU", ("elu",)),
-    ("ReLU", ("relu", "clamp_min", "threshold")),  # relu runs as clamp_min, its backward as threshold_backward
-    ("other activations", ("sigmoid", "tanh", "softplus", "exp", "log")),
-    ("copies", ("copy_", "cat", "stack", "clone", "contiguous", "to", "_to_copy")),
-    ("optimizer", ("_foreach", "adam", "addcdiv", "lerp")),
-)
+# Operator groups of --profile. Every operator whose name holds "convolution" is a convolution, forward or backward;
+# any other belongs to the first group one of whose names it is or begins with followed by "_" (addmm_, elu_backward).
+OPERATOR_GROUPS = {
+    "matrix products": ("mm", "addmm", "bmm", "matmul", "linear", "_addmm_activation"),
+    "ELU": ("elu",),
+    "ReLU": ("relu", "clamp_min", "threshold"),  # relu runs as clamp_min, its backward as threshold_backward
+    "other activations": ("sigmoid", "tanh", "softplus", "exp", "log"),
+    "copies": ("copy_", "cat", "stack", "clone", "contiguous", "to", "_to_copy"),
+    "optimizer": ("_foreach", "adam", "addcdiv", "lerp"),
+}
+PROFILE_ROWS = ("convolution backward", "convolution forward", *OPERATOR_GROUPS, "the rest")
 
 
 def operator_group(name: str) -> str:
-    """The group of ``OPERATOR_GROUPS`` an aten operator (``aten::addmm``) belongs to, else ``"the rest"``."""
+    """The row of ``PROFILE_ROWS`` an aten operator (``aten::addmm``) belongs to."""
     short = name.removeprefix("aten::")
     if "convolution" in short:  # convolution, _convolution, mkldnn_convolution, convolution_backward, ...
         return "convolution backward" if "backward" in short else "convolution forward"
-    for group, prefixes in OPERATOR_GROUPS[2:]:
-        if any(short == prefix or short.startswith(prefix + "_") for prefix in prefixes):  # addmm, addmm_, elu_backward
+    for group, names in OPERATOR_GROUPS.items():
+        if any(short == prefix or short.startswith(prefix + "_") for prefix in names):
             return group
     return "the rest"
 
@@ -274,7 +273,7 @@ def profile_by_group(run) -> dict[str, float]:
     """Seconds of CPU time (own time of each operator, ``torch.profiler``) per operator group of one call of ``run``."""
     with th.profiler.profile(activities=[th.profiler.ProfilerActivity.CPU]) as profiler:
         run()
-    seconds: dict[str, float] = dict.fromkeys([group for group, _ in OPERATOR_GROUPS] + ["the rest"], 0.0)
+    seconds = dict.fromkeys(PROFILE_ROWS, 0.0)
     for event in profiler.key_averages():
         if event.key.startswith("aten::"):
             seconds[operator_group(event.key)] += event.self_cpu_time_total / 1e6
