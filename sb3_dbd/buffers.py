@@ -335,8 +335,9 @@ class SequenceReplayBuffer(ReplayBuffer):
             observations = self._to_device(self.observations, time_indices, env_indices)
             rewards = self._to_device(self.rewards, time_indices, env_indices)
         else:  # normalised on the host, then copied
-            observations = self.to_torch(self._normalize_obs(self.observations[time_indices, env_indices], env))
-            rewards = self.to_torch(self._normalize_reward(self.rewards[time_indices, env_indices], env).astype(np.float32))
+            observations = self._normalize_obs(gather_windows(self.observations, time_indices, env_indices), env)
+            rewards = self._normalize_reward(gather_windows(self.rewards, time_indices, env_indices), env)
+            observations, rewards = self.to_torch(observations), self.to_torch(rewards.astype(np.float32))
         return SequenceReplayBufferSamples(
             observations=observations,  # [B, T, *obs_shape]
             actions=self._to_device(self.actions, time_indices, env_indices),
