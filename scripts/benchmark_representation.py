@@ -414,9 +414,7 @@ def main(argv: list[str] | None = None) -> None:
             name: {key: summarise([run[key] for run in runs]) for key in runs[0]} for name, runs in per_model.items()
         }
     config = _config(args, argv)
-    runs, provenance = [config], {env_id: dict.fromkeys(models, 0) for env_id, models in results.items()}
-    if not args.fresh:
-        results, runs, provenance = merge_results(args.out / "results.json", results, config)
+    results, runs, provenance = merge_results(args.out / "results.json", results, config, fresh=args.fresh)
     for env_id in args.env:
         plot_metrics(args.out / f"{env_id}-metrics.png", env_id, results[env_id])
         merged = save_scatters(args.out / f"{env_id}-scatter.npz", scatters, fresh=args.fresh)
@@ -431,16 +429,16 @@ def main(argv: list[str] | None = None) -> None:
 COMPARABLE = ("train_steps", "eval_steps", "gradient_steps", "batch_size", "sequence_length", "action_repeat", "size", "seeds")
 
 
-def merge_results(path: pathlib.Path, results: dict, config: dict) -> tuple[dict, list[dict], dict]:
+def merge_results(path: pathlib.Path, results: dict, config: dict, fresh: bool = False) -> tuple[dict, list[dict], dict]:
     """
     This run's results merged into those of ``path`` (an earlier ``results.json``): its envs and models replace the
-    earlier ones, the rest is kept, models in the order of :data:`MODELS`.
+    earlier ones, the rest is kept, models in the order of :data:`MODELS`. With ``fresh`` (or no file) this run's alone.
 
     :return: The merged results, the configs of the runs they come from (this one last) and the provenance: env ->
         model -> index of the run its numbers come from.
     :raises SystemExit: If the earlier run used other sizes or seeds (``--fresh`` starts a new file).
     """
-    if not path.exists():
+    if fresh or not path.exists():
         return results, [config], {env_id: dict.fromkeys(models, 0) for env_id, models in results.items()}
     earlier = json.loads(path.read_text())
     runs = earlier.get("runs", [earlier["config"]])
