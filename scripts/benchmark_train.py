@@ -336,7 +336,7 @@ def compare_with_naive(
         profiles = {"naive": profile_by_group(time_naive), "dbd": profile_by_group(time_dbd)}
         print(f"  profile of {steps} update(s), own CPU time of the aten operators (torch.profiler), s per update:")
         print(f"  {'operators':<22} {'naive s':>9} {'DBD s':>9}")
-        for group in profiles["dbd"]:
+        for group in PROFILE_ROWS:
             print(f"  {group:<22} {profiles['naive'][group] / steps:>9.3f} {profiles['dbd'][group] / steps:>9.3f}")
         totals = {name: sum(groups.values()) / steps for name, groups in profiles.items()}
         print(f"  {'all':<22} {totals['naive']:>9.3f} {totals['dbd']:>9.3f}", flush=True)
@@ -364,6 +364,8 @@ def main() -> None:
         "--profile", action="store_true", help="with --baseline naive: where one update of each spends its time"
     )
     args = parser.parse_args()
+    if args.profile and args.baseline != "naive":
+        parser.error("--profile profiles the comparison with the straightforward update: add --baseline naive")
     th.set_num_threads(args.threads)
     if args.sizes is None:
         args.sizes = ["quick", "dreamer-v1"] if args.baseline == "naive" else [s for s in SIZES if s != "quick"]

@@ -189,6 +189,12 @@ def test_benchmark_times_dbd_against_the_straightforward_update():
         assert groups["convolution forward"][column] > 0 and groups["matrix products"][column] > 0
 
 
+def test_benchmark_profile_needs_the_naive_baseline():
+    result = run_benchmark("--sizes", "small", "--profile")
+    assert result.returncode == 2
+    assert "--profile profiles the comparison with the straightforward update: add --baseline naive" in result.stderr
+
+
 def test_benchmark_naive_baseline_needs_rgb_sizes():
     result = run_benchmark("--baseline", "naive", "--sizes", "pixel-check")
     assert result.returncode != 0
