@@ -269,6 +269,14 @@ def operator_group(name: str) -> str:
     return "the rest"
 
 
+def flops_by_group(counter: FlopCounterMode) -> dict[str, float]:
+    """GFLOP per row of ``PROFILE_ROWS`` counted by ``counter`` (its operators are named ``aten.addmm``)."""
+    gflop = dict.fromkeys(PROFILE_ROWS, 0.0)
+    for operator, flops in counter.get_flop_counts()["Global"].items():
+        gflop[operator_group(str(operator).replace(".", "::", 1))] += flops / 1e9
+    return gflop
+
+
 def profile_by_group(run) -> dict[str, float]:
     """Seconds of CPU time (own time of each operator, ``torch.profiler``) per operator group of one call of ``run``."""
     with th.profiler.profile(activities=[th.profiler.ProfilerActivity.CPU]) as profiler:
@@ -334,12 +342,17 @@ def compare_with_naive(
     )
     if profile:
         profiles = {"naive": profile_by_group(time_naive), "dbd": profile_by_group(time_dbd)}
-        print(f"  profile of {steps} update(s), own CPU time of the aten operators (torch.profiler), s per update:")
-        print(f"  {'operators':<22} {'naive s':>9} {'DBD s':>9}")
-        for group in PROFILE_ROWS:
-            print(f"  {group:<22} {profiles['naive'][group] / steps:>9.3f} {profiles['dbd'][group] / steps:>9.3f}")
-        totals = {name: sum(groups.values()) / steps for name, groups in profiles.items()}
-        print(f"  {'all':<22} {totals['naive']:>9.3f} {totals['dbd']:>9.3f}", flush=True)
+        counted = {"naive": flops_by_group(naive_flops), "dbd": flops_by_group(dbd_flops)}
+        print(
+            f"  profile of {steps} update(s), s per update: own CPU time of the aten operators (torch.profiler); "
+            "GFLOP per update (torch.utils.flop_counter)"
+        )
+        print(f"  {'operators':<22} {'naive s':>9} {'DBD s':>9} {'naive GF':>9} {'DBD GF':>9}")
+        profiles["naive"]["all"], profiles["dbd"]["all"] = sum(profiles["naive"].values()), sum(profiles["dbd"].values())
+        counted["naive"]["all"], counted["dbd"]["all"] = sum(counted["naive"].values()), sum(counted["dbd"].values())
+        for group in (*PROFILE_ROWS, "all"):
+            seconds_row = f"{profiles['naive'][group] / steps:>9.3f} {profiles['dbd'][group] / steps:>9.3f}"
+            print(f"  {group:<22} {seconds_row} {counted['naive'][group]:>9.1f} {counted['dbd'][group]:>9.1f}", flush=True)
 
 
 def main() -> None:

@@ -177,16 +177,20 @@ def test_benchmark_times_dbd_against_the_straightforward_update():
     naive_s, dbd_s, ratio, naive_gflop, dbd_gflop = rows[0][3:8]
     assert float(ratio.rstrip("x")) == pytest.approx(float(dbd_s) / float(naive_s), abs=0.011)
     assert 0 < float(naive_gflop) < float(dbd_gflop)  # DBD also trains a critic and the bisimulation term
-    # The profile: seconds per operator group for each update, and their sums.
+    # The profile: seconds and GFLOP per operator group for each update, and their sums.
     lines = result.stdout.splitlines()
-    start = lines.index("  operators                naive s     DBD s")
+    start = lines.index("  operators                naive s     DBD s  naive GF    DBD GF")
     groups = {line[:24].strip(): [float(value) for value in line[24:].split()] for line in lines[start + 1 : start + 11]}
     assert list(groups)[:3] == ["convolution backward", "convolution forward", "matrix products"]
     assert list(groups)[-2:] == ["the rest", "all"]
-    for column in (0, 1):
+    for column in (0, 1, 2, 3):
         total = sum(values[column] for name, values in groups.items() if name != "all")
-        assert groups["all"][column] == pytest.approx(total, abs=0.006)
+        assert groups["all"][column] == pytest.approx(total, abs=0.006 if column < 2 else 0.06)
         assert groups["convolution forward"][column] > 0 and groups["matrix products"][column] > 0
+    # Both updates run the same encoder; the FLOPs counted by group add up to the row's totals.
+    assert groups["convolution forward"][2] == groups["convolution forward"][3]
+    assert groups["all"][2] == pytest.approx(float(naive_gflop), abs=0.06)
+    assert groups["all"][3] == pytest.approx(float(dbd_gflop), abs=0.06)
 
 
 def test_benchmark_profile_needs_the_naive_baseline():
