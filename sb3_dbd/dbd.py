@@ -36,6 +36,9 @@ __all__ = ["DBD"]
 
 SelfDBD = TypeVar("SelfDBD", bound="DBD")
 
+#: Updates at the start of a run over which a KL that never leaves its floor is warned about.
+KL_FLOOR_WARNING_UPDATES = 100
+
 #: Precisions of the training forward passes: plain float32, or bfloat16 autocast (mixed precision).
 PRECISIONS = ("float32", "bfloat16")
 
@@ -53,6 +56,12 @@ def frozen(*modules: nn.Module) -> Iterator[None]:
             parameter.requires_grad_(True)
 
 
+def gradient_norm(module: nn.Module) -> th.Tensor:
+    """Euclidean norm of the gradients of ``module``'s parameters, all together (0 where none has a gradient)."""
+    norms = [parameter.grad.norm() for parameter in module.parameters() if parameter.grad is not None]
+    return th.linalg.vector_norm(th.stack(norms)) if norms else th.zeros(())
+
+
 class DBD(CrashSafeSaving, OffPolicyAlgorithm):
     """
     Deep Bisimulation Dreaming: a Dreamer-v1 agent whose world model has no observation decoder; its stochastic
@@ -65,7 +74,8 @@ class DBD(CrashSafeSaving, OffPolicyAlgorithm):
 
     Defaults are Dreamer v1's (``danijar/dreamer`` ``define_config``) translated from env frames to agent steps
     at action repeat 2: prefill 5000 frames → ``learning_starts=2500``; 100 updates every 1000 frames →
-    ``train_freq=500, gradient_steps=100``.
+    ``train_freq=500, gradient_steps=100``. The KL is DreamerV2's balanced KL without free nats: with Dreamer v1's
+    3 free nats and no decoder the prior, which imagination rolls forward, does not train.
 
     :param policy: ``"CnnPolicy"`` (images), ``"MlpPolicy"`` (vectors) or a :class:`DBDPolicy` subclass.
     :param env: The environment (gymnasium id, env or VecEnv), with a ``Box`` action space.
@@ -81,10 +91,11 @@ class DBD(CrashSafeSaving, OffPolicyAlgorithm):
     :param td_lambda: λ of the λ-returns (0.95, Dreamer v1).
     :param train_freq: Update every ``train_freq`` steps (500: Dreamer v1's 1000 frames), or a ``(n, "step"|"episode")`` tuple.
     :param gradient_steps: Gradient steps per update (100, Dreamer v1); -1 means as many as steps collected.
-    :param kl_free_nats: Free nats: floor of the batch-mean KL(posterior ‖ prior) (3.0, Dreamer v1).
+    :param kl_free_nats: Free nats: floor of the batch-mean KL(posterior ‖ prior) (0: none; Dreamer v1 uses 3.0, under
+        which a decoder-free model's KL sits, so that its prior gets no gradient: docs/algorithm.md).
     :param kl_coef: Weight of the KL term (1.0, Dreamer v1).
-    :param kl_balance: KL balancing ``α``, the weight of the prior's side of the KL (0.5: Dreamer v1's plain KL;
-        DreamerV2 uses 0.8).
+    :param kl_balance: KL balancing ``α``, the weight of the prior's side of the KL (0.8, DreamerV2: the prior learns
+        toward the posterior faster than the posterior is pulled toward the prior; 0.5 is Dreamer v1's plain KL).
     :param reward_coef: Weight of the reward negative log-likelihood (1.0, Dreamer v1).
     :param bisim_coef: Weight of the bisimulation loss (0.5, DBC's weight; 0: no bisimulation term).
     :param reconstruction_coef: Weight of the observation reconstruction loss (0: no decoder is built; 1 in the
@@ -161,9 +172,9 @@ class DBD(CrashSafeSaving, OffPolicyAlgorithm):
         td_lambda: float = 0.95,
         train_freq: int | tuple[int, str] = 500,
         gradient_steps: int = 100,
-        kl_free_nats: float = 3.0,
+        kl_free_nats: float = 0.0,
         kl_coef: float = 1.0,
-        kl_balance: float = 0.5,
+        kl_balance: float = 0.8,
         reward_coef: float = 1.0,
         bisim_coef: float = 0.5,
         reconstruction_coef: float = 0.0,
@@ -252,6 +263,7 @@ class DBD(CrashSafeSaving, OffPolicyAlgorithm):
         self._last_latent: LatentState | None = None
         self._waiting_for_window = False
         self._warned_termination = False
+        self._kl_floor_updates = 0  # updates of the first KL_FLOOR_WARNING_UPDATES whose KL sat under the floor
         if _init_setup_model:
             self._setup_model()
 
@@ -455,12 +467,22 @@ class DBD(CrashSafeSaving, OffPolicyAlgorithm):
 
     # ------------------------------------------------------------------ training loop
     def _step(
-        self, optimizer: th.optim.Optimizer, module: nn.Module, loss: th.Tensor, retain_graph: bool = False
-    ) -> th.Tensor:
-        """Gradient of ``loss`` for ``module``'s parameters only (no other network's), clipped; returns its norm."""
+        self,
+        optimizer: th.optim.Optimizer,
+        module: nn.Module,
+        loss: th.Tensor,
+        retain_graph: bool = False,
+        measured: nn.Module | None = None,
+    ) -> tuple[th.Tensor, th.Tensor | None]:
+        """
+        Gradient of ``loss`` for ``module``'s parameters only (no other network's), clipped.
+
+        :return: The gradient norm before the clip, and that of ``measured`` (a part of ``module``; None without it).
+        """
         optimizer.zero_grad(set_to_none=True)
         loss.backward(inputs=list(module.parameters()), retain_graph=retain_graph)
-        return th.nn.utils.clip_grad_norm_(module.parameters(), self.max_grad_norm)
+        measured_norm = None if measured is None else gradient_norm(measured)
+        return th.nn.utils.clip_grad_norm_(module.parameters(), self.max_grad_norm), measured_norm
 
     def _autocast(self) -> th.autocast:
         """The autocast context of the training forward passes (a no-op at ``precision="float32"``)."""
@@ -473,7 +495,9 @@ class DBD(CrashSafeSaving, OffPolicyAlgorithm):
 
         :param batch: ``B`` windows of length ``T``.
         :return: ``(metrics, posterior)``: the detached losses (``world_model_loss`` is the weighted sum),
-            ``model_grad_norm``, ``latent_l1_norm`` (mean L1 norm of the posterior samples) and
+            ``model_grad_norm``, ``prior_grad_norm`` (of the prior network ``p(s_t | h_t)``, before the clip: 0 when
+            nothing trains the prior), ``kl_below_floor`` (1 when the KL was clamped at ``kl_free_nats``),
+            ``latent_l1_norm`` (mean L1 norm of the posterior samples) and
             ``latent_mean_spread`` (mean L1 distance of the posterior means from their batch average: a collapse of the
             means shows here, below the samples' noise), and the posterior states ``(B, T, ·)`` (not detached).
         """
@@ -481,12 +505,16 @@ class DBD(CrashSafeSaving, OffPolicyAlgorithm):
             losses, posterior = self._world_model_losses(batch)
             losses["world_model_loss"] = self._weighted_world_model_loss(losses)
         check_finite_losses(losses, self._n_updates + 1, batch)
-        model_grad_norm = self._step(self.world_model.optimizer, self.world_model, losses["world_model_loss"])
+        model_grad_norm, prior_grad_norm = self._step(
+            self.world_model.optimizer, self.world_model, losses["world_model_loss"], measured=self.world_model.rssm.prior_net
+        )
         self.world_model.optimizer.step()
         metrics = {name: loss.detach() for name, loss in losses.items() if not name.endswith("_clamped")}
         means = posterior.mean.detach().flatten(0, -2)
         metrics.update(
             model_grad_norm=model_grad_norm,
+            prior_grad_norm=prior_grad_norm,
+            kl_below_floor=(losses["kl_loss"].detach() < self.kl_free_nats).float(),
             latent_l1_norm=posterior.stoch.detach().abs().sum(-1).mean(),
             latent_mean_spread=(means - means.mean(0)).abs().sum(-1).mean(),
         )
@@ -506,8 +534,8 @@ class DBD(CrashSafeSaving, OffPolicyAlgorithm):
         # Without a target critic the value loss backpropagates through the critic pass that the actor loss also uses:
         # the critic's gradients come first and keep that pass, which the actor's backward pass then frees.
         shared = not self.uses_target_critic
-        critic_grad_norm = self._step(self.critic.optimizer, self.critic, behavior["value_loss"], retain_graph=shared)
-        actor_grad_norm = self._step(self.actor.optimizer, self.actor, behavior["actor_loss"])
+        critic_grad_norm, _ = self._step(self.critic.optimizer, self.critic, behavior["value_loss"], retain_graph=shared)
+        actor_grad_norm, _ = self._step(self.actor.optimizer, self.actor, behavior["actor_loss"])
         self.actor.optimizer.step()
         self.critic.optimizer.step()
         if self.uses_target_critic and (self._n_updates + 1) % self.target_update_interval == 0:
@@ -540,10 +568,33 @@ class DBD(CrashSafeSaving, OffPolicyAlgorithm):
                 history[name].append(value)  # kept on the device: one transfer per train() call
             self._n_updates += 1
         self.policy.set_training_mode(False)
+        self._check_kl_floor(history["kl_below_floor"])
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("train/learning_rate", learning_rate)
         for name, values in history.items():
             self.logger.record(f"train/{name}", th.stack(values).float().mean().item())
+
+    def _check_kl_floor(self, below_floor: list[th.Tensor]) -> None:
+        """
+        Warn once when the KL sat under ``kl_free_nats`` in every one of the run's first
+        :data:`KL_FLOOR_WARNING_UPDATES` updates: the clamp then passed no gradient to the prior.
+
+        :param below_floor: ``kl_below_floor`` of each update of the :meth:`train` call that just ended, in order.
+        """
+        first = self._n_updates - len(below_floor)
+        counted = below_floor[: max(0, KL_FLOOR_WARNING_UPDATES - first)]
+        if not counted or self.kl_free_nats <= 0:
+            return
+        self._kl_floor_updates += int(th.stack(counted).sum().item())
+        if first + len(counted) == KL_FLOOR_WARNING_UPDATES and self._kl_floor_updates == KL_FLOOR_WARNING_UPDATES:
+            warnings.warn(
+                f"The KL sat under its floor kl_free_nats={self.kl_free_nats} in all of the first "
+                f"{KL_FLOOR_WARNING_UPDATES} updates, so the prior p(s_t | h_t), which imagination rolls forward, got no "
+                "gradient from it and the actor learns in an untrained model (train/kl_below_floor, "
+                "train/prior_grad_norm). Set kl_free_nats=0 (DBD's default, with kl_balance=0.8), or lower it below "
+                "train/kl_loss.",
+                stacklevel=2,
+            )
 
     def _holds_a_window(self) -> bool:
         """
@@ -650,6 +701,7 @@ class DBD(CrashSafeSaving, OffPolicyAlgorithm):
             "_last_latent",
             "_waiting_for_window",
             "_warned_termination",
+            "_kl_floor_updates",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:

@@ -13,13 +13,16 @@ __all__ = ["Dreamer"]
 class Dreamer(DBD):
     """
     The Dreamer (v1) baseline: the same agent with a convolutional observation decoder trained by pixel
-    reconstruction and no bisimulation term (``reconstruction_coef=1``, ``bisim_coef=0``). Any other
-    :class:`DBD` argument is accepted; a non-zero ``bisim_coef`` gives the hybrid.
+    reconstruction and no bisimulation term (``reconstruction_coef=1``, ``bisim_coef=0``), and Dreamer v1's KL (3 free
+    nats, unbalanced), which the decoder keeps above its floor. Any other :class:`DBD` argument is accepted; a non-zero
+    ``bisim_coef`` gives the hybrid.
 
     :param policy: The policy (see :class:`DBD`).
     :param env: The environment.
     :param bisim_coef: Weight of the bisimulation loss (0).
     :param reconstruction_coef: Weight of the reconstruction loss (1).
+    :param kl_free_nats: Floor of the batch-mean KL (3.0, Dreamer v1).
+    :param kl_balance: KL balancing ``α`` (0.5: Dreamer v1's plain KL).
     :param kwargs: Other :class:`DBD` arguments.
     """
 
@@ -31,6 +34,16 @@ class Dreamer(DBD):
         env: GymEnv | str | None,
         bisim_coef: float = 0.0,
         reconstruction_coef: float = 1.0,
+        kl_free_nats: float = 3.0,
+        kl_balance: float = 0.5,
         **kwargs: Any,
     ):
-        super().__init__(policy, env, bisim_coef=bisim_coef, reconstruction_coef=reconstruction_coef, **kwargs)
+        super().__init__(
+            policy,
+            env,
+            bisim_coef=bisim_coef,
+            reconstruction_coef=reconstruction_coef,
+            kl_free_nats=kl_free_nats,
+            kl_balance=kl_balance,
+            **kwargs,
+        )

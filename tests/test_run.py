@@ -212,7 +212,8 @@ def test_default_hyperparameters_are_dreamer_v1():
         gamma=0.99,
         td_lambda=0.95,
         gradient_steps=100,
-        kl_free_nats=3.0,
+        kl_free_nats=0.0,  # Dreamer v1: 3.0, under which a decoder-free prior does not train (test_prior.py)
+        kl_balance=0.8,
         exploration_noise=0.3,
         max_grad_norm=100.0,
         learning_starts=2500,

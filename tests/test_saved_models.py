@@ -28,13 +28,17 @@ def replay_stored_rollout(model, name):
 def test_model_saved_before_the_clean_up_predicts_as_before_and_keeps_training(name):
     model = DBD.load(DATA / f"{name}.zip", env=make_vec_env("Pendulum-v1", n_envs=1, seed=0), device="cpu")
     stored, actions, state = replay_stored_rollout(model, name)
-    np.testing.assert_array_equal(actions, stored["actions"])
+    # Equal up to float32 rounding: the stored rollout was computed on a CPU without AVX-512, and other vector
+    # kernels sum in another order (differences of about 1e-8 after the rollout's 12 steps).
+    np.testing.assert_allclose(actions, stored["actions"], rtol=1e-5, atol=1e-6)
     for array, key in zip(state, ("deter", "stoch", "prev_action"), strict=True):
-        np.testing.assert_array_equal(array, stored[key])
+        np.testing.assert_allclose(array, stored[key], rtol=1e-5, atol=1e-6)
     assert not any(option in vars(model) for option in (*REMOVED_OPTIONS, "self_prediction_horizon"))
     # Saved when the continuation head was built by default: it keeps it (and its trained weights).
     assert model.policy_kwargs["use_continuation"] is True and model.world_model.continuation_head is not None
     assert model._n_updates == 2 and len(model.world_model.optimizer.state_dict()["state"]) > 0
+    # Saved when Dreamer v1's KL was the default: it keeps its stored settings, not today's defaults (0 and 0.8).
+    assert (model.kl_free_nats, model.kl_balance) == (3.0, 0.5)
     model.learn(60, reset_num_timesteps=False)
     assert model._n_updates > 2
     assert np.isfinite(model.logger.name_to_value["train/world_model_loss"])

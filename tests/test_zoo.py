@@ -244,7 +244,9 @@ def test_config_has_a_valid_block_per_pixel_env(name, tmp_path):
     assert hyperparams["reconstruction_coef"] == (0.0 if algo == "dbd" else 1.0)
     if algo == name:  # Dreamer-v1 defaults in agent steps (action repeat 2)
         expected = dict(learning_starts=2500, train_freq=500, gradient_steps=100, batch_size=50, sequence_length=50)
-        expected.update(imagination_horizon=15, actor_learning_rate=8e-5, kl_free_nats=3.0, exploration_noise=0.3)
+        expected.update(imagination_horizon=15, actor_learning_rate=8e-5, exploration_noise=0.3)
+        # Dreamer keeps v1's 3 free nats (its decoder holds the KL above them); DBD and the hybrid have no floor.
+        expected.update({"kl_free_nats": 3.0} if algo == "dreamer" else {"kl_free_nats": 0.0, "kl_balance": 0.8})
         assert {key: hyperparams[key] for key in expected} == expected
         assert hyperparams["learning_rate"](1.0) == pytest.approx(6e-4) and hyperparams["max_grad_norm"] == 100
     else:  # the CPU block builds a model

@@ -23,7 +23,8 @@ sb3_dbd/cartpole-swingup-video-train-v0: &dbd-dmc
   learning_rate: !!float 6e-4          # world model (model_lr)
   actor_learning_rate: !!float 8e-5
   critic_learning_rate: !!float 8e-5   # value_lr
-  kl_free_nats: 3.0
+  kl_free_nats: 0.0                    # no free nats: under Dreamer v1's 3.0 a decoder-free KL sits, and the prior
+  kl_balance: 0.8                      # does not train (docs/algorithm.md); DreamerV2's KL balancing
   kl_coef: 1.0
   reward_coef: 1.0
   bisim_coef: 0.5                      # weight of the bisimulation loss (DBC: 0.5)

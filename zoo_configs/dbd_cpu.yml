@@ -3,8 +3,8 @@
 #   python -m sb3_dbd.zoo train --algo dbd --env sb3_dbd/cartpole-balance-video-train-v0 --conf-file zoo_configs/dbd_cpu.yml
 #
 # Same structure as zoo_configs/dbd.yml (one block per pixel env id), with small networks, batches of 16 sequences
-# of 16 steps, 1 update per 4 agent steps, and 25k agent steps (50k frames, 50 episodes). Unlike the GPU configs the
-# actor has an entropy bonus and normalised returns, the critic predicts symlog values and bootstraps from a slow
+# of 16 steps, Dreamer v1's 100 updates per 1,000 frames (not the main job's cartpole-balance blocks: see there), and
+# 25k agent steps (50k frames, 50 episodes). Unlike the GPU configs the actor has an entropy bonus and normalised returns, the critic predicts symlog values and bootstraps from a slow
 # target critic, and the actor/critic learning rates are faster: with Dreamer v1's actor the policy collapsed onto one
 # saturated action within a few thousand updates (docs/benchmarks.md, "Learning checks"). The shared block does not
 # learn cartpole at this budget (docs/results/cartpole-balance-cpu); the cartpole-balance blocks below beat a random
@@ -18,8 +18,8 @@ sb3_dbd/cartpole-swingup-video-train-v0: &dbd-dmc-cpu
   policy: CnnPolicy
   buffer_size: 25000                   # every transition of the run
   learning_starts: 1000                # 2000 frames of uniform random actions (2 episodes)
-  train_freq: 100                      # every 200 frames
-  gradient_steps: 25                   # 1 update per 4 agent steps (Dreamer v1: 1 per 5)
+  train_freq: 100                      # every 200 frames (action repeat 2)
+  gradient_steps: 20                   # Dreamer v1's 100 updates per 1,000 frames (docs/algorithm.md)
   batch_size: 16
   sequence_length: 16                  # 16 x 16 states per update: 0.16 s on one CPU core (16 x 32: 0.42 s)
   imagination_horizon: 15
@@ -32,7 +32,8 @@ sb3_dbd/cartpole-swingup-video-train-v0: &dbd-dmc-cpu
   actor_entropy_coef: !!float 3e-3     # keeps the actor off a saturated constant action (docs/benchmarks.md)
   symlog_values: true                  # critic regresses symlog(returns) (DreamerV3)
   tau: 0.02                            # slow target critic bootstraps the returns (needed with symlog_values)
-  kl_free_nats: 3.0
+  kl_free_nats: 0.0                    # no free nats: under Dreamer v1's 3.0 a decoder-free KL sits, and the prior
+  kl_balance: 0.8                      # does not train (docs/algorithm.md); DreamerV2's KL balancing
   kl_coef: 1.0
   reward_coef: 1.0
   bisim_coef: 0.5                      # weight of the bisimulation loss (DBC: 0.5)
@@ -72,6 +73,10 @@ sb3_dbd/cartpole-balance-video-train-v0: &dbd-cartpole-balance-cpu
     action_repeat: 8                   # also for rl_zoo3's evaluation, the held-out callback and enjoy
   frame_stack: 3
   n_timesteps: !!float 2.5e4           # 2e5 frames
+  train_freq: 100                      # every 800 frames
+  gradient_steps: 25                   # 31.25 updates per 1,000 frames (Dreamer v1: 100), to keep the main job near
+                                       # an hour on 2 CPU cores; Dreamer's ratio (train_freq 125, gradient_steps 100)
+                                       # is 3.2x the updates, about three hours
   kl_free_nats: 0.0                    # no free nats: the decoder-free posterior carries few nats
   kl_balance: 0.8
   bisim_coef: !!float 2e-5             # 0.05 / 50^2, with the reward term scaled by 50

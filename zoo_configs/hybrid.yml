@@ -21,7 +21,8 @@ sb3_dbd/cartpole-swingup-video-train-v0: &hybrid-dmc
   learning_rate: !!float 6e-4          # world model (model_lr)
   actor_learning_rate: !!float 8e-5
   critic_learning_rate: !!float 8e-5   # value_lr
-  kl_free_nats: 3.0
+  kl_free_nats: 0.0                    # as DBD: no free nats and DreamerV2's KL balancing, so the prior trains
+  kl_balance: 0.8                      # whatever the KL (docs/algorithm.md)
   kl_coef: 1.0
   reward_coef: 1.0
   reconstruction_coef: 1.0

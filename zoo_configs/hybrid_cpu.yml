@@ -8,8 +8,8 @@ sb3_dbd/cartpole-swingup-video-train-v0: &hybrid-dmc-cpu
   policy: CnnPolicy
   buffer_size: 25000                   # every transition of the run
   learning_starts: 1000                # 2000 frames of uniform random actions (2 episodes)
-  train_freq: 100                      # every 200 frames
-  gradient_steps: 25                   # 1 update per 4 agent steps (Dreamer v1: 1 per 5)
+  train_freq: 100                      # every 200 frames (action repeat 2)
+  gradient_steps: 20                   # Dreamer v1's 100 updates per 1,000 frames (docs/algorithm.md)
   batch_size: 16
   sequence_length: 16                  # 16 x 16 states per update: 0.16 s on one CPU core (16 x 32: 0.42 s)
   imagination_horizon: 15
@@ -22,7 +22,8 @@ sb3_dbd/cartpole-swingup-video-train-v0: &hybrid-dmc-cpu
   actor_entropy_coef: !!float 3e-3     # keeps the actor off a saturated constant action (docs/benchmarks.md)
   symlog_values: true                  # critic regresses symlog(returns) (DreamerV3)
   tau: 0.02                            # slow target critic bootstraps the returns (needed with symlog_values)
-  kl_free_nats: 3.0
+  kl_free_nats: 0.0                    # as DBD: no free nats and DreamerV2's KL balancing, so the prior trains
+  kl_balance: 0.8                      # whatever the KL (docs/algorithm.md)
   kl_coef: 1.0
   reward_coef: 1.0
   reconstruction_coef: 1.0
