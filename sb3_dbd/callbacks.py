@@ -36,6 +36,8 @@ from stable_baselines3.common.vec_env import (
 
 from sb3_dbd.evaluation import LATENT_FEATURES, EvaluationResults, evaluate, heldout_env_id, representation_metrics
 from sb3_dbd.open_loop import open_loop_error
+from sb3_dbd.persistence import remove_stale_temporaries_in
+from sb3_dbd.trained_env import NOT_INHERITED as _NOT_INHERITED
 
 __all__ = [
     "CheckpointWithBufferCallback",
@@ -47,10 +49,6 @@ __all__ = [
     "training_env_id",
     "training_env_kwargs",
 ]
-
-# ``gym.make`` arguments that choose the scene or the episode stream rather than how the env is built: a held-out
-# env never inherits them from the training env.
-_NOT_INHERITED = ("domain", "task", "distractor", "split", "seed", "render_mode")
 
 
 def _first_env_spec(env: VecEnv) -> gym.envs.registration.EnvSpec | None:
@@ -327,7 +325,7 @@ class OpenLoopErrorCallback(BaseCallback):
 
     - ``model/open_loop_reward_error``: mean ``|r̂ − r|`` of the prior rolled forward under the recorded actions,
     - ``model/filtered_reward_error``: the same for the posterior (every observation seen),
-    - ``model/reward_spread``: mean ``|r − mean(r)|``, the error of predicting the average reward everywhere,
+    - ``model/reward_spread``: mean ``|r − median(r)|``, the error of the best constant prediction (the median reward),
     - ``model/open_loop_latent_error``: distance of the prior mean from the posterior mean at the last step,
       relative to the distance between random states (about 1 or more: imagination has lost track of the state).
 
@@ -475,6 +473,13 @@ class CheckpointWithBufferCallback(CheckpointCallback):
             raise ValueError(f"keep_last must be >= 1 or None (keep all), got {keep_last}")
         super().__init__(save_freq, save_path, name_prefix, True, save_vecnormalize, verbose)
         self.keep_last = keep_last
+
+    def _init_callback(self) -> None:
+        super()._init_callback()
+        # Saves killed in an earlier run left temporaries that no later save reaches (each checkpoint has a new name).
+        removed = remove_stale_temporaries_in(self.save_path, prefix=f"{self.name_prefix}_")
+        if removed and self.verbose >= 1:
+            print(f"Removed the temporary files of killed checkpoint saves: {', '.join(path.name for path in removed)}")
 
     def _on_step(self) -> bool:
         if self.n_calls % self.save_freq == 0:

@@ -23,6 +23,7 @@ import torch as th
 from sb3_dbd.world_model import WorldModel
 
 if TYPE_CHECKING:
+    from sb3_dbd.buffers import SequenceReplayBuffer
     from sb3_dbd.dbd import DBD
 
 __all__ = ["OpenLoopError", "latent_signal_to_noise", "open_loop_error", "preserved_random_state"]
@@ -45,8 +46,9 @@ class OpenLoopError(NamedTuple):
 
     :param open_loop_reward: Mean ``|r̂ − r|`` of the prior rollout under the recorded actions, shape ``(H,)``.
     :param filtered_reward: Mean ``|r̂ − r|`` of the posterior (every observation seen) at the same steps, ``(H,)``.
-    :param reward_spread: Mean ``|r − mean(r)|`` of the true rewards at those steps: the error of a model that
-        predicts the average reward everywhere, the scale the two errors above are read against.
+    :param reward_spread: Mean ``|r − median(r)|`` of the true rewards at those steps: the error of the best constant
+        prediction (the median reward), the scale the two errors above are read against. A prediction that knows
+        nothing of the reward (independent of it) errs at least this much in expectation.
     :param latent: Mean L1 distance between the open-loop prior mean and the posterior mean at each step, divided by
         the mean L1 distance between posterior means of random pairs of states, shape ``(H,)``: 0 tracks the
         posterior exactly, about 1 is no closer than a random state.
@@ -64,6 +66,17 @@ class OpenLoopError(NamedTuple):
     n_windows: int
     latent_signal_to_noise: float
 
+    def relative_reward_error(self, steps: int) -> float:
+        """
+        :param steps: Open-loop steps ``k``, at most the horizon.
+        :return: The open-loop reward error over steps ``1 … k`` divided by the reward spread over the same steps:
+            1 or more in expectation for a prior that knows nothing of the rewards (no better than the best constant),
+            0 for a perfect one.
+        """
+        if not 1 <= steps <= len(self.open_loop_reward):
+            raise ValueError(f"steps must be in [1, {len(self.open_loop_reward)}] (the horizon), got {steps}")
+        return float(self.open_loop_reward[:steps].sum() / max(float(self.reward_spread[:steps].sum()), 1e-12))
+
     def summary(self) -> dict[str, float]:
         """
         :return: The reward errors averaged over the horizon (``open_loop_reward_error``, ``filtered_reward_error``,
@@ -80,10 +93,15 @@ class OpenLoopError(NamedTuple):
 
 
 def open_loop_error(
-    model: DBD, n_windows: int = 64, context: int = 5, horizon: int | None = None, sample: bool = True
+    model: DBD,
+    n_windows: int = 64,
+    context: int = 5,
+    horizon: int | None = None,
+    sample: bool = True,
+    buffer: SequenceReplayBuffer | None = None,
 ) -> OpenLoopError:
     """
-    Open-loop prediction error of ``model``'s world model on windows drawn from its replay buffer.
+    Open-loop prediction error of ``model``'s world model on windows drawn from its replay buffer (or ``buffer``).
 
     The windows and latent samples are drawn from the current NumPy and torch random states, which are restored
     afterwards: measuring during training (e.g. from a callback) does not change what training does next.
@@ -94,6 +112,7 @@ def open_loop_error(
     :param horizon: Open-loop steps ``H`` (default: the model's ``imagination_horizon``).
     :param sample: Roll forward samples of the prior, as imagination does (default), or its means: the error of the
         prior's mean prediction, without the noise of its samples.
+    :param buffer: The sequences to draw from (default: the model's replay buffer), e.g. held-out data.
     :return: The errors as an :class:`OpenLoopError`.
     :raises ValueError: If ``context`` or ``horizon`` is below 1, or the buffer holds no window of
         ``context + horizon`` steps.
@@ -102,12 +121,13 @@ def open_loop_error(
     if context < 1 or horizon < 1:
         raise ValueError(f"context and horizon must be at least 1, got context={context}, horizon={horizon}")
     with preserved_random_state(model.device):
-        return _open_loop_error(model, n_windows, context, horizon, sample)
+        return _open_loop_error(model, model.replay_buffer if buffer is None else buffer, n_windows, context, horizon, sample)
 
 
 @th.no_grad()
-def _open_loop_error(model: DBD, n_windows: int, context: int, horizon: int, sample: bool) -> OpenLoopError:
-    buffer = model.replay_buffer
+def _open_loop_error(
+    model: DBD, buffer: SequenceReplayBuffer, n_windows: int, context: int, horizon: int, sample: bool
+) -> OpenLoopError:
     time_indices, env_indices = buffer.window_indices(n_windows, context + horizon)
     batch = buffer._get_samples((time_indices, env_indices), env=model._vec_normalize_env)
     world_model, rssm = model.world_model, model.world_model.rssm
@@ -132,7 +152,7 @@ def _open_loop_error(model: DBD, n_windows: int, context: int, horizon: int, sam
     valid = th.cumsum(batch.is_first[:, future], dim=1) == 0  # [B, H]
     open_loop = (th.stack(predicted_rewards, dim=1) - rewards).abs()
     filtered = (world_model.reward(WorldModel.features(posterior))[:, future] - rewards).abs()
-    spread = (rewards - rewards[valid].mean()).abs()
+    spread = (rewards - rewards[valid].median()).abs()
     posterior_mean = posterior.mean[:, future]  # [B, H, Z]
     latent_distance = (th.stack(prior_means, dim=1) - posterior_mean).abs().sum(-1)  # [B, H]
     flat = posterior.mean.flatten(0, 1)

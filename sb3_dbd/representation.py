@@ -5,6 +5,7 @@
 - :func:`fit_world_model`: ``K`` updates of a :class:`~sb3_dbd.DBD` / :class:`~sb3_dbd.Dreamer` world model by
   :meth:`DBD._world_model_step`, the step :meth:`DBD.train` takes (same losses, weights and optimizer); no actor or
   critic.
+- :func:`prior_metrics`: how far the prior, rolled forward as imagination rolls it, predicts the held-out rewards.
 - :func:`filter_views`: the filtered posterior (deterministic: posterior means) of every entry under each view.
 - :func:`evaluate_representation`: the metrics of :mod:`sb3_dbd.representation_metrics` and :mod:`sb3_dbd.metrics`
   on the held-out-video renders.
@@ -25,7 +26,9 @@ from tqdm.auto import trange
 from sb3_dbd.buffers import SequenceReplayBuffer
 from sb3_dbd.datasets import HELDOUT_VIEW, TRAINING_VIEWS, PairedDataset
 from sb3_dbd.dbd import DBD
+from sb3_dbd.losses import kl_loss
 from sb3_dbd.metrics import order_distance, rank_correlation
+from sb3_dbd.open_loop import open_loop_error
 from sb3_dbd.representation_metrics import (
     discounted_reward_distance,
     invariance_ratio,
@@ -43,7 +46,9 @@ __all__ = [
     "evaluate_representation",
     "filter_views",
     "fit_world_model",
+    "model_buffer",
     "model_images",
+    "prior_metrics",
 ]
 
 
@@ -122,6 +127,13 @@ def dataset_buffer(
     return buffer
 
 
+def model_buffer(model: DBD, dataset: PairedDataset, views: Sequence[str], sequence_length: int) -> SequenceReplayBuffer:
+    """:func:`dataset_buffer` of ``views`` with the images laid out as ``model`` takes them, on its device."""
+    images = dataset.observations[views[0]][:1]
+    channels_first = model_images(model, images).shape != images.shape
+    return dataset_buffer(dataset, views, sequence_length=sequence_length, device=model.device, channels_first=channels_first)
+
+
 def fit_world_model(
     model: DBD,
     dataset: PairedDataset,
@@ -146,11 +158,7 @@ def fit_world_model(
     """
     if not isinstance(gradient_steps, int | np.integer) or gradient_steps < 1:
         raise ValueError(f"gradient_steps must be an integer >= 1, got {gradient_steps!r}")
-    images = dataset.observations[TRAINING_VIEWS[0]][:1]
-    channels_first = model_images(model, images).shape != images.shape
-    buffer = dataset_buffer(
-        dataset, views, sequence_length=model.sequence_length, device=model.device, channels_first=channels_first
-    )
+    buffer = model_buffer(model, dataset, views, model.sequence_length)
     model.policy.set_training_mode(True)
     update_learning_rate(model.world_model.optimizer, model.lr_schedule(model._current_progress_remaining))
     history: dict[str, list[th.Tensor]] = defaultdict(list)
@@ -227,6 +235,8 @@ def evaluate_representation(
     - ``reward_error_heldout``: the reward head on the video-C latents, RMS error over the rewards' std.
     - ``order_distance``, ``rank_correlation``: :mod:`sb3_dbd.metrics` on ``n_rank_samples`` evenly spaced video-C
       latents against the standardised targets.
+    - The dynamics imagination rolls forward (:func:`prior_metrics`): ``open_loop_reward_error_5`` and
+      ``open_loop_reward_error_15``, and ``prior_kl``.
 
     :param model: the (fitted or untrained) model
     :param fit_dataset: the dataset the probe is fitted on (the model's training data)
@@ -265,7 +275,33 @@ def evaluate_representation(
         "reward_error_heldout": reward_error_heldout(predicted[valid], eval_dataset.rewards[valid]),
         "order_distance": order_distance(features_c[ranked], targets[ranked] / scale),
         "rank_correlation": rank_correlation(features_c[ranked], targets[ranked] / scale),
+        "prior_kl": float(kl_loss(state_c.mean, state_c.std, *rssm.prior(state_c.deter), free_nats=0.0)[1]),
+        **prior_metrics(model, eval_dataset),
     }
+
+
+#: Open-loop steps at which :func:`prior_metrics` scores the prior.
+OPEN_LOOP_STEPS = (5, 15)
+
+
+@th.no_grad()
+def prior_metrics(model: DBD, dataset: PairedDataset, n_windows: int = 512, context: int = 5) -> dict[str, float]:
+    """
+    How well the prior, which imagination rolls forward, follows the held-out video: :func:`~sb3_dbd.open_loop.open_loop_error`
+    on ``n_windows`` windows of the held-out view (``context`` filtered observations, then the prior's samples rolled
+    forward under the recorded actions), as ``open_loop_reward_error_<k>`` for ``k`` in :data:`OPEN_LOOP_STEPS`: the
+    reward error over steps ``1 … k`` relative to the reward spread (about 1 or more: no better than the average reward).
+    The windows are drawn from the current random states, which are restored afterwards.
+
+    :param model: the (fitted or untrained) model
+    :param dataset: the dataset scored
+    :param n_windows: windows drawn
+    :param context: observations filtered before each rollout
+    :return: metric name -> value
+    """
+    buffer = model_buffer(model, dataset, [HELDOUT_VIEW], context + max(OPEN_LOOP_STEPS))
+    errors = open_loop_error(model, n_windows, context, max(OPEN_LOOP_STEPS), buffer=buffer)
+    return {f"open_loop_reward_error_{k}": errors.relative_reward_error(k) for k in OPEN_LOOP_STEPS}
 
 
 @th.no_grad()

@@ -23,7 +23,7 @@ with ``probe_r2_per_dim``, the R² of each state dimension (``;``-separated; for
 position, pole angle, cart velocity, pole angular velocity).
 For DBD/Dreamer also the world model's open-loop error on 256 replayed windows (``sb3_dbd.open_loop``), averaged
 over the imagination horizon: ``open_loop_reward_error`` (prior rolled forward under the recorded actions),
-``filtered_reward_error`` (posterior), ``reward_spread`` (error of predicting the average reward), and
+``filtered_reward_error`` (posterior), ``reward_spread`` (error of the best constant prediction, the median reward), and
 ``open_loop_latent_error`` (distance of the prior from the posterior after the last step, relative to random pairs),
 ``latent_signal_to_noise`` (distance between the posterior means of random pairs over the noise of a sample),
 and the unweighted world-model losses on 8 fresh batches of the replay buffer (``reward_loss``, ``kl_loss``,

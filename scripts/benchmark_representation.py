@@ -67,10 +67,20 @@ PAPER_EQ3: dict[str, Any] = dict(
 #: α = 0.8), at DBC's weight scaled down to 0.05: the setting that learns Pendulum (zoo_configs/dbd_cpu.yml).
 MEAN_LATENT: dict[str, Any] = dict(bisim_latent="mean", bisim_coef=0.05, kl_free_nats=0.0, kl_balance=0.8)
 #: DBC's released form on the posterior mean: ``|Δr| + γ·W2`` (reward scale 1/(1 − γ) = 100), each state's next state
-#: under its own stored action, DBC's weight 0.5.
+#: under its own stored action, DBC's weight 0.5, with Dreamer v1's KL (3 free nats, unbalanced): DBD's default
+#: before its KL changed, under which a decoder-free prior does not train.
 DBC_RELEASED: dict[str, Any] = dict(
-    bisim_latent="mean", bisim_reward_scale=100.0, bisim_pairing="own_action", bisim_coef=0.5, gamma=0.99
+    bisim_latent="mean",
+    bisim_reward_scale=100.0,
+    bisim_pairing="own_action",
+    bisim_coef=0.5,
+    gamma=0.99,
+    kl_free_nats=3.0,
+    kl_balance=0.5,
 )
+#: DreamerV3's KL weights: ``0.5·max(KL(sg(q) ‖ p), 1) + 0.1·max(KL(q ‖ sg(p)), 1)`` = ``0.6·[(5/6)·… + (1/6)·…]``,
+#: with the 1-nat floor on the batch mean (DreamerV3 floors each step's KL); DBD's default otherwise.
+DREAMERV3_KL: dict[str, Any] = dict(kl_coef=0.6, kl_balance=5 / 6, kl_free_nats=1.0)
 #: name -> (algorithm class, keyword arguments); every other argument is the class default at run time.
 MODELS: dict[str, tuple[type[DBD], dict[str, Any]]] = {
     "dreamer": (Dreamer, {}),  # reconstruction, no bisimulation
@@ -81,6 +91,7 @@ MODELS: dict[str, tuple[type[DBD], dict[str, Any]]] = {
     # Candidates for DBD's default formulation:
     "dbd-mean": (DBD, MEAN_LATENT),
     "dbd-dbc": (DBD, DBC_RELEASED),
+    "dbd-v3kl": (DBD, DREAMERV3_KL),
 }
 #: Metrics in the README table and the bar figure, with the direction that is better.
 TABLE_METRICS = {
@@ -93,6 +104,10 @@ TABLE_METRICS = {
     "reward_error_heldout": "lower",
     "order_distance": "lower",
     "rank_correlation": "higher",
+    "open_loop_reward_error_5": "lower",
+    "open_loop_reward_error_15": "lower",
+    "prior_kl": "lower",
+    "kl_below_floor": "lower",
 }
 #: Sizes of the full run: one env, five models, three seeds within 60 minutes on the 2-core machine (``--time-steps``
 #: measures the step, evaluation and collection times at these sizes and prints the estimate).
@@ -239,6 +254,7 @@ def run_one(name: str, env, fit: PairedDataset, heldout: PairedDataset, args: ar
         metrics[f"untrained_{key}"] = untrained[key]
     tail = max(1, args.gradient_steps // 10)
     metrics.update({f"final_{key}": float(np.mean(values[-tail:])) for key, values in history.items()})
+    metrics["kl_below_floor"] = float(np.mean(history["kl_below_floor"]))  # the updates whose prior got no KL gradient
     metrics["seconds_per_step"] = fit_seconds / args.gradient_steps
     latent, bisim = bisimulation_scatter(
         model, heldout, n_pairs=args.scatter_pairs, horizon=min(args.scatter_horizon, len(heldout) - 2), seed=seed
@@ -269,21 +285,33 @@ def write_readme(
         lines += [f"## {env_id}", "", "| model | run | " + " | ".join(TABLE_METRICS) + " |"]
         lines.append("|---" * (len(TABLE_METRICS) + 2) + "|")
         for name, metrics in models.items():
-            cells = [f"{metrics[m]['mean']:.3g} ± {metrics[m]['std']:.2g}" for m in TABLE_METRICS]
+            cells = [f"{metrics[m]['mean']:.3g} ± {metrics[m]['std']:.2g}" if m in metrics else "–" for m in TABLE_METRICS]
             run = (provenance or {}).get(env_id, {}).get(name, len(runs) - 1)
             lines.append(f"| {name} | {run} | " + " | ".join(cells) + " |")
         better = ", ".join(f"{m}: {d}" for m, d in TABLE_METRICS.items())
-        lines += ["", f"Better is: {better}.", "", f"![metrics]({env_id}-metrics.png)", f"![scatter]({env_id}-scatter.png)"]
+        lines += [
+            "",
+            f"Better is: {better}. –: not measured by the row's run.",
+            "",
+            f"![metrics]({env_id}-metrics.png)",
+            f"![scatter]({env_id}-scatter.png)",
+        ]
         lines.append("")
     path.write_text("\n".join(lines))
 
 
 def plot_metrics(path: pathlib.Path, env_id: str, models: dict) -> None:
     names = list(models)
-    figure = Figure(figsize=(3.2 * 3, 2.6 * 3), layout="constrained")
-    for axis, metric in zip(figure.subplots(3, 3).flat, TABLE_METRICS, strict=True):
-        means = [models[n][metric]["mean"] for n in names]
-        stds = [models[n][metric]["std"] for n in names]
+    columns = 4
+    rows = -(-len(TABLE_METRICS) // columns)
+    figure = Figure(figsize=(3.2 * columns, 2.6 * rows), layout="constrained")
+    axes = figure.subplots(rows, columns).flat
+    for axis in axes[len(TABLE_METRICS) :]:
+        axis.set_visible(False)
+    for axis, metric in zip(axes, TABLE_METRICS, strict=False):
+        missing = {"mean": np.nan, "std": 0.0}  # a row whose run did not measure the metric: no bar
+        means = [models[n].get(metric, missing)["mean"] for n in names]
+        stds = [models[n].get(metric, missing)["std"] for n in names]
         axis.bar(range(len(names)), means, yerr=stds, color=[f"C{i}" for i in range(len(names))], capsize=3)
         axis.set_xticks(range(len(names)), names, rotation=30, fontsize=7)
         axis.set_title(f"{metric} ({TABLE_METRICS[metric]})", fontsize=8)

@@ -63,13 +63,14 @@ def test_quick_run_writes_results_table_and_figures(bench, tmp_path, monkeypatch
 
 
 def test_model_table(bench, tmp_path):
-    assert list(bench.MODELS) == ["dreamer", "dbd", "dbd-paper", "hybrid", "reward-only", "dbd-mean", "dbd-dbc"]
+    expected = ["dreamer", "dbd", "dbd-paper", "hybrid", "reward-only", "dbd-mean", "dbd-dbc", "dbd-v3kl"]
+    assert list(bench.MODELS) == expected
     args = bench.parse_args(["--quick", "--out", str(tmp_path)])
     env = bench.make_env(ENV, args)
     models = {name: bench.make_model(name, env, args, seed=0) for name in bench.MODELS}
     env.close()
     defaults = {name: p.default for name, p in inspect.signature(DBD.__init__).parameters.items()}
-    for name in ("bisim_coef", "bisim_latent", "bisim_reward_scale", "kl_free_nats", "gamma", "bisim_pairing"):
+    for name in ("bisim_coef", "bisim_latent", "bisim_reward_scale", "kl_free_nats", "kl_balance", "gamma", "bisim_pairing"):
         assert getattr(models["dbd"], name) == defaults[name]  # "dbd" is whatever DBD's defaults are
     paper = models["dbd-paper"]
     assert (paper.bisim_latent, paper.gamma, paper.bisim_gamma, paper.bisim_reward_scale) == ("sample", 0.99, None, 1.0)
@@ -82,6 +83,10 @@ def test_model_table(bench, tmp_path):
     assert (mean.bisim_latent, mean.bisim_coef, mean.kl_free_nats, mean.kl_balance) == ("mean", 0.05, 0.0, 0.8)
     dbc = models["dbd-dbc"]
     assert (dbc.bisim_latent, dbc.bisim_reward_scale, dbc.bisim_pairing, dbc.bisim_coef) == ("mean", 100.0, "own_action", 0.5)
+    assert (dbc.kl_free_nats, dbc.kl_balance) == (3.0, 0.5)  # DBD's default before its KL changed
+    v3 = models["dbd-v3kl"]  # DreamerV3's 0.5 dynamics + 0.1 representation loss, 1 free nat
+    assert v3.kl_coef * v3.kl_balance == pytest.approx(0.5) and v3.kl_coef * (1 - v3.kl_balance) == pytest.approx(0.1)
+    assert v3.kl_free_nats == 1.0 and v3.bisim_coef == defaults["bisim_coef"]
     assert mean.world_model.decoder is None and dbc.world_model.decoder is None
     for model in models.values():
         assert model.batch_size == bench.QUICK["batch_size"] and model.sequence_length == bench.QUICK["sequence_length"]
@@ -141,3 +146,19 @@ def test_a_second_run_merges_its_models_with_their_provenance(bench, tmp_path):
         bench.main(["--quick", "--out", str(tmp_path), "--models", "dbd", "--seeds", "0", "--gradient-steps", "3"])
     bench.main(["--quick", "--out", str(tmp_path), "--models", "dbd", "--seeds", "0", "--gradient-steps", "3", "--fresh"])
     assert list(json.loads((tmp_path / "results.json").read_text())["results"][ENV]) == ["dbd"]
+
+
+def test_a_row_from_a_run_before_a_metric_existed_shows_a_dash(bench, tmp_path):
+    measured = {metric: {"mean": 0.5, "std": 0.1, "values": [0.4, 0.6]} for metric in bench.TABLE_METRICS}
+    earlier = {key: value for key, value in measured.items() if key not in ("prior_kl", "kl_below_floor")}
+    results = {ENV: {"dbd": measured, "dreamer": earlier}}
+    config = dict(command="python scripts/benchmark_representation.py", train_steps=1, eval_steps=1, gradient_steps=1)
+    config.update(batch_size=1, sequence_length=1, seeds=[0], action_repeat=8, machine="m")
+    bench.write_readme(tmp_path / "README.md", results, config)
+    rows = {line.split(" | ")[0]: line for line in (tmp_path / "README.md").read_text().splitlines() if line.startswith("| ")}
+    columns = ["| model", "run", *bench.TABLE_METRICS]
+    dreamer = dict(zip(columns, rows["| dreamer"].removesuffix(" |").split(" | "), strict=True))
+    assert dreamer["prior_kl"] == dreamer["kl_below_floor"] == "–" and dreamer["invariance_ratio"] == "0.5 ± 0.1"
+    assert "–" not in rows["| dbd"]
+    bench.plot_metrics(tmp_path / "metrics.png", ENV, results[ENV])
+    assert (tmp_path / "metrics.png").read_bytes()[:8] == PNG_MAGIC

@@ -249,3 +249,45 @@ def test_open_loop_script_stacks_frames_and_rolls_prior_means(tmp_path, monkeypa
         runpy.run_path(str(REPO / "scripts" / "open_loop.py"), run_name="__main__")
     error = capsys.readouterr().err
     assert "takes 2 stacked frame(s)" in error and "not 3: pass 2" in error
+
+
+def test_relative_reward_error_is_one_for_the_median_and_more_for_any_other_constant(pendulum_model):
+    state = {key: value.clone() for key, value in pendulum_model.world_model.reward_head.state_dict().items()}
+    np.random.seed(5)
+    time_indices, env_indices = pendulum_model.replay_buffer.window_indices(200, CONTEXT + HORIZON)
+    rewards = pendulum_model.replay_buffer.rewards[time_indices, env_indices][:, CONTEXT:]
+    valid = np.cumsum(pendulum_model.replay_buffer.is_first[time_indices, env_indices][:, CONTEXT:], axis=1) == 0
+    median = float(th.as_tensor(rewards[valid]).median())  # torch's median: the lower middle value, as the module's
+    relative = {}
+    try:
+        for value in (median, median - 0.5, median + 2.0):
+            _constant_reward_head(pendulum_model, value)
+            np.random.seed(5)
+            errors = open_loop_error(pendulum_model, n_windows=200, context=CONTEXT, horizon=HORIZON)
+            relative[value] = [errors.relative_reward_error(k) for k in range(1, HORIZON + 1)]
+    finally:
+        pendulum_model.world_model.reward_head.load_state_dict(state)
+    np.testing.assert_allclose(relative[median], 1.0, rtol=1e-5)
+    assert all(error > 1.0 for value in (median - 0.5, median + 2.0) for error in relative[value])
+    # By hand: the constant's error over steps 1 and 2, over the median's (the spread) over the same steps.
+    by_hand = _expected_constant_error(pendulum_model, median + 2.0, 200, seed=5)[:2].sum()
+    by_hand /= _expected_constant_error(pendulum_model, median, 200, seed=5)[:2].sum()
+    np.testing.assert_allclose(relative[median + 2.0][1], by_hand, rtol=1e-5)
+
+
+def test_relative_reward_error_rejects_steps_outside_the_horizon(pendulum_model):
+    errors = open_loop_error(pendulum_model, n_windows=8, context=CONTEXT, horizon=HORIZON)
+    for steps in (0, HORIZON + 1):
+        with pytest.raises(ValueError, match=rf"steps must be in \[1, {HORIZON}\] \(the horizon\), got {steps}"):
+            errors.relative_reward_error(steps)
+
+
+def test_open_loop_error_draws_from_the_buffer_it_is_given(pendulum_model):
+    other = DBD("MlpPolicy", "Pendulum-v1", seed=1, **{**TINY_ALGO_KWARGS, "learning_starts": 10_000})
+    other.learn(300)
+    np.random.seed(2)
+    own = open_loop_error(other, n_windows=16, context=CONTEXT, horizon=HORIZON)
+    np.random.seed(2)
+    given = open_loop_error(pendulum_model, n_windows=16, context=CONTEXT, horizon=HORIZON, buffer=other.replay_buffer)
+    np.testing.assert_array_equal(given.reward_spread, own.reward_spread)  # the same windows of the same rewards
+    assert not np.array_equal(given.open_loop_reward, own.open_loop_reward)  # read by another model

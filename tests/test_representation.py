@@ -11,8 +11,10 @@ from sb3_dbd.representation import (
     dataset_buffer,
     evaluate_representation,
     filter_views,
+    OPEN_LOOP_STEPS,
     fit_world_model,
     model_images,
+    prior_metrics,
 )
 
 N_STEPS, EPISODE_STEPS = 40, 15
@@ -146,6 +148,9 @@ def test_evaluate_representation(env, paired, heldout):
         "reward_error_heldout",
         "order_distance",
         "rank_correlation",
+        "prior_kl",
+        "open_loop_reward_error_5",
+        "open_loop_reward_error_15",
     }
     assert set(metrics) == expected and all(np.isfinite(v) for v in metrics.values())
     assert metrics["invariance_ratio"] == pytest.approx(metrics["background_shift"] / metrics["state_sensitivity"])
@@ -171,3 +176,40 @@ def test_bisimulation_scatter(env, heldout):
     assert np.all(latent >= 0) and np.all(bisim >= 0)
     with pytest.raises(ValueError, match="lower horizon"):
         bisimulation_scatter(model, heldout, horizon=EPISODE_STEPS + 1)
+
+
+@pytest.fixture(scope="module")
+def long_episodes() -> tuple[PairedDataset, PairedDataset]:
+    """Fit and held-out datasets whose episodes are longer than the open-loop windows (5 filtered + 15 rolled)."""
+    fit = collect_paired("cartpole-swingup", 200, seed=0, action_repeat=8, max_episode_steps=100)
+    return fit, collect_paired("cartpole-swingup", 100, seed=1, action_repeat=8, max_episode_steps=100)
+
+
+def test_a_model_whose_prior_is_untrained_scores_at_chance_on_the_prior_metrics(env, long_episodes):
+    fit, heldout = long_episodes
+    kwargs = dict(sequence_length=16, batch_size=8)
+    untrained = _model(env, **kwargs)
+    assert set(OPEN_LOOP_STEPS) == {5, 15}
+    for k, value in prior_metrics(untrained, heldout).items():  # a reward head that knows nothing: chance is 1
+        assert value >= 1.0, k
+    trained, starved = _model(env, **kwargs), _model(env, kl_free_nats=1e6, **kwargs)  # the floor: no prior gradient
+    starting_prior = [p.detach().clone() for p in starved.world_model.rssm.prior_net.parameters()]
+    scores = {}
+    for name, model in (("trained", trained), ("starved", starved)):
+        fit_world_model(model, fit, 100)
+        scores[name] = evaluate_representation(model, fit, heldout, n_rank_samples=50)
+    for before, after in zip(starting_prior, starved.world_model.rssm.prior_net.parameters(), strict=True):
+        assert th.equal(before, after)
+    assert scores["starved"]["open_loop_reward_error_5"] >= 1.0 and scores["starved"]["open_loop_reward_error_15"] >= 1.0
+    # The posterior learnt to carry the observation, the prior did not follow: its KL stays far above the trained one's.
+    assert scores["starved"]["prior_kl"] > 10 * scores["trained"]["prior_kl"] > 0
+
+
+def test_prior_metrics_draw_from_the_global_random_state_and_restore_it(env, long_episodes):
+    _, heldout = long_episodes
+    model = _model(env)
+    np.random.seed(0)
+    first = prior_metrics(model, heldout)
+    after = np.random.random()
+    np.random.seed(0)
+    assert prior_metrics(model, heldout) == first and np.random.random() == after
