@@ -1,7 +1,8 @@
-"""DeepMind Control suite tasks: construction, seeding, action repeat and ground-truth state."""
+"""DeepMind Control suite tasks: construction, seeding, action repeat, observations and ground-truth state."""
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from typing import NamedTuple
 
 import mujoco
@@ -105,6 +106,7 @@ class DMCTask:
         self._unit_bounds = bool(np.all(self._action_low == -1.0) and np.all(self._action_high == 1.0))
         self.state_names = state_names(self.model)
         self._last_step_was_final = True
+        self._observation: OrderedDict[str, np.ndarray] | None = None
 
     @property
     def physics(self):
@@ -138,7 +140,7 @@ class DMCTask:
 
     def reset(self) -> None:
         """Start a new episode."""
-        self._env.reset()
+        self._observation = self._env.reset().observation
         self._last_step_was_final = False
 
     def step(self, action: np.ndarray) -> RepeatResult:
@@ -154,12 +156,32 @@ class DMCTask:
         reward = 0.0
         for n_steps in range(1, self.action_repeat + 1):
             time_step = self._env.step(scaled)
+            self._observation = time_step.observation
             reward += float(time_step.reward or 0.0)
             if time_step.last():
                 self._last_step_was_final = True
                 terminated = time_step.discount == 0.0
                 return RepeatResult(reward, bool(terminated), not terminated, n_steps)
         return RepeatResult(reward, False, False, self.action_repeat)
+
+    def observation_spec(self) -> OrderedDict:
+        """
+        The task's observation spec: ``{key: dm_env.specs.Array}`` in the task's own key order.
+
+        :return: the spec of :meth:`observation`
+        """
+        return self._env.observation_spec()
+
+    def observation(self) -> OrderedDict[str, np.ndarray]:
+        """
+        The task's own observation of the latest time step (e.g. cartpole's ``position`` and ``velocity``).
+
+        :return: ``{key: array}`` in the order of :meth:`observation_spec`, as the last ``reset()`` or environment
+            step returned it
+        """
+        if self._observation is None:
+            raise RuntimeError("No observation yet: call reset() first")
+        return self._observation
 
     def state(self) -> np.ndarray:
         """

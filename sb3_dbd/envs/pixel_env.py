@@ -4,16 +4,15 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
-from typing import Any, ClassVar
+from typing import Any
 
-import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
 from sb3_dbd.envs.builtin_videos import BuiltinVideoSource
 from sb3_dbd.envs.compositing import VideoBackground, composite
-from sb3_dbd.envs.dmc import DMCTask
-from sb3_dbd.envs.rendering import AgentMask, SceneRenderer
+from sb3_dbd.envs.dmc_env import DMCEnv
+from sb3_dbd.envs.rendering import AgentMask
 from sb3_dbd.envs.video_sources import (
     DEFAULT_FRAME_BUDGET,
     DEFAULT_TEST_CATEGORIES,
@@ -27,17 +26,15 @@ DISTRACTORS = ("none", "video")
 SPLITS = ("train", "test")
 
 
-class DMCPixelEnv(gym.Env[np.ndarray, np.ndarray]):
+class DMCPixelEnv(DMCEnv):
     """
     A dm_control suite task observed from pixels, optionally with the background replaced by video frames.
 
     Observations are ``(size, size, 3)`` uint8 HWC images from ``camera_id``. With a ``video_source``, every pixel
     that does not belong to the agent (exact mask from a segmentation render, see :mod:`sb3_dbd.envs.rendering`)
     shows the current background frame; each episode starts a random video at a random frame and the video advances
-    one frame per agent step, looping. Actions are float32 in ``[-1, 1]``; each is applied for ``action_repeat``
-    environment steps and the rewards are summed. Episodes end after the task's 1000 environment steps with
-    ``truncated=True``. ``info["state"]`` is the ground-truth ``[qpos, qvel, act]`` (names in :attr:`state_names`);
-    distracted environments also report ``info["background_video"]``.
+    one frame per agent step, looping. Actions, action repeat, episodes, seeding and ``info["state"]`` are those of
+    :class:`~sb3_dbd.envs.dmc_env.DMCEnv`; distracted environments also report ``info["background_video"]``.
 
     ``reset(seed=s)`` seeds the task's random state with ``s`` (as ``dm_control.suite.load(task_kwargs={"random": s})``
     would) and the video choice through ``self.np_random``: the same seed and actions give identical episodes,
@@ -55,8 +52,6 @@ class DMCPixelEnv(gym.Env[np.ndarray, np.ndarray]):
     :param fast_render: skip shadows, reflections and multisampling (see :class:`~sb3_dbd.envs.rendering.SceneRenderer`)
     """
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 50}
-
     def __init__(
         self,
         domain: str,
@@ -71,62 +66,28 @@ class DMCPixelEnv(gym.Env[np.ndarray, np.ndarray]):
         seed: int | None = None,
         fast_render: bool = True,
     ) -> None:
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
         if video_source is not None and video_source.size != size:
             raise ValueError(f"The video source has {video_source.size}x{video_source.size} frames but size={size}")
-        self._task = DMCTask(domain, task, action_repeat=action_repeat, seed=seed)
-        n_cameras = self._task.model.ncam
-        if not 0 <= camera_id < n_cameras:
-            raise ValueError(f"camera_id={camera_id} is out of range: {domain}-{task} has cameras 0..{n_cameras - 1}")
-        self.domain, self.task_name = self._task.domain, task
-        self.size, self.camera_id, self.render_size = size, camera_id, render_size
-        self.render_mode = render_mode
-        self.state_names = self._task.state_names
+        super().__init__(
+            domain,
+            task,
+            action_repeat=action_repeat,
+            camera_id=camera_id,
+            render_mode=render_mode,
+            render_size=render_size,
+            seed=seed,
+            fast_render=fast_render,
+        )
+        self.size = size
         self.observation_space = spaces.Box(0, 255, (size, size, 3), np.uint8)
-        self.action_space = spaces.Box(-1.0, 1.0, self._task.action_shape, np.float32)
-        self.metadata = {**self.metadata, "render_fps": round(1.0 / (self._task.control_timestep * action_repeat))}
         self._background = VideoBackground(video_source) if video_source is not None else None
         self._agent_mask = AgentMask(self._task.model, self.domain)
-        self._fast_render = fast_render
-        self._renderers: dict[int, SceneRenderer] = {}  # created on first use, in the process that renders
-        self._initial_seed = seed
-        self._has_reset = False
-
-    @property
-    def physics(self):
-        """The dm_control ``Physics`` (read it, don't step it)."""
-        return self._task.physics
+        self._skybox = self._background is None  # the background replaces it anyway
 
     @property
     def background(self) -> VideoBackground | None:
         """The background player, ``None`` for clean pixels."""
         return self._background
-
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
-        if seed is None and not self._has_reset:
-            seed = self._initial_seed
-        super().reset(seed=seed)
-        if seed is not None:
-            self._task.seed(seed)
-        self._has_reset = True
-        self._task.reset()
-        if self._background is not None:
-            self._background.reset(self.np_random)
-        return self._observation(self.size), self._info()
-
-    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        result = self._task.step(action)
-        if self._background is not None:
-            self._background.advance()
-        return self._observation(self.size), result.reward, result.terminated, result.truncated, self._info()
-
-    def render(self) -> np.ndarray | None:
-        """:return: ``(render_size, render_size, 3)`` uint8 frame of the current view, or ``None`` without render mode"""
-        if self.render_mode is None:
-            gym.logger.warn("render() was called without a render_mode; create the env with render_mode='rgb_array'")
-            return None
-        return self._observation(self.render_size)
 
     def agent_mask(self, size: int | None = None) -> np.ndarray:
         """
@@ -138,25 +99,21 @@ class DMCPixelEnv(gym.Env[np.ndarray, np.ndarray]):
         _, segmentation = self._renderer(size or self.size).render_with_segmentation(self._task.data)
         return self._agent_mask(segmentation)
 
-    def close(self) -> None:
-        """Free the renderers' GL contexts."""
-        for renderer in self._renderers.values():
-            renderer.close()
-        self._renderers.clear()
+    def _episode_started(self) -> None:
+        if self._background is not None:
+            self._background.reset(self.np_random)
 
-    def _renderer(self, size: int) -> SceneRenderer:
-        if size not in self._renderers:
-            self._renderers[size] = SceneRenderer(
-                self._task.model,
-                height=size,
-                width=size,
-                camera_id=self.camera_id,
-                skybox=self._background is None,
-                fast=self._fast_render,
-            )
-        return self._renderers[size]
+    def _stepped(self) -> None:
+        if self._background is not None:
+            self._background.advance()
 
-    def _observation(self, size: int) -> np.ndarray:
+    def _observation(self) -> np.ndarray:
+        return self._view(self.size)
+
+    def _render_frame(self) -> np.ndarray:
+        return self._view(self.render_size)
+
+    def _view(self, size: int) -> np.ndarray:
         renderer = self._renderer(size)
         if self._background is None:
             return renderer.render(self._task.data)
@@ -164,7 +121,7 @@ class DMCPixelEnv(gym.Env[np.ndarray, np.ndarray]):
         return composite(rgb, self._agent_mask(segmentation), self._background.frame(size))
 
     def _info(self) -> dict[str, Any]:
-        info: dict[str, Any] = {"state": self._task.state()}
+        info = super()._info()
         if self._background is not None:
             info["background_video"] = self._background.video_name
         return info
