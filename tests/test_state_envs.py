@@ -1,10 +1,13 @@
-"""DeepMind Control tasks observed from states, and the distractor dimensions."""
+"""DeepMind Control tasks observed from states, the distractor dimensions, and the state ids' zoo blocks."""
 
+import argparse
 import warnings
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import pytest
+import yaml
 from dm_control import suite
 from gymnasium.utils.env_checker import check_env as gymnasium_check_env
 from stable_baselines3.common.env_checker import check_env
@@ -14,6 +17,7 @@ from sb3_dbd.envs import STATE_ENV_IDS, STATE_TASKS, DistractorDims, make_dmc_en
 from sb3_dbd.envs.distractors import GaussianNoise, RandomWalk, Sines
 from sb3_dbd.envs.dmc import resolve_domain
 
+REPO = Path(__file__).resolve().parents[1]
 DISTRACTED_IDS = {
     "gaussian": "sb3_dbd/cartpole-swingup_sparse-state-noise32-v0",
     "random_walk": "sb3_dbd/cartpole-swingup_sparse-state-randomwalk32-v0",
@@ -261,3 +265,43 @@ def test_bad_arguments_raise_clear_errors():
         Sines(4, min_frequency=0.2, max_frequency=0.1)
     with pytest.raises(RuntimeError, match="call reset"):
         GaussianNoise(2).step()
+
+
+# ------------------------------------------------------------------------------------------------ zoo blocks
+
+CONFIGS = ["dbd", "dreamer", "hybrid", "dbd_cpu", "dreamer_cpu", "hybrid_cpu"]
+
+
+@pytest.mark.parametrize("name", CONFIGS)
+def test_every_config_has_a_state_block_per_state_id(name, tmp_path):
+    import rl_zoo3
+
+    from sb3_dbd.zoo import ExperimentManager, register
+
+    register()
+    path = REPO / "zoo_configs" / f"{name}.yml"
+    blocks = yaml.safe_load(path.read_text())
+    assert set(STATE_ENV_IDS) <= set(blocks), sorted(set(STATE_ENV_IDS) - set(blocks))
+    algo = name.removesuffix("_cpu")
+    for env_id in STATE_ENV_IDS:
+        manager = ExperimentManager(argparse.Namespace(), algo, env_id, str(tmp_path), config=str(path))
+        hyperparams, _ = manager.read_hyperparameters()
+        hyperparams, _, callbacks, _ = manager._preprocess_hyperparams(hyperparams)
+        action_repeat = manager.env_kwargs["action_repeat"]
+        assert manager.eval_env_kwargs == manager.env_kwargs == {"action_repeat": action_repeat}
+        assert hyperparams["policy"] == "MlpPolicy" and callbacks == []
+        # Dreamer v1's 100 updates per 1,000 frames
+        ratio = hyperparams["gradient_steps"] / (hyperparams["train_freq"] * action_repeat)
+        assert ratio == pytest.approx(0.1), env_id
+        assert hyperparams["learning_starts"] * action_repeat == 5000
+        if algo in ("dbd", "hybrid"):  # the decoder-free prior trains
+            assert (hyperparams["kl_free_nats"], hyperparams["kl_balance"]) == (0.0, 0.8)
+        assert hyperparams["reconstruction_coef"] == (0.0 if algo == "dbd" else 1.0)
+    if name.endswith("_cpu"):  # small networks; the block builds a model on the distracted state task
+        assert (hyperparams["batch_size"], hyperparams["sequence_length"]) == (16, 32)
+        env = gym.make(env_id, **manager.env_kwargs)
+        model = rl_zoo3.ALGOS[algo](env=env, **hyperparams)
+        policy = model.policy
+        assert (policy.deter_size, policy.stoch_size, policy.hidden_size) == (64, 16, 64)
+        assert model.observation_space.shape == (37,) and (model.world_model.decoder is None) == (algo == "dbd")
+        env.close()

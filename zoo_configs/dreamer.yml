@@ -100,3 +100,59 @@ sb3_dbd/cup-catch-video-test-v0:
 
 sb3_dbd/cup-catch-v0:
   <<: *dreamer-dmc
+
+# States (docs/envs.md, "States"): the Dreamer baseline with MlpPolicy on the task's observation vector, at action
+# repeat 2 for 1e6 frames, with Dreamer v1's 100 updates per 1,000 frames (gradient_steps / (train_freq x
+# action_repeat) = 0.1) and Dreamer v1's sizes and batches (50 sequences of 50 steps). Keys not set here are the
+# algorithm's defaults. A state id has no held-out counterpart: evaluate with rl_zoo3's own EvalCallback on the same
+# id, e.g. --eval-freq 5000 --eval-episodes 10 (every 1e4 frames). The three cartpole-swingup_sparse ids with
+# distractor dimensions (37 inputs) use the same block.
+sb3_dbd/cartpole-swingup-state-v0: &dreamer-state
+  env_kwargs:
+    action_repeat: 2                   # also for rl_zoo3's evaluation and enjoy (an --env-kwargs replaces it)
+  n_timesteps: !!float 5e5             # 1e6 frames
+  policy: MlpPolicy
+  buffer_size: 500000                  # every transition of the run
+  learning_starts: 2500                # 5,000 frames of uniform random actions
+  train_freq: 500                      # every 1,000 frames
+  gradient_steps: 100                  # 100 updates per 1,000 frames (Dreamer v1)
+  batch_size: 50
+  sequence_length: 50
+  kl_free_nats: 3.0                    # Dreamer v1
+  kl_balance: 0.5                      # the plain KL
+  reconstruction_coef: 1.0             # vector reconstruction (Gaussian NLL, unit variance)
+  bisim_coef: 0.0
+  policy_kwargs: "dict(deter_size=200, stoch_size=30, rssm_hidden_size=200, hidden_size=400)"
+
+sb3_dbd/cartpole-balance-state-v0:
+  <<: *dreamer-state
+
+sb3_dbd/walker-walk-state-v0:
+  <<: *dreamer-state
+
+sb3_dbd/cheetah-run-state-v0:
+  <<: *dreamer-state
+
+sb3_dbd/finger-spin-state-v0:
+  <<: *dreamer-state
+
+sb3_dbd/reacher-easy-state-v0:
+  <<: *dreamer-state
+
+sb3_dbd/cup-catch-state-v0:
+  <<: *dreamer-state
+
+sb3_dbd/cartpole-swingup_sparse-state-v0:
+  <<: *dreamer-state
+
+sb3_dbd/pendulum-swingup-state-v0:
+  <<: *dreamer-state
+
+sb3_dbd/cartpole-swingup_sparse-state-noise32-v0:
+  <<: *dreamer-state
+
+sb3_dbd/cartpole-swingup_sparse-state-randomwalk32-v0:
+  <<: *dreamer-state
+
+sb3_dbd/cartpole-swingup_sparse-state-sine32-v0:
+  <<: *dreamer-state
