@@ -10,7 +10,8 @@
 # learn cartpole at this budget (docs/results/cartpole-balance-cpu); the cartpole-balance blocks below beat a random
 # policy on average after 25k steps, about an hour alone on 2 cores (368 against 252 over eight seeds; four clearly,
 # three slightly, one not). Not a replication of the paper's numbers: use
-# zoo_configs/dbd.yml on a GPU for that. The Pendulum-v1 block at the end is for vector observations.
+# zoo_configs/dbd.yml on a GPU for that. The Pendulum-v1 block and the state blocks at the end are for vector
+# observations.
 
 # Shared block (YAML anchor): every env id below merges it with `<<: *dbd-dmc-cpu`.
 sb3_dbd/cartpole-swingup-video-train-v0: &dbd-dmc-cpu
