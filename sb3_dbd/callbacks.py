@@ -447,7 +447,8 @@ class CheckpointWithBufferCallback(CheckpointCallback):
     ``VecNormalize`` statistics) first, the model last. Each file is written atomically, so every model file has a
     complete buffer of the same step beside it; a kill during a save loses at most that checkpoint, and the newest
     model file is the pair to resume from (:func:`latest_checkpoint`). SB3's own callback saves the model first, and a
-    kill before its buffer is written leaves the newest model without one.
+    kill before its buffer is written leaves the newest model without one. When training starts, the temporary files
+    that killed saves of its files left in ``save_path`` are removed (only those whose process is gone).
 
     rl_zoo3 uses it for ``--save-freq N --save-replay-buffer`` (:mod:`sb3_dbd.zoo`).
 

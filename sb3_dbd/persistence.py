@@ -8,6 +8,7 @@ import json
 import os
 import pathlib
 import pickle
+import re
 import zipfile
 from collections.abc import Iterator
 from typing import BinaryIO
@@ -19,6 +20,7 @@ __all__ = [
     "atomic_write",
     "check_policy_module",
     "remove_stale_temporaries",
+    "remove_stale_temporaries_in",
     "saved_policy_module",
     "temporary_path",
 ]
@@ -55,11 +57,46 @@ def remove_stale_temporaries(path: pathlib.Path) -> list[pathlib.Path]:
     for candidate in path.parent.iterdir():  # not glob: the name may hold glob characters
         name = candidate.name
         pid = name[len(prefix) : -len(suffix)] if name.startswith(prefix) and name.endswith(suffix) else ""
-        if pid.isdigit() and not _pid_alive(int(pid)):
-            with contextlib.suppress(FileNotFoundError):  # another process removed it first
-                candidate.unlink()
-                removed.append(candidate)
+        if pid.isdigit() and _remove_if_dead(candidate, int(pid)):
+            removed.append(candidate)
     return removed
+
+
+_TEMPORARY = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.tmp$")
+
+
+def remove_stale_temporaries_in(folder: str | pathlib.Path, prefix: str = "") -> list[pathlib.Path]:
+    """
+    Remove the temporaries that killed saves left in ``folder``, whatever file they were writing: a step-numbered
+    checkpoint is never saved to the same path again, so :func:`remove_stale_temporaries` alone would never see its
+    temporary. As there, only files whose process is no longer alive are removed.
+
+    :param folder: The folder (nothing happens if it does not exist).
+    :param prefix: Only temporaries of files whose name starts with it (e.g. a checkpoint's ``name_prefix``).
+    :return: The files removed.
+    """
+    folder = pathlib.Path(folder)
+    if not folder.is_dir():
+        return []
+    removed = []
+    for candidate in sorted(folder.iterdir()):
+        match = _TEMPORARY.match(candidate.name)
+        if match is None or not match["name"].startswith(prefix) or not candidate.is_file():
+            continue
+        if _remove_if_dead(candidate, int(match["pid"])):
+            removed.append(candidate)
+    return removed
+
+
+def _remove_if_dead(candidate: pathlib.Path, pid: int) -> bool:
+    """Remove ``candidate`` if process ``pid`` is not alive; whether it was removed here."""
+    if not 0 < pid < 2**31 or _pid_alive(pid):  # out of range: no process id, so not a temporary of a save
+        return False
+    try:
+        candidate.unlink()
+    except FileNotFoundError:  # another process removed it first
+        return False
+    return True
 
 
 @contextlib.contextmanager

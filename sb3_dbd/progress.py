@@ -2,7 +2,8 @@
 
 SB3's progress bar counts env steps, so it reaches 100 % before the last round of gradient steps and stands still
 while any round runs. :func:`update_steps` shows that phase: a second bar over its gradient steps when ``learn()`` was
-called with ``progress_bar=True``, and a line when it starts and ends at ``verbose >= 1``. The env-step bar
+called with ``progress_bar=True`` (or with :class:`ProgressBarCallback` among its callbacks, as ``sb3_dbd.zoo train
+--progress`` does), and a line when it starts and ends at ``verbose >= 1``. The env-step bar
 (:class:`ProgressBarCallback`) gives the time left at the run's average rate, update phases included, rather than
 rich's rate over the last seconds, which swings between a round of env steps and a round of updates.
 """
@@ -53,9 +54,21 @@ class AverageTimeRemainingColumn(ProgressColumn):
 
 
 class ProgressBarCallback(callbacks.ProgressBarCallback):
-    """SB3's env-step bar, with the time left at the run's average rate (:class:`AverageTimeRemainingColumn`)."""
+    """
+    SB3's env-step bar, with the time left at the run's average rate (:class:`AverageTimeRemainingColumn`), and the
+    bar over each update phase of a DBD or Dreamer model while training runs (:func:`update_steps`).
+
+    ``learn(progress_bar=True)`` adds it; passed as a callback (as rl_zoo3's ``--progress`` does, through
+    :mod:`sb3_dbd.zoo`) it shows the same two bars. Closing it twice (at the end of training, then by a caller that
+    cleans up after Ctrl-C) is harmless.
+    """
+
+    _update_bar_was: bool | None = None
 
     def _on_training_start(self) -> None:
+        if hasattr(self.model, "_show_update_bar"):  # set by DBD.learn, read by DBD.train
+            self._update_bar_was = self.model._show_update_bar
+            self.model._show_update_bar = True
         columns = (
             "[progress.percentage]{task.percentage:>4.0f}%",
             BarColumn(bar_width=None),
@@ -67,6 +80,13 @@ class ProgressBarCallback(callbacks.ProgressBarCallback):
             "]",
         )
         self.pbar = tqdm(total=self.locals["total_timesteps"] - self.model.num_timesteps, progress=columns)
+
+    def _on_training_end(self) -> None:
+        if hasattr(self, "pbar"):  # not there when training failed before it started
+            super()._on_training_end()  # tqdm's close draws the last state once; a closed bar ignores it
+        if self._update_bar_was is not None:
+            self.model._show_update_bar = self._update_bar_was
+            self._update_bar_was = None
 
 
 def update_steps(model: BaseAlgorithm, gradient_steps: int, show_bar: bool = False) -> Iterator[int]:

@@ -25,7 +25,16 @@ rl_zoo3's own ``train`` / ``enjoy`` / ``record_video`` entry points unchanged, s
 - merges sampled or ``--trial-id`` ``policy_kwargs`` (model sizes) into the YAML's ``policy_kwargs``;
 - with ``--save-freq N --save-replay-buffer``, checkpoints the replay buffer with every model
   (:class:`~sb3_dbd.callbacks.CheckpointWithBufferCallback`; rl_zoo3 saves the buffer only at the end), and
-  ``-i <run>/rl_model_<N>_steps.zip`` resumes with that checkpoint's buffer.
+  ``-i <run>/rl_model_<N>_steps.zip`` resumes with that checkpoint's buffer;
+- with ``-i``, continues the step count of the loaded model (``-n`` more steps, no second ``learning_starts``
+  warm-up, checkpoints named by the total) and removes the temporaries of killed saves in the folder it resumes from;
+- with ``--progress``, shows the project's bars (:class:`sb3_dbd.progress.ProgressBarCallback`: time left at the
+  average rate, and a bar over each update phase) instead of SB3's;
+- gives a ``--storage`` database a connect timeout (:data:`STORAGE_CONNECT_TIMEOUT`), and fails with the URL (password
+  hidden) when its server cannot be reached instead of hanging.
+
+``enjoy`` and ``record`` make the env with the ``env_kwargs`` the run was trained with (rl_zoo3's ``record`` drops
+the YAML block's), print its action repeat, and refuse an ``--env-kwargs`` action repeat other than the trained one.
 """
 
 from __future__ import annotations
@@ -46,18 +55,28 @@ from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 import gymnasium as gym
-from gymnasium.envs.registration import load_env_creator
 import rl_zoo3
 from rl_zoo3 import exp_manager as zoo_exp_manager
 from rl_zoo3 import hyperparams_opt as zoo_hyperparams_opt
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import CheckpointCallback
+from stable_baselines3.common.callbacks import ProgressBarCallback as SB3ProgressBarCallback
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_dbd import hyperparams_opt
 from sb3_dbd.callbacks import CheckpointWithBufferCallback, HeldOutEvalCallback, ProgressCSVCallback, checkpoint_buffer_path
 from sb3_dbd.dbd import DBD
 from sb3_dbd.dreamer import Dreamer
+from sb3_dbd.persistence import remove_stale_temporaries_in
+from sb3_dbd.progress import ProgressBarCallback
+from sb3_dbd.trained_env import (
+    ActionRepeatMismatch,
+    TrainedEnv,
+    action_repeat_line,
+    check_action_repeat,
+    env_action_repeat,
+    read_trained_env,
+)
 from sb3_dbd.zoo_keys import ZOO_KEYS
 
 __all__ = [
@@ -92,6 +111,15 @@ POLICY_ARGUMENTS = {"observation_space", "action_space", "lr_schedule"}
 
 class ZooConfigError(ValueError):
     """A hyperparameter file or command line that rl_zoo3 would fail on, or silently misread."""
+
+
+class StorageError(ZooConfigError):
+    """An Optuna ``--storage`` database that cannot be reached (its URL given with the password hidden)."""
+
+
+#: Seconds to wait for the database server of ``--storage`` to answer a new connection, unless the URL sets
+#: ``connect_timeout`` itself (PostgreSQL and MySQL; without it a server that accepts and never answers hangs the run).
+STORAGE_CONNECT_TIMEOUT = 10
 
 
 def register() -> None:
@@ -201,37 +229,76 @@ def check_callback_kwargs(callback: Any, where: str) -> None:
             _check_keys(kwargs, constructor_parameters(callback_class), f"arguments of the callback {name} in {where}")
 
 
-def env_action_repeat(env_id: str, env_kwargs: dict[str, Any] | None = None) -> int | None:
+def storage_with_timeout(url: str, timeout: int | None = None) -> str:
     """
-    Action repeat of a registered env: ``action_repeat`` from the kwargs, else the default of its entry point.
+    ``url`` with ``connect_timeout=<timeout>`` in its query, for a PostgreSQL or MySQL server that does not set one.
 
-    :return: The action repeat, or ``None`` if the env has no ``action_repeat`` argument.
+    :param url: An Optuna ``--storage``: a SQLAlchemy URL or a journal file (``.log``).
+    :param timeout: Seconds (libpq and PyMySQL take whole seconds; libpq counts at least 2); default
+        :data:`STORAGE_CONNECT_TIMEOUT`.
+    :return: The URL to connect with; other storages (SQLite, a journal file, what is no URL) are returned unchanged.
     """
-    spec = gym.spec(env_id)
-    kwargs = {**spec.kwargs, **(env_kwargs or {})}
-    if "action_repeat" in kwargs:
-        return int(kwargs["action_repeat"])
+    from sqlalchemy.engine import make_url
+    from sqlalchemy.exc import ArgumentError
+
     try:
-        creator = load_env_creator(spec.entry_point) if isinstance(spec.entry_point, str) else spec.entry_point
-        parameter = inspect.signature(creator).parameters.get("action_repeat")  # type: ignore[arg-type]
-    except (ImportError, AttributeError, TypeError, ValueError):
-        return None
-    if parameter is None or parameter.default is inspect.Parameter.empty:
-        return None
-    return int(parameter.default)
+        parsed = make_url(url)
+    except ArgumentError:
+        return url  # Optuna says what is wrong with it
+    if parsed.get_backend_name() not in ("postgresql", "mysql", "mariadb") or "connect_timeout" in parsed.query:
+        return url
+    timeout = STORAGE_CONNECT_TIMEOUT if timeout is None else timeout
+    return parsed.update_query_dict({"connect_timeout": str(timeout)}).render_as_string(hide_password=False)
+
+
+def check_storage_connection(url: str) -> None:
+    """
+    Open one connection to the database of an Optuna storage URL, and close it.
+
+    :param url: SQLAlchemy URL, with its ``connect_timeout`` (:func:`storage_with_timeout`).
+    :raises StorageError: Naming the URL with its password hidden, the connect timeout and the driver's reason.
+    """
+    import sqlalchemy
+    from sqlalchemy.exc import ArgumentError, SQLAlchemyError
+
+    try:
+        parsed = sqlalchemy.engine.make_url(url)
+    except ArgumentError as error:
+        raise StorageError(
+            "--storage is neither a journal file (.log) nor a database URL such as "
+            f"postgresql+psycopg2://user:password@host:5432/db ({error})"
+        ) from error
+    engine = sqlalchemy.create_engine(parsed)
+    try:
+        with engine.connect():
+            pass
+    except SQLAlchemyError as error:
+        reason = str(getattr(error, "orig", None) or error).strip().splitlines()[0]
+        timeout = parsed.query.get("connect_timeout")
+        waited = f" (waiting at most connect_timeout={timeout} s)" if timeout is not None else ""
+        raise StorageError(
+            f"--storage {parsed.render_as_string(hide_password=True)}: could not connect to the database{waited}: "
+            f"{reason}. Check that the database server runs and answers at that host and port, and the user and "
+            "database names; a longer wait is ?connect_timeout=<seconds> in the URL."
+        ) from error
+    finally:
+        engine.dispose()
 
 
 def init_rdb_storage(url: str, attempts: int = 5) -> None:
     """
     Create Optuna's tables in a database before use. Workers started together on an empty database otherwise race
     to create them, and all but one fail (``UniqueViolation`` on PostgreSQL); here a failed attempt is retried.
+    A server that cannot be reached fails at once (:func:`check_storage_connection`), not after the retries.
 
     :param url: SQLAlchemy URL, e.g. ``postgresql+psycopg2://user:password@host:5432/db``.
     :param attempts: Number of attempts.
+    :raises StorageError: If the server cannot be reached.
     """
     import optuna
     from sqlalchemy.exc import SQLAlchemyError
 
+    check_storage_connection(url)
     for attempt in range(attempts):
         try:
             optuna.storages.RDBStorage(url)
@@ -263,6 +330,9 @@ class ExperimentManager(zoo_exp_manager.ExperimentManager):
     _interrupted = False  # by Ctrl-C
 
     def load_trial(self, storage: str, study_name: str, trial_id: int | None = None, convert: bool = True) -> dict[str, Any]:
+        if not storage.endswith(".log"):
+            storage = storage_with_timeout(storage)
+            check_storage_connection(storage)
         params = super().load_trial(storage, study_name, trial_id, convert)
         if convert and isinstance(params.get("policy_kwargs"), dict):
             # The YAML's policy_kwargs are still a string here: merge after rl_zoo3 evaluated them.
@@ -339,14 +409,46 @@ class ExperimentManager(zoo_exp_manager.ExperimentManager):
             json.dump(info, file, indent=2)
 
     def learn(self, model: BaseAlgorithm) -> None:
-        """rl_zoo3's ``learn``; a Ctrl-C first says what happens next (the end-of-training callbacks, then saving)."""
+        """
+        rl_zoo3's ``learn``, except that
+
+        - a Ctrl-C first says what happens next (the end-of-training callbacks, then saving);
+        - with ``-i`` the step count goes on from the loaded model's (``reset_num_timesteps=False``): ``-n`` steps
+          more, no second warm-up of ``learning_starts`` random steps, checkpoints named by the total count;
+        - the progress bars close after a Ctrl-C too (rl_zoo3 ends only its first callback, which is the bar only
+          when the YAML lists no callback).
+        """
+        kwargs: dict[str, Any] = {"reset_num_timesteps": not self.continue_training}
+        if self.log_interval > -1:
+            kwargs["log_interval"] = self.log_interval
+        elif self.log_interval < -1:  # rl_zoo3: no automatic logging
+            kwargs["log_interval"] = None
+        if self.callbacks:
+            kwargs["callback"] = self.callbacks
+        if self.algo == "ars" and self.n_envs > 1:
+            kwargs["async_eval"] = zoo_exp_manager.AsyncEval(
+                [lambda: self.create_envs(n_envs=1, no_log=True) for _ in range(self.n_envs)], model.policy
+            )
         with _interrupt_notice(lambda: self._interrupt_message(model)):
-            super().learn(model)
+            try:
+                model.learn(self.n_timesteps, **kwargs)
+            except KeyboardInterrupt:
+                pass  # the model is saved after all
+            finally:
+                for callback in self.callbacks:
+                    if isinstance(callback, ProgressBarCallback):
+                        callback.on_training_end()
+                if self.callbacks:
+                    self.callbacks[0].on_training_end()  # as rl_zoo3 does, e.g. the last held-out evaluation
+                with contextlib.suppress(EOFError):
+                    assert model.env is not None
+                    model.env.close()
 
     def _interrupt_message(self, model: BaseAlgorithm) -> str:
         self._interrupted = True
+        total = getattr(model, "_total_timesteps", self.n_timesteps)  # set when learn() starts, -i's steps included
         return (
-            f"\nInterrupted at {model.num_timesteps:,} of {self.n_timesteps:,} agent steps: finishing the callbacks "
+            f"\nInterrupted at {model.num_timesteps:,} of {total:,} agent steps: finishing the callbacks "
             f"(e.g. a last held-out evaluation), then saving the model to {self._model_path()}. "
             "Press Ctrl-C again to stop at once without saving."
         )
@@ -361,12 +463,17 @@ class ExperimentManager(zoo_exp_manager.ExperimentManager):
 
     def create_callbacks(self) -> None:
         super().create_callbacks()
+        # --progress: the project's bars (the env-step bar with the time left at the average rate, and one over each
+        # update phase) in place of SB3's.
+        self.callbacks = [ProgressBarCallback() if type(c) is SB3ProgressBarCallback else c for c in self.callbacks]
         if self.save_replay_buffer:
             self.callbacks = [_with_buffer(callback) for callback in self.callbacks]
         if not self.optimize_hyperparameters:
             self.callbacks.append(ProgressCSVCallback(self.save_path))
 
     def _load_pretrained_agent(self, hyperparams: dict[str, Any], env: VecEnv) -> BaseAlgorithm:
+        # A save killed in that run (e.g. with the run itself) left its temporary file there.
+        _remove_stale_temporaries(os.path.dirname(self.trained_agent) or ".")
         # rl_zoo3 loads <folder>/replay_buffer.pkl, saved at the end of a run; a checkpoint has its own.
         model = super()._load_pretrained_agent(hyperparams, env)
         buffer_path = checkpoint_buffer_path(self.trained_agent)
@@ -377,6 +484,7 @@ class ExperimentManager(zoo_exp_manager.ExperimentManager):
 
     def hyperparameters_optimization(self) -> None:
         if self.storage is not None and not self.storage.endswith(".log"):
+            self.storage = storage_with_timeout(self.storage)  # also for rl_zoo3's own connections
             init_rdb_storage(self.storage)
         sampler = zoo_hyperparams_opt.HYPERPARAMS_SAMPLER[self.algo]
         base = self._hyperparams.get("policy_kwargs")
@@ -386,6 +494,14 @@ class ExperimentManager(zoo_exp_manager.ExperimentManager):
             super().hyperparameters_optimization()
         finally:
             zoo_hyperparams_opt.HYPERPARAMS_SAMPLER[self.algo] = sampler
+
+
+def _remove_stale_temporaries(folder: str) -> None:
+    """Remove the temporary files of killed saves in ``folder`` (:func:`~sb3_dbd.persistence.remove_stale_temporaries_in`)."""
+    removed = remove_stale_temporaries_in(folder)
+    if removed:
+        names = ", ".join(path.name for path in removed)
+        print(f"Removed {len(removed)} temporary file{'s' * (len(removed) != 1)} of killed saves in {folder}: {names}")
 
 
 def _with_buffer(callback: Any) -> Any:
@@ -436,15 +552,62 @@ def _interrupt_notice(message: Callable[[], str]) -> Iterator[None]:
 
 @contextlib.contextmanager
 def _patched_zoo(argv: list[str]) -> Iterator[None]:
-    """Our ExperimentManager and ``argv`` for the duration of one rl_zoo3 command."""
+    """
+    Our ExperimentManager, ``argv`` and, for ``enjoy`` and ``record``, envs made as their run was trained
+    (:func:`_as_trained`), for the duration of one rl_zoo3 command.
+    """
     original_manager, original_argv = zoo_exp_manager.ExperimentManager, sys.argv
+    original_create = rl_zoo3.utils.create_test_env
     zoo_exp_manager.ExperimentManager = ExperimentManager  # type: ignore[misc]
     sys.argv = argv
+    # enjoy imports it from rl_zoo3, record_video from rl_zoo3.utils (train does not use it).
+    rl_zoo3.create_test_env = rl_zoo3.utils.create_test_env = _as_trained(original_create, _explicit_env_kwargs(argv[1:]))
     try:
         yield
     finally:
         zoo_exp_manager.ExperimentManager = original_manager  # type: ignore[misc]
         sys.argv = original_argv
+        rl_zoo3.create_test_env = rl_zoo3.utils.create_test_env = original_create
+
+
+def _explicit_env_kwargs(args: list[str]) -> dict[str, Any]:
+    """The ``--env-kwargs`` of a command line, read as rl_zoo3 reads them (``{}`` if none)."""
+    from rl_zoo3.utils import StoreDict
+
+    parser = argparse.ArgumentParser(add_help=False, allow_abbrev=False)  # --env is not --env-kwargs
+    parser.add_argument("--env-kwargs", type=str, nargs="+", action=StoreDict)
+    try:
+        known, _ = parser.parse_known_args(args)
+    except (SyntaxError, NameError, TypeError, ValueError, SystemExit):
+        return {}  # values rl_zoo3 cannot read either: its own parser says what is wrong
+    return known.env_kwargs or {}
+
+
+def _as_trained(create_test_env: Callable[..., VecEnv], explicit_kwargs: dict[str, Any]) -> Callable[..., VecEnv]:
+    """
+    rl_zoo3's ``create_test_env`` (used by ``enjoy`` and ``record``) that makes the env with the ``gym.make``
+    arguments its run was trained with (:func:`~sb3_dbd.trained_env.read_trained_env`; rl_zoo3's ``record`` drops
+    the YAML block's ``env_kwargs``), says at which action repeat, and refuses an explicit other one.
+
+    :param create_test_env: rl_zoo3's function.
+    :param explicit_kwargs: The command line's ``--env-kwargs``.
+    """
+    signature = inspect.signature(create_test_env)
+
+    def create(*args: Any, **kwargs: Any) -> VecEnv:
+        bound = signature.bind(*args, **kwargs)
+        bound.apply_defaults()
+        stats_path = bound.arguments["stats_path"]  # <run>/<EnvName>, rl_zoo3's folder of config.yml and args.yml
+        trained = read_trained_env(os.path.dirname(stats_path)) if stats_path else TrainedEnv()
+        check_action_repeat(explicit_kwargs, trained)
+        env_kwargs = {**trained.env_kwargs, **(bound.arguments["env_kwargs"] or {})}
+        bound.arguments["env_kwargs"] = env_kwargs
+        line = action_repeat_line(bound.arguments["env_id"], env_kwargs, trained)
+        if line is not None:
+            print(line)
+        return create_test_env(*bound.args, **bound.kwargs)
+
+    return create
 
 
 def _print_once(prefix: str) -> Callable[..., None]:
@@ -495,7 +658,7 @@ def _run(module: str, args: Sequence[str] | None, prog: str) -> None:
         try:
             # sys.argv[0] stays ``prog``, so that rl_zoo3's usage and errors name the command that was typed.
             runpy.run_module(module, {"print": _print_once("Loading ")}, run_name="__main__", alter_sys=False)
-        except ZooConfigError as error:
+        except (ZooConfigError, ActionRepeatMismatch) as error:
             _fail(prog, str(error))
         except ValueError as error:
             if "not found in gym registry" not in str(error):

@@ -6,14 +6,19 @@ Usage::
         [--out results.json]
 
 The env defaults to the held-out (``-video-test-``) counterpart of the env the model was trained on, read from
-``run.json`` (written by ``python -m sb3_dbd.zoo train``) or rl_zoo3's ``args.yml`` next to the model. Actions are
+``run.json`` (written by ``python -m sb3_dbd.zoo train``) or rl_zoo3's ``args.yml`` next to the model. It is made
+with the ``gym.make`` arguments of the training env (rl_zoo3's ``config.yml`` / ``args.yml``: e.g. the YAML block's
+``action_repeat``), the distractor choice aside, so the model acts at the action repeat it was trained at
+(``run.json``'s ``action_repeat``); ``--env-kwargs`` add to them, and an ``action_repeat`` other than the trained one
+is refused. The action repeat and the episode length are printed. Actions are
 deterministic (posterior mean and actor mode) unless ``--stochastic``. Frames are stacked as the model was
 trained on them (rl_zoo3's ``frame_stack``, ``scripts/benchmark_learning.py --frame-stack``), found from its image
 channels. The discounted return uses the model's
 ``gamma`` unless ``--gamma`` is given; it is the evaluation metric of the DBD paper (100 episodes).
 
 The JSON (default: ``evaluation_<env>.json`` next to the model) holds the settings, ``discounted_return`` and
-``return`` as ``{"mean", "std"}`` (std with ``ddof=0``), ``ep_length``, ``frame_stack``, and the per-episode values.
+``return`` as ``{"mean", "std"}`` (std with ``ddof=0``), ``ep_length``, ``action_repeat``, ``frame_stack``, and the
+per-episode values.
 """
 
 from __future__ import annotations
@@ -26,7 +31,6 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
-import yaml
 
 try:
     import sb3_dbd
@@ -38,6 +42,15 @@ from stable_baselines3.common.vec_env import VecEnv, VecFrameStack, VecNormalize
 
 from sb3_dbd import DBD, Dreamer
 from sb3_dbd.evaluation import evaluate_returns, heldout_env_id, stack_frames_as_trained
+from sb3_dbd.trained_env import (
+    ActionRepeatMismatch,
+    TrainedEnv,
+    action_repeat_line,
+    check_action_repeat,
+    env_action_repeat,
+    inherited_env_kwargs,
+    read_trained_env,
+)
 
 ALGOS = {"dbd": DBD, "dreamer": Dreamer, "hybrid": Dreamer}
 
@@ -47,7 +60,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("model", type=Path, help="path of the saved model (.zip)")
     parser.add_argument("--env", default=None, help="env id (default: held-out counterpart of the training env)")
     parser.add_argument(
-        "--env-kwargs", type=ast.literal_eval, default={}, help="gym.make arguments, a dict literal (e.g. action_repeat)"
+        "--env-kwargs",
+        type=ast.literal_eval,
+        default={},
+        help="gym.make arguments added to the training run's, a dict literal (an action_repeat must be the trained one)",
     )
     parser.add_argument("--algo", default=None, choices=sorted(ALGOS), help="algorithm (default: from run.json, else dbd)")
     parser.add_argument("-n", "--n-episodes", type=int, default=100, help="number of episodes (default 100)")
@@ -60,18 +76,21 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
-def training_info(model_path: Path) -> dict:
-    """``run.json`` of the run the model belongs to, else the ``env`` / ``algo`` of rl_zoo3's ``args.yml``."""
-    for folder in (model_path.parent, model_path.parent.parent):
-        run_json = folder / "run.json"
-        if run_json.is_file():
-            return json.loads(run_json.read_text())
-    for args_yml in sorted(model_path.parent.glob("*/args.yml")):
-        with open(args_yml) as file:
-            args = yaml.load(file, Loader=yaml.UnsafeLoader)  # rl_zoo3 writes it with python tags
-        if isinstance(args, dict) and "env" in args:
-            return {"env_id": str(args["env"]), "algo": args.get("algo")}
-    return {}
+def evaluation_env_kwargs(env_id: str, trained: TrainedEnv, explicit: dict) -> dict:
+    """
+    The ``gym.make`` arguments of the evaluation env: the training env's (but its distractor choice), its action
+    repeat where the env takes one, then ``explicit``.
+
+    :raises SystemExit: If ``explicit`` sets another action repeat than the trained one.
+    """
+    try:
+        check_action_repeat(explicit, trained)
+    except ActionRepeatMismatch as error:
+        raise SystemExit(f"evaluate.py: error: {error}") from error
+    kwargs = inherited_env_kwargs(trained.env_kwargs)
+    if trained.action_repeat is not None and env_id in gym.registry and env_action_repeat(env_id) is not None:
+        kwargs["action_repeat"] = trained.action_repeat
+    return {**kwargs, **explicit}
 
 
 def make_env(
@@ -94,15 +113,23 @@ def main(argv: list[str] | None = None) -> dict:
     args = parse_args(argv)
     if not args.model.is_file():
         raise SystemExit(f"evaluate.py: error: no model file {args.model}")
-    info = training_info(args.model)
+    trained = read_trained_env(args.model)
     env_id = args.env
     if env_id is None:
-        if "env_id" not in info:
-            raise SystemExit("evaluate.py: error: cannot tell which env the model was trained on; pass --env")
-        env_id = heldout_env_id(info["env_id"])
-    algo = args.algo or (info.get("algo") if info.get("algo") in ALGOS else "dbd")
+        if trained.env_id is None:
+            raise SystemExit(
+                f"evaluate.py: error: cannot tell which env the model was trained on ({trained.where()} next to "
+                f"{args.model}); pass --env"
+            )
+        env_id = heldout_env_id(trained.env_id)
+    env_kwargs = evaluation_env_kwargs(env_id, trained, args.env_kwargs)
+    action_repeat = env_action_repeat(env_id, env_kwargs) if env_id in gym.registry else None
+    line = action_repeat_line(env_id, env_kwargs, trained)
+    if line is not None:
+        print(f"{line}, env_kwargs={env_kwargs}")
+    algo = args.algo or (trained.algo if trained.algo in ALGOS else "dbd")
     model = ALGOS[algo].load(args.model, device=args.device)
-    env = make_env(env_id, args.n_envs, args.seed, args.model, model.observation_space, args.env_kwargs)
+    env = make_env(env_id, args.n_envs, args.seed, args.model, model.observation_space, env_kwargs)
     frame_stack = env.stacked_obs.n_stack if isinstance(env, VecFrameStack) else 1
     gamma = float(model.gamma if args.gamma is None else args.gamma)
     results = evaluate_returns(model, env, args.n_episodes, gamma=gamma, deterministic=not args.stochastic)
@@ -110,9 +137,11 @@ def main(argv: list[str] | None = None) -> dict:
     report = {
         "model": str(args.model),
         "algo": algo,
-        "train_env_id": info.get("env_id"),
+        "train_env_id": trained.env_id,
         "env_id": env_id,
-        "env_kwargs": args.env_kwargs,
+        "env_kwargs": env_kwargs,
+        "action_repeat": action_repeat,
+        "trained_action_repeat": trained.action_repeat,
         "frame_stack": frame_stack,
         "n_episodes": len(results.returns),
         "deterministic": not args.stochastic,
@@ -128,10 +157,12 @@ def main(argv: list[str] | None = None) -> dict:
     out = args.out or args.model.parent / f"evaluation_{env_id.replace('/', '-')}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=2) + "\n")
-    disc, ret = report["discounted_return"], report["return"]
-    print(f"{env_id}, {report['n_episodes']} episodes, gamma={gamma}:")
+    disc, ret, length = report["discounted_return"], report["return"], report["ep_length"]
+    repeat = f", action repeat {action_repeat}" if action_repeat is not None else ""
+    print(f"{env_id}, {report['n_episodes']} episodes, gamma={gamma}{repeat}:")
     print(f"  discounted return: {disc['mean']:.2f} ± {disc['std']:.2f}")
     print(f"  return:            {ret['mean']:.2f} ± {ret['std']:.2f}")
+    print(f"  episode length:    {length['mean']:.1f} ± {length['std']:.1f} agent steps")
     print(f"Saved to {out}")
     return report
 

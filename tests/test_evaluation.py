@@ -264,9 +264,9 @@ def test_evaluate_script_default_env_is_heldout(tmp_path):
     finally:
         sys.path.pop(0)
     (tmp_path / "run.json").write_text(json.dumps({"algo": "dreamer", "env_id": "sb3_dbd/walker-walk-video-train-v0"}))
-    info = evaluate_script.training_info(tmp_path / "model.zip")
-    assert heldout_env_id(info["env_id"]) == "sb3_dbd/walker-walk-video-test-v0"
-    assert evaluate_script.training_info(tmp_path / "sub" / "nothing" / "model.zip") == {}
+    trained = evaluate_script.read_trained_env(tmp_path / "model.zip")
+    assert heldout_env_id(trained.env_id) == "sb3_dbd/walker-walk-video-test-v0" and trained.algo == "dreamer"
+    assert evaluate_script.read_trained_env(tmp_path / "sub" / "nothing" / "model.zip") == evaluate_script.TrainedEnv()
 
 
 def test_evaluate_script_stacks_frames_and_passes_env_kwargs(tmp_path, monkeypatch):

@@ -1,0 +1,178 @@
+"""Zoo training runs as a user starts them: the progress bars, resuming with -i, a silent Optuna server, and the
+temporary files of killed saves."""
+
+import io
+import re
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import rich
+import yaml
+from rich.console import Console
+
+from conftest import TINY_ALGO_KWARGS, TINY_POLICY_KWARGS
+from sb3_dbd import DBD
+from sb3_dbd import zoo
+from sb3_dbd.callbacks import CheckpointWithBufferCallback
+from sb3_dbd.zoo import main, storage_with_timeout
+
+TINY_PENDULUM = {
+    "policy": "MlpPolicy",
+    "n_timesteps": 100,
+    "batch_size": 4,
+    "sequence_length": 8,
+    "learning_starts": 50,
+    "train_freq": 50,
+    "gradient_steps": 3,
+    "buffer_size": 2000,
+    "imagination_horizon": 5,
+    "policy_kwargs": f"dict({', '.join(f'{key}={value}' for key, value in TINY_POLICY_KWARGS.items())})",
+}
+
+
+def pendulum_config(path: Path, **extra) -> Path:
+    path.write_text(yaml.safe_dump({"Pendulum-v1": {**TINY_PENDULUM, **extra}}))
+    return path
+
+
+def train(config: Path, logs: Path, *extra: str) -> None:
+    command = ["train", "--algo", "dbd", "--env", "Pendulum-v1", "--conf-file", str(config), "-f", str(logs)]
+    main([*command, "--seed", "0", "--num-threads", "1", "--eval-freq", "-1", *extra])
+
+
+def dead_pid() -> int:
+    process = subprocess.Popen([sys.executable, "-c", "pass"])
+    process.wait()
+    return process.pid
+
+
+@pytest.fixture
+def live_pid():
+    """The pid of another process that is alive for the duration of the test."""
+    process = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    yield process.pid
+    process.kill()
+    process.wait()
+
+
+@pytest.fixture
+def terminal(monkeypatch) -> io.StringIO:
+    """What rich draws, as on a terminal (tqdm.rich bars draw on rich's global console)."""
+    screen = io.StringIO()
+    monkeypatch.setattr(rich, "_console", Console(file=screen, force_terminal=True, color_system=None, width=120))
+    return screen
+
+
+def test_zoo_progress_shows_the_env_step_bar_and_the_update_bar(tmp_path, terminal):
+    train(pendulum_config(tmp_path / "tiny.yml"), tmp_path / "logs", "--progress")
+    drawn = terminal.getvalue()
+    assert "gradient steps" in drawn and "3/3" in drawn  # the bar over the update phase at step 100, to its end
+    assert "100/100" in drawn  # the env-step bar
+    # The project's env-step bar: time left at the average rate, "[ elapsed < left ]", without SB3's "it/s" rate.
+    assert re.search(r"100/100 \[ \d+:\d\d:\d\d < \d+:\d\d:\d\d \]", drawn), drawn[-500:]
+    assert "it/s" not in drawn
+
+
+def test_resume_with_i_continues_the_count_without_a_second_warm_up(tmp_path, capsys, live_pid):
+    config = pendulum_config(tmp_path / "tiny.yml", learning_starts=100)
+    train(config, tmp_path / "logs", "--save-freq", "50", "--save-replay-buffer")
+    first = tmp_path / "logs" / "dbd" / "Pendulum-v1_1"
+    # Temporaries of saves killed in the first run: step-numbered names, never saved to again.
+    stale = [first / f".rl_model_75_steps.zip.{dead_pid()}.tmp", first / f".replay_buffer.pkl.{dead_pid()}.tmp"]
+    in_use = first / f".rl_model_75_steps.zip.{live_pid}.tmp"  # a live process is writing it
+    for path in [*stale, in_use]:
+        path.write_bytes(b"half a file")
+    capsys.readouterr()
+
+    train(config, tmp_path / "logs", "--save-freq", "50", "-i", str(first / "rl_model_100_steps.zip"), "-n", "100")
+    out = capsys.readouterr().out
+    second = tmp_path / "logs" / "dbd" / "Pendulum-v1_2"
+    assert DBD.load(second / "Pendulum-v1.zip").num_timesteps == 200  # 100 loaded + 100 more
+    # Updates right away (no learning_starts warm-up again) and checkpoints named by the total count.
+    assert re.findall(r"Update phase at step ([\d,]+):", out) == ["150", "200"]
+    assert sorted(path.name for path in second.glob("rl_model_*.zip")) == ["rl_model_150_steps.zip", "rl_model_200_steps.zip"]
+    assert "Loading the checkpoint's replay buffer" in out
+    assert not any(path.exists() for path in stale) and in_use.exists()
+    names = ", ".join(sorted(path.name for path in stale))
+    assert f"Removed 2 temporary files of killed saves in {first}: {names}" in out
+
+
+def test_checkpoint_callback_removes_dead_saves_temporaries_when_it_starts(tmp_path, live_pid):
+    dead = dead_pid()
+    stale = [tmp_path / f".rl_model_425_steps.zip.{dead}.tmp", tmp_path / f".rl_model_replay_buffer_425_steps.pkl.{dead}.tmp"]
+    kept = [
+        tmp_path / f".rl_model_450_steps.zip.{live_pid}.tmp",  # being written by a live process
+        tmp_path / f".other_425_steps.zip.{dead}.tmp",  # not a file of this callback's name_prefix
+        tmp_path / f".rl_model_425_steps.zip.{dead}.part",  # not a temporary of a save
+    ]
+    for path in [*stale, *kept]:
+        path.write_bytes(b"half a file")
+    model = DBD("MlpPolicy", "Pendulum-v1", seed=0, **TINY_ALGO_KWARGS)
+    model.learn(10, callback=CheckpointWithBufferCallback(1000, str(tmp_path), verbose=0))
+    assert not any(path.exists() for path in stale)
+    assert all(path.exists() for path in kept)
+
+
+#: Seconds the silent server keeps its connections open: a client without a timeout then fails, not hangs.
+SILENT_FOR = 30
+
+
+@pytest.fixture
+def silent_server():
+    """A server on 127.0.0.1 that accepts connections and never answers (for ``SILENT_FOR`` s); yields its port."""
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen()
+    server.settimeout(0.1)
+    accepted, stop, deadline = [], threading.Event(), time.monotonic() + SILENT_FOR
+
+    def accept() -> None:
+        while not stop.is_set() and time.monotonic() < deadline:
+            try:
+                accepted.append(server.accept()[0])
+            except TimeoutError:
+                pass
+        for connection in accepted:
+            connection.close()
+        server.close()
+
+    thread = threading.Thread(target=accept, daemon=True)
+    thread.start()
+    yield server.getsockname()[1]
+    stop.set()
+    thread.join()
+
+
+@pytest.mark.parametrize("mode", [["-optimize", "--n-trials", "1"], ["--trial-id", "1"]])
+def test_a_storage_server_that_never_answers_fails_in_time_naming_the_url(tmp_path, capsys, monkeypatch, silent_server, mode):
+    monkeypatch.setattr(zoo, "STORAGE_CONNECT_TIMEOUT", 2)  # the default wait, shortened
+    url = f"postgresql+psycopg2://optuna:hunter2@127.0.0.1:{silent_server}/optuna"
+    start = time.monotonic()
+    with pytest.raises(SystemExit) as error:
+        train(pendulum_config(tmp_path / "tiny.yml"), tmp_path / "logs", *mode, "--storage", url, "--study-name", "s")
+    assert time.monotonic() - start < SILENT_FOR
+    assert error.value.code == 2
+    message = capsys.readouterr().err
+    assert message.startswith(
+        f"dbd-train: error: --storage postgresql+psycopg2://optuna:***@127.0.0.1:{silent_server}/optuna"
+        "?connect_timeout=2: could not connect to the database (waiting at most connect_timeout=2 s): "
+    )
+    assert "timeout expired" in message and "hunter2" not in message
+
+
+def test_storage_urls_get_a_connect_timeout_unless_they_set_one():
+    assert storage_with_timeout("postgresql+psycopg2://u:p%40ss@db:5432/optuna") == (
+        "postgresql+psycopg2://u:p%40ss@db:5432/optuna?connect_timeout=10"
+    )
+    assert (
+        storage_with_timeout("mysql+pymysql://u:p@db/optuna", timeout=3) == "mysql+pymysql://u:p@db/optuna?connect_timeout=3"
+    )
+    kept = "postgresql+psycopg2://u:p@db/optuna?connect_timeout=60"
+    assert storage_with_timeout(kept) == kept
+    for url in ("sqlite:///study.db", "logs/study.log"):  # no server to wait for
+        assert storage_with_timeout(url) == url
