@@ -81,6 +81,10 @@ class ProgressBarCallback(callbacks.ProgressBarCallback):
         )
         self.pbar = tqdm(total=self.locals["total_timesteps"] - self.model.num_timesteps, progress=columns)
 
+    def _on_rollout_end(self) -> None:
+        # Drawn now: tqdm redraws at most every 0.1 s, and an update phase may follow, with no step to redraw it.
+        self.pbar.refresh()
+
     def _on_training_end(self) -> None:
         if hasattr(self, "pbar"):  # not there when training failed before it started
             super()._on_training_end()  # tqdm's close draws the last state once; a closed bar ignores it

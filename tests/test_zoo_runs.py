@@ -72,7 +72,8 @@ def test_zoo_progress_shows_the_env_step_bar_and_the_update_bar(tmp_path, termin
     train(pendulum_config(tmp_path / "tiny.yml"), tmp_path / "logs", "--progress")
     drawn = terminal.getvalue()
     assert "gradient steps" in drawn and "3/3" in drawn  # the bar over the update phase at step 100, to its end
-    assert "100/100" in drawn  # the env-step bar
+    # The env-step bar, drawn up to date above the first drawing of the update bar (a line of its own).
+    assert "100/100" in drawn.split("\ngradient steps")[0]
     # The project's env-step bar: time left at the average rate, "[ elapsed < left ]", without SB3's "it/s" rate.
     assert re.search(r"100/100 \[ \d+:\d\d:\d\d < \d+:\d\d:\d\d \]", drawn), drawn[-500:]
     assert "it/s" not in drawn
