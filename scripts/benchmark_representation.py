@@ -28,7 +28,6 @@ from __future__ import annotations
 import argparse
 import json
 import pathlib
-import subprocess
 import sys
 import time
 from typing import Any
@@ -40,7 +39,7 @@ import torch as th
 matplotlib.use("Agg")  # figures are only written to files
 from matplotlib.figure import Figure
 
-from benchmark_timing import cpu_description, load_average
+from benchmark_timing import cpu_description, git_commit, load_average
 
 from sb3_dbd import DBD, Dreamer
 from sb3_dbd.datasets import PairedDataset, collect_paired, parse_env_id
@@ -512,21 +511,8 @@ def _config(args: argparse.Namespace, argv: list[str] | None) -> dict[str, Any]:
     config["models"] = {name: {"class": MODELS[name][0].__name__, **MODELS[name][1]} for name in args.models}
     config["command"] = " ".join(["python", "scripts/benchmark_representation.py", *(sys.argv[1:] if argv is None else argv)])
     config["machine"] = machine()
-    config["commit"] = _commit()
+    config["commit"] = git_commit()
     return config
-
-
-def _commit() -> str:
-    """The repository's commit, with ``+changes`` when the work tree differs from it (``unknown`` outside git)."""
-    root = pathlib.Path(__file__).resolve().parents[1]
-    try:
-        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True, check=True)
-        status = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"], cwd=root, capture_output=True, text=True
-        )
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-    return head.stdout.strip() + ("+changes" if status.stdout.strip() else "")
 
 
 if __name__ == "__main__":

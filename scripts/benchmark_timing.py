@@ -1,8 +1,9 @@
-"""Timing shared by the ``scripts/benchmark_*.py`` comparisons: medians, with the compared paths taking turns, and the
-machine they ran on."""
+"""Timing shared by the ``scripts/benchmark_*.py`` comparisons: medians, with the compared paths taking turns, the
+machine they ran on and the commit they measured."""
 
 import argparse
 import os
+import pathlib
 import platform
 import subprocess
 import time
@@ -71,3 +72,16 @@ def cpu_description() -> str:
 def load_average() -> str:
     """The 1-, 5- and 15-minute load averages, for the line of a figure taken on a shared machine."""
     return "load average " + ", ".join(f"{x:.2f}" for x in os.getloadavg())
+
+
+def git_commit() -> str:
+    """The repository's commit, with ``+changes`` when the work tree differs from it (``unknown`` outside git)."""
+    root = pathlib.Path(__file__).resolve().parents[1]
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True, check=True)
+        status = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"], cwd=root, capture_output=True, text=True
+        )
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head.stdout.strip() + ("+changes" if status.stdout.strip() else "")
