@@ -12,22 +12,52 @@
 - ``cartpole-balance-state``: the same task and agent sizes on dm_control's state vector (cart position, pole angle
   cosine and sine, velocities: shimmy's ``dm_control/cartpole-balance-v0``, flattened) with ``MlpPolicy``, at the
   action repeat of ``--env-kwargs`` (default 8): whether the agent learns the control problem without pixels.
+- ``cartpole-swingup-state``: ``sb3_dbd/cartpole-swingup-state-v0`` (the task's observation vector, ``MlpPolicy``)
+  for 100k frames at the action repeat of the blocks (8: 12,500 agent steps), evaluated on 10 episodes of a separately
+  seeded env every 10k frames (1,250 agent steps). DBD and ``reward-only`` take their keyword arguments from the id's
+  block of ``zoo_configs/dbd_cpu.yml``, Dreamer from ``zoo_configs/dreamer_cpu.yml``; ``sac`` is SB3's SAC at its
+  defaults, the model-free peer measured in the same run.
 
-Each run writes ``curve.csv`` under ``--out/<task>/<algo><tag>/`` and prints a summary line. Columns: steps,
-wall-clock seconds (not counting the evaluation of the sampling policy), mean and std of the return of the
-deterministic policy, the fraction of its actions at a bound of the action space, and mean and std of the return of
-the sampling policy (the one the actor is trained as), and for DBD/Dreamer ``probe_r2``: the held-out R² of a linear
-map from the model state ``[h, s]`` to the true state over the deterministic evaluation (the observation itself for
-vector observations; for the pixel tasks the physical state ``[qpos, qvel]`` the env reports in ``info["state"]``),
-with ``probe_r2_per_dim``, the R² of each state dimension (``;``-separated; for the pixel cartpole tasks: cart
-position, pole angle, cart velocity, pole angular velocity).
+Algos: ``dbd``, ``reward-only`` (DBD with ``bisim_coef=0``, everything else as DBD's), ``dreamer``, ``sac`` (SB3's
+SAC at its defaults), and the policies that do not learn, ``random`` and ``zero`` (evaluated once, at step 0).
+
+Each run (an algo and a seed) writes ``curve.csv`` under ``--out/<task>/<algo><tag>/seed<N>/`` and prints a summary
+line. Columns: steps, wall-clock seconds (not counting the evaluation of the sampling policy), mean and std of the
+return of the deterministic policy, the fraction of its actions at a bound of the action space, and mean and std of
+the return of the sampling policy (the one the actor is trained as), and for DBD/Dreamer ``probe_r2``: the held-out R²
+of a linear map from the model state ``[h, s]`` to the true state over the deterministic evaluation (the observation
+itself for vector observations; for the pixel tasks the physical state ``[qpos, qvel]`` the env reports in
+``info["state"]``), with ``probe_r2_per_dim``, the R² of each state dimension (``;``-separated; for the pixel cartpole
+tasks: cart position, pole angle, cart velocity, pole angular velocity).
 For DBD/Dreamer also the world model's open-loop error on 256 replayed windows (``sb3_dbd.open_loop``), averaged
 over the imagination horizon: ``open_loop_reward_error`` (prior rolled forward under the recorded actions),
 ``filtered_reward_error`` (posterior), ``reward_spread`` (error of the best constant prediction, the median reward), and
 ``open_loop_latent_error`` (distance of the prior from the posterior after the last step, relative to random pairs),
 ``latent_signal_to_noise`` (distance between the posterior means of random pairs over the noise of a sample),
-and the unweighted world-model losses on 8 fresh batches of the replay buffer (``reward_loss``, ``kl_loss``,
-``bisim_loss``, ``self_prediction_loss``). The trained DBD/Dreamer model is saved next to the curve (``model.zip``).
+the unweighted world-model losses on 8 fresh batches of the replay buffer (``reward_loss``, ``kl_loss``,
+``bisim_loss``, ``self_prediction_loss``), and whether the prior trains, as ``DBD.train`` logged them, averaged over
+the ``train()`` calls since the previous evaluation (empty before the first): ``kl_below_floor`` (the fraction of
+updates whose KL sat under ``kl_free_nats``, so that the prior got no gradient) and ``prior_grad_norm`` (the gradient
+norm of the prior network). The trained DBD/Dreamer model is saved next to the curve (``model.zip``).
+
+``--seeds S [S ...]`` runs every algo with each seed (``--seed S`` is the same option). ``--jobs N`` runs N of the
+(algo, seed) runs at a time, each as a process of this script with one torch thread, niced by 10 (``--nice``), its
+output in ``log.txt`` beside its curve (two runs side by side on a 2-core machine); ``--jobs 1`` runs them one after
+the other in this process.
+
+When every run has finished, the command writes a summary (``--summary PATH``; default
+``docs/results/cartpole-swingup-state/summary.json`` for that task, ``--out/<task>/summary.json`` for the others) and
+the figure of its curves, ``curves.png`` beside it (``scripts/plot_learning.py --summary`` draws it again). The summary
+holds ``task``, ``env_id``, ``eval_env_id``, ``policy``, ``frames`` (agent steps × action repeat of one run),
+``action_repeat``, ``steps``, ``eval_freq`` (agent steps), ``eval_episodes``, ``seeds``, ``env_kwargs``,
+``hyperparams`` (``--hyperparams``), and per algo (keyed ``<algo><tag>``): ``class``, ``zoo_config`` (the YAML file
+of its keyword arguments; null for the task's built-in ones, SAC and the policies that do not learn), ``overrides``
+(what was set over them), ``returns`` (per seed, in the order of ``seeds``: the mean return of the deterministic
+policy at the seed's last evaluation), ``seconds`` (per seed: the training wall-clock at that evaluation) and
+``curve``: ``frames`` and ``steps`` of the evaluations every seed made, ``returns`` (per seed, the mean return at each
+of them) and ``mean`` (their mean over the seeds at each); then ``command``, ``commit`` (``+changes`` when the work
+tree differed from it), ``machine`` (CPU, runs at a time, torch threads, load average at the start), ``started`` and
+``finished`` (UTC). A run that fails leaves its log and stops the command before the summary (exit status 1).
 
 Usage::
 
@@ -35,21 +65,38 @@ Usage::
     python scripts/benchmark_learning.py cartpole-balance --algos dbd random --steps 30000
     python scripts/benchmark_learning.py cartpole-balance-state --algos dbd random
     python scripts/benchmark_learning.py pendulum --algos dbd --zoo-config zoo_configs/dbd_cpu.yml  # a YAML block
+    python scripts/benchmark_learning.py cartpole-swingup-state --algos dbd reward-only dreamer sac --seeds 0 1 2 --jobs 2
 
 ``--zoo-config FILE`` takes the DBD/Dreamer keyword arguments (and ``policy``, ``frame_stack``, ``n_timesteps``,
 ``env_kwargs``) from the block of the task's training env id in an rl-zoo YAML file, in place of the task's built-in
-ones; ``--hyperparams``, ``--frame-stack``, ``--steps`` and ``--env-kwargs`` still override them.
+ones (for ``cartpole-swingup-state``, in place of both CPU configs); ``--hyperparams``, ``--frame-stack``, ``--steps``
+and ``--env-kwargs`` still override them. The env, its keyword arguments, the policy and the number of steps are those
+of the DBD block (or of ``--zoo-config``'s) for every algo of a command, SAC and the baseline policies included; a
+block of another algo that differs from it in them is an error.
 """
+
+from __future__ import annotations
 
 import argparse
 import ast
 import csv
+import datetime
+import inspect
+import json
+import os
 import pathlib
+import shlex
+import subprocess
+import sys
 import time
+from collections import defaultdict
+from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
+import pandas as pd
 import torch as th
+from gymnasium.envs.registration import load_env_creator
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
@@ -63,6 +110,10 @@ from sb3_dbd import DBD, Dreamer
 from sb3_dbd.metrics import linear_probe_r2
 from sb3_dbd.zoo_keys import ZOO_KEYS
 from sb3_dbd.open_loop import open_loop_error, preserved_random_state
+
+# Modules beside this script (scripts/ is on the path when it runs)
+from benchmark_timing import cpu_description, git_commit, load_average
+from plot_learning import CURVE_FILE, plot_summary, read_curve
 
 # The keys of OpenLoopError.summary().
 OPEN_LOOP_COLUMNS = (
@@ -79,6 +130,19 @@ LOSS_COLUMNS = (
     "bisim_loss",
     "self_prediction_loss",
 )
+# What DBD.train() logs of the prior (train/<name>), averaged over the train() calls between two evaluations.
+TRAIN_COLUMNS = ("kl_below_floor", "prior_grad_norm")
+# Model-based algos: the class, and the keyword arguments that make the algo what it is (set over every other).
+ALGORITHMS = {"dbd": (DBD, {}), "reward-only": (DBD, {"bisim_coef": 0.0}), "dreamer": (Dreamer, {})}
+ALGOS = (*ALGORITHMS, "sac", *BASELINE_POLICIES)
+# The keys of a zoo block that every algo of one command shares.
+SHARED_KEYS = ("n_timesteps", "policy", "frame_stack", "env_kwargs")
+DEFAULT_EVAL_FREQ = 2000  # agent steps, for the tasks that set no evaluation frequency in frames
+RUN_NICENESS = 10  # added to the niceness of each run of --jobs N > 1, unless --nice says otherwise
+RUN_LOG = "log.txt"
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+DBD_CPU_CONFIG = ROOT / "zoo_configs" / "dbd_cpu.yml"
+DREAMER_CPU_CONFIG = ROOT / "zoo_configs" / "dreamer_cpu.yml"
 
 PENDULUM_KWARGS = dict(
     learning_starts=1000,
@@ -175,6 +239,16 @@ TASKS = {
     "cartpole-balance-state": dict(
         train_env=STATE_ENV_ID, eval_env=STATE_ENV_ID, policy="MlpPolicy", steps=25_000, kwargs=CARTPOLE_KWARGS
     ),
+    # A budget in frames (agent steps at the action repeat of the DBD block's env_kwargs), each algo's own block.
+    "cartpole-swingup-state": dict(
+        train_env="sb3_dbd/cartpole-swingup-state-v0",
+        eval_env="sb3_dbd/cartpole-swingup-state-v0",
+        policy="MlpPolicy",
+        frames=100_000,
+        eval_frames=10_000,
+        zoo_configs={"dbd": DBD_CPU_CONFIG, "reward-only": DBD_CPU_CONFIG, "dreamer": DREAMER_CPU_CONFIG},
+        summary=ROOT / "docs" / "results" / "cartpole-swingup-state" / "summary.json",
+    ),
 }
 
 
@@ -195,7 +269,8 @@ def probe_scores(latents: list[np.ndarray], states: list[np.ndarray]) -> tuple[f
 class CurveCallback(BaseCallback):
     """
     Evaluate every ``eval_freq`` steps and append a row to ``rows``, with the fraction of evaluation actions at the
-    bounds of the action space (``saturated``): a policy that collapsed onto one extreme action shows 1.0.
+    bounds of the action space (``saturated``): a policy that collapsed onto one extreme action shows 1.0, and for
+    DBD/Dreamer the means of :data:`TRAIN_COLUMNS` over the ``train()`` calls since the previous evaluation.
     """
 
     def __init__(self, eval_env, eval_freq: int, n_eval_episodes: int, rows: list[dict]):
@@ -204,12 +279,33 @@ class CurveCallback(BaseCallback):
         self.start = time.perf_counter()
         self.probe_latents = False
         self.probe_observations = False
+        self.train_values: dict[str, list[float]] = defaultdict(list)
+        self.seen_updates = 0
 
     def _init_callback(self) -> None:
         # Probe the model state of DBD/Dreamer: against the observation where it is a vector, else against the
         # physical state the pixel envs report in info["state"].
         self.probe_latents = isinstance(self.model, DBD)
         self.probe_observations = len(self.eval_env.observation_space.shape) == 1
+        self.seen_updates = getattr(self.model, "_n_updates", 0)
+
+    def _on_rollout_start(self) -> None:
+        # A rollout starts right after train(): its means are still in the logger (it dumps during rollouts).
+        if not self.probe_latents or self.model._n_updates == self.seen_updates:
+            return
+        self.seen_updates = self.model._n_updates
+        logged = self.model.logger.name_to_value
+        for name in TRAIN_COLUMNS:
+            if f"train/{name}" in logged:
+                self.train_values[name].append(float(logged[f"train/{name}"]))
+
+    def _train_means(self) -> dict[str, float]:
+        """:return: The mean of each of :data:`TRAIN_COLUMNS` since the last call (NaN without a train() call)."""
+        means = {
+            name: float(np.mean(self.train_values[name])) if self.train_values[name] else np.nan for name in TRAIN_COLUMNS
+        }
+        self.train_values.clear()
+        return means
 
     def _on_step(self) -> bool:
         if self.num_timesteps % self.eval_freq == 0:
@@ -246,7 +342,7 @@ class CurveCallback(BaseCallback):
             probe, per_dim = probe_scores(latents, states)
             # The sampling policy too (the one the actor is trained as).
             stochastic_mean, stochastic_std = evaluate_policy(self.model, self.eval_env, self.n_eval_episodes)
-            model_errors = {**self._open_loop_errors(), **self._model_losses()}
+            model_errors = {**self._open_loop_errors(), **self._model_losses(), **self._train_means()}
             self.start += time.perf_counter() - now  # the probe and this evaluation are kept out of the wall-clock
             self.rows.append(
                 dict(
@@ -268,7 +364,9 @@ class CurveCallback(BaseCallback):
                 f"  probe R² {probe:.3f} ({' '.join(f'{r2:.2f}' for r2 in per_dim)})"
                 f"  open-loop reward error {model_errors['open_loop_reward_error']:.2f}"
                 f" (posterior {model_errors['filtered_reward_error']:.2f}, spread {model_errors['reward_spread']:.2f})"
-                f"  latent signal/noise {model_errors['latent_signal_to_noise']:.2f}",
+                f"  latent signal/noise {model_errors['latent_signal_to_noise']:.2f}"
+                f"  KL below its floor {model_errors['kl_below_floor']:.0%}"
+                f" (prior grad norm {model_errors['prior_grad_norm']:.3g})",
                 flush=True,
             )
         return True
@@ -290,17 +388,18 @@ class CurveCallback(BaseCallback):
         return open_loop_error(self.model, n_windows=256).summary()
 
 
-def baseline_policy_rows(eval_env, n_eval_episodes: int, policy: str) -> list[dict]:
+def baseline_policy_rows(eval_env, n_eval_episodes: int, policy: str, seed: int = 0) -> list[dict]:
     """
     Returns of a policy that does not learn: ``"random"`` (uniform actions) or ``"zero"`` (the centre of the action
-    space at every step: on cartpole-balance, a cart that does not push the pole).
+    space at every step: on cartpole-balance, a cart that does not push the pole). Seed ``seed`` plays the episodes
+    seeded ``seed * n_eval_episodes`` on, its actions sampled with ``seed``.
     """
     returns, at_bound = [], []
     low, high = eval_env.action_space.low, eval_env.action_space.high
     centre = ((low + high) / 2).astype(low.dtype)
-    eval_env.action_space.seed(0)
+    eval_env.action_space.seed(seed)
     for episode in range(n_eval_episodes):
-        eval_env.reset(seed=episode)
+        eval_env.reset(seed=seed * n_eval_episodes + episode)
         done, total = False, 0.0
         while not done:
             action = eval_env.action_space.sample() if policy == "random" else centre
@@ -322,9 +421,18 @@ def baseline_policy_rows(eval_env, n_eval_episodes: int, policy: str) -> list[di
             stochastic_std=std,
             probe_r2=np.nan,
             probe_r2_per_dim="",
-            **dict.fromkeys(OPEN_LOOP_COLUMNS + LOSS_COLUMNS, np.nan),
+            **dict.fromkeys(OPEN_LOOP_COLUMNS + LOSS_COLUMNS + TRAIN_COLUMNS, np.nan),
         )
     ]
+
+
+def algorithm(algo: str, kwargs: dict, hyperparams: dict) -> tuple[type[DBD], dict]:
+    """
+    :return: The class of a model-based ``algo`` (:data:`ALGORITHMS`) and its keyword arguments: ``kwargs`` (a block's
+        or the task's), then ``hyperparams`` over them, then what makes the algo (``reward-only``: ``bisim_coef=0``).
+    """
+    algo_class, own = ALGORITHMS[algo]
+    return algo_class, {**kwargs, **hyperparams, **own}
 
 
 def run(
@@ -339,9 +447,10 @@ def run(
     save_path: pathlib.Path | None = None,
     frame_stack: int = 1,
 ) -> list[dict]:
+    """Train ``algo`` on ``task`` (its ``kwargs`` are the algo's) for ``steps`` agent steps; :return: the curve's rows."""
     rows: list[dict] = []
     if algo in BASELINE_POLICIES:
-        return baseline_policy_rows(gym.make(task["eval_env"], **env_kwargs), n_eval_episodes, algo)
+        return baseline_policy_rows(gym.make(task["eval_env"], **env_kwargs), n_eval_episodes, algo, seed)
     eval_env = make_vec_env(task["eval_env"], n_envs=1, seed=seed + 1000, env_kwargs=env_kwargs)
     train_env = gym.make(task["train_env"], render_mode="rgb_array", **env_kwargs)  # as SB3 makes an env from its id
     if frame_stack > 1:  # the last frames stacked on the channel axis, as rl_zoo3's frame_stack does
@@ -352,82 +461,387 @@ def run(
     if algo == "sac":
         model = SAC(task["policy"], train_env, seed=seed)
     else:
-        algo_class = {"dbd": DBD, "dreamer": Dreamer}[algo]
-        model = algo_class(task["policy"], train_env, seed=seed, **{**task["kwargs"], **hyperparams})
+        algo_class, kwargs = algorithm(algo, task["kwargs"], hyperparams)
+        model = algo_class(task["policy"], train_env, seed=seed, **kwargs)
     model.learn(steps, callback=callback)
     if save_path is not None and algo != "sac":
         model.save(save_path)
     return rows
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def action_repeat(env_id: str, env_kwargs: dict) -> int:
+    """
+    :return: Frames per agent step of ``env_id`` made with ``env_kwargs``: their ``action_repeat``, else the one it is
+        registered with, else its factory's default; 1 for an env that takes no ``action_repeat``.
+    """
+    spec = gym.spec(env_id)
+    if "action_repeat" in {**spec.kwargs, **env_kwargs}:
+        return int({**spec.kwargs, **env_kwargs}["action_repeat"])
+    creator = load_env_creator(spec.entry_point) if isinstance(spec.entry_point, str) else spec.entry_point
+    parameter = inspect.signature(creator).parameters.get("action_repeat")
+    return 1 if parameter is None or parameter.default is inspect.Parameter.empty else int(parameter.default)
+
+
+@dataclass
+class Plan:
+    """What the runs of one command take: shared by every algo, but for each model-based algo's keyword arguments."""
+
+    task: dict
+    steps: int
+    eval_freq: int
+    frame_stack: int
+    env_kwargs: dict
+    action_repeat: int
+    algo_kwargs: dict[str, dict]
+    zoo_configs: dict[str, pathlib.Path | None]
+
+    def task_of(self, algo: str) -> dict:
+        """:return: The task with ``algo``'s keyword arguments as its ``kwargs`` (for :func:`run`)."""
+        return {**self.task, "kwargs": self.algo_kwargs.get(algo, {})}
+
+
+def plan_runs(args: argparse.Namespace) -> Plan:
+    """
+    Resolve the settings of ``args``: ``--zoo-config``'s block or the task's own blocks, then the command line.
+
+    :raises ValueError: If a block cannot be read, two algos' blocks disagree on :data:`SHARED_KEYS`, or the run
+        would make no evaluation.
+    """
+    task = TASKS[args.task]
+    own_configs = task.get("zoo_configs", {})
+    reference = args.zoo_config or own_configs.get("dbd")
+    experiment = zoo_block(reference, task["train_env"])[1] if reference is not None else {}
+    algo_kwargs: dict[str, dict] = {}
+    zoo_configs: dict[str, pathlib.Path | None] = {}
+    for algo in args.algos:
+        path = (args.zoo_config or own_configs.get(algo)) if algo in ALGORITHMS else None
+        zoo_configs[algo] = path
+        if algo not in ALGORITHMS:
+            continue
+        if path is None:
+            algo_kwargs[algo] = task["kwargs"]
+            continue
+        algo_kwargs[algo], own = zoo_block(path, task["train_env"])
+        differing = [key for key in SHARED_KEYS if own.get(key) != experiment.get(key)]
+        if differing:
+            raise ValueError(
+                f"{path}'s block for {task['train_env']!r} differs from {reference}'s in {differing}: "
+                "the algos of one command run alike (pass --zoo-config FILE for all of them, or run them apart)"
+            )
+    env_kwargs = args.env_kwargs if args.env_kwargs is not None else dict(experiment.get("env_kwargs") or {})
+    repeat = action_repeat(task["train_env"], env_kwargs)
+    if args.steps is not None:
+        steps = args.steps
+    elif "frames" in task:
+        steps = task["frames"] // repeat
+    else:
+        steps = int(experiment.get("n_timesteps", task["steps"]))
+    eval_freq = args.eval_freq or (max(1, task["eval_frames"] // repeat) if "eval_frames" in task else DEFAULT_EVAL_FREQ)
+    if eval_freq > steps:
+        raise ValueError(f"--eval-freq {eval_freq} is more than the {steps} agent steps of a run: no evaluation")
+    return Plan(
+        task={**task, "policy": experiment.get("policy", task["policy"])},
+        steps=steps,
+        eval_freq=eval_freq,
+        frame_stack=args.frame_stack if args.frame_stack is not None else int(experiment.get("frame_stack", 1)),
+        env_kwargs=env_kwargs,
+        action_repeat=repeat,
+        algo_kwargs=algo_kwargs,
+        zoo_configs=zoo_configs,
+    )
+
+
+def run_folder(args: argparse.Namespace, algo: str, seed: int) -> pathlib.Path:
+    """:return: ``--out/<task>/<algo><tag>/seed<seed>/``, where a run writes its curve, model and log."""
+    return args.out / args.task / f"{algo}{args.tag}" / f"seed{seed}"
+
+
+def write_curve(path: pathlib.Path, rows: list[dict]) -> None:
+    with open(path, "w", newline="") as file:
+        writer = csv.DictWriter(file, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def curve_line(folder: pathlib.Path) -> str:
+    """:return: E.g. ``123.4 ± 5.6 after 12500 steps (600 s)``, from the last evaluation of ``folder``'s curve."""
+    last = read_curve(folder).iloc[-1]
+    return f"{last['mean']:.1f} ± {last['std']:.1f} after {int(last['steps'])} steps ({last['seconds']:.0f} s)"
+
+
+def run_here(args: argparse.Namespace, plan: Plan, algo: str, seed: int) -> None:
+    """One run in this process; writes its curve (and model) to :func:`run_folder`."""
+    print(f"{args.task} / {algo} / seed {seed}", flush=True)
+    folder = run_folder(args, algo, seed)
+    folder.mkdir(parents=True, exist_ok=True)
+    rows = run(
+        plan.task_of(algo),
+        algo,
+        plan.steps,
+        plan.eval_freq,
+        args.eval_episodes,
+        seed,
+        args.hyperparams,
+        plan.env_kwargs,
+        save_path=folder / "model.zip",
+        frame_stack=plan.frame_stack,
+    )
+    write_curve(folder / CURVE_FILE, rows)
+    print(f"{args.task} {algo} seed {seed}: {curve_line(folder)}", flush=True)
+
+
+def run_command(args: argparse.Namespace, plan: Plan, algo: str, seed: int) -> list[str]:
+    """:return: The command line of this script that makes one run of ``args`` alone, with one torch thread, niced."""
+    niceness = RUN_NICENESS if args.nice is None else args.nice
+    command = [sys.executable, str(pathlib.Path(__file__).resolve()), args.task, "--algos", algo, f"--seeds={seed}"]
+    command += ["--jobs=1", "--threads=1", f"--nice={niceness}", "--no-summary", f"--out={args.out}"]
+    command += [f"--steps={plan.steps}", f"--eval-freq={plan.eval_freq}", f"--eval-episodes={args.eval_episodes}"]
+    command += [f"--hyperparams={args.hyperparams!r}", f"--env-kwargs={plan.env_kwargs!r}", f"--tag={args.tag}"]
+    command += [f"--frame-stack={plan.frame_stack}"] + ([f"--zoo-config={args.zoo_config}"] if args.zoo_config else [])
+    return command
+
+
+def run_apart(args: argparse.Namespace, plan: Plan, runs: list[tuple[str, int]]) -> list[str]:
+    """
+    The ``runs`` as processes of :func:`run_command`, ``--jobs`` at a time, each writing its output to ``log.txt`` in
+    its folder.
+
+    :return: The runs that failed, e.g. ``["dbd seed 1 (exit status 1, see .../log.txt)"]``.
+    """
+    pending, active, failed = list(runs), {}, []
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    try:
+        while pending or active:
+            while pending and len(active) < args.jobs:
+                algo, seed = pending.pop(0)
+                folder = run_folder(args, algo, seed)
+                folder.mkdir(parents=True, exist_ok=True)
+                with open(folder / RUN_LOG, "w") as log:
+                    process = subprocess.Popen(
+                        run_command(args, plan, algo, seed), stdout=log, stderr=subprocess.STDOUT, env=env
+                    )
+                active[process] = (algo, seed, folder, time.perf_counter())
+                print(f"[start]  {algo} seed {seed} (log: {folder / RUN_LOG})", flush=True)
+            time.sleep(0.2)
+            for process, (algo, seed, folder, started) in list(active.items()):
+                if process.poll() is None:
+                    continue
+                del active[process]
+                seconds = time.perf_counter() - started
+                if process.returncode == 0:
+                    print(f"[done]   {algo} seed {seed} in {seconds:.0f} s: {curve_line(folder)}", flush=True)
+                    continue
+                failed.append(f"{algo} seed {seed} (exit status {process.returncode}, see {folder / RUN_LOG})")
+                tail = (folder / RUN_LOG).read_text(errors="replace").splitlines()[-10:]
+                print(f"[failed] {failed[-1]}:", *(f"    {line}" for line in tail), sep="\n", flush=True)
+    except KeyboardInterrupt:
+        for process, (algo, seed, _, _) in active.items():
+            process.terminate()
+            print(f"[stopped] {algo} seed {seed}", flush=True)
+        raise
+    return failed
+
+
+def algo_summary(curves: list[pd.DataFrame], action_repeat: int) -> dict:
+    """
+    :param curves: One ``curve.csv`` per seed (:func:`plot_learning.read_curve`), in the order of the seeds.
+    :return: ``returns`` and ``seconds`` at each seed's last evaluation, and the ``curve`` on the evaluations every
+        seed made: their ``frames`` and ``steps``, the ``returns`` of each seed there and their ``mean`` over seeds.
+    """
+    shared = sorted(set.intersection(*({int(step) for step in curve["steps"]} for curve in curves)))
+    per_seed = [[float(curve.set_index("steps").loc[step, "mean"]) for step in shared] for curve in curves]
+    return dict(
+        returns=[float(curve["mean"].iloc[-1]) for curve in curves],
+        seconds=[float(curve["seconds"].iloc[-1]) for curve in curves],
+        curve=dict(
+            frames=[step * action_repeat for step in shared],
+            steps=shared,
+            returns=per_seed,
+            mean=[float(mean) for mean in np.mean(per_seed, axis=0)] if shared else [],
+        ),
+    )
+
+
+def relative_path(path: pathlib.Path | None) -> str | None:
+    """:return: ``path`` relative to the repository where it lies inside it."""
+    if path is None:
+        return None
+    path = path.resolve()
+    return str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path)
+
+
+def build_summary(args: argparse.Namespace, plan: Plan, provenance: dict) -> dict:
+    """:return: The summary of the module's docstring, from the curves of the runs of ``args`` on disk."""
+    algos = {}
+    for algo in args.algos:
+        curves = [read_curve(run_folder(args, algo, seed)) for seed in args.seeds]
+        algo_class = ALGORITHMS[algo][0].__name__ if algo in ALGORITHMS else "SAC" if algo == "sac" else f"{algo} policy"
+        overrides = {**args.hyperparams, **ALGORITHMS[algo][1]} if algo in ALGORITHMS else {}
+        algos[f"{algo}{args.tag}"] = dict(
+            {"class": algo_class, "zoo_config": relative_path(plan.zoo_configs.get(algo)), "overrides": overrides},
+            **algo_summary(curves, plan.action_repeat),
+        )
+    return dict(
+        task=args.task,
+        env_id=plan.task["train_env"],
+        eval_env_id=plan.task["eval_env"],
+        policy=plan.task["policy"],
+        frames=plan.steps * plan.action_repeat,
+        action_repeat=plan.action_repeat,
+        steps=plan.steps,
+        eval_freq=plan.eval_freq,
+        eval_episodes=args.eval_episodes,
+        seeds=list(args.seeds),
+        env_kwargs=plan.env_kwargs,
+        hyperparams=args.hyperparams,
+        algos=algos,
+        **provenance,
+        finished=utc_now(),
+    )
+
+
+def shell_line(words: list[str]) -> str:
+    """:return: ``words`` as a shell command line, a dict literal in double quotes (``--hyperparams "{'a': 1}"``)."""
+    return " ".join(
+        f'"{word}"' if shlex.quote(word) != word and not set(word) & set('"$`\\!') else shlex.quote(word) for word in words
+    )
+
+
+def utc_now() -> str:
+    return datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M:%S UTC")
+
+
+def write_summary(path: pathlib.Path, summary: dict) -> pathlib.Path:
+    """Write ``summary`` to ``path`` and its figure to ``curves.png`` beside it; :return: the figure's path."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(summary, indent=2, default=repr) + "\n")
+    figure = path.with_name("curves.png")
+    plot_summary(summary).savefig(figure)
+    return figure
+
+
+def positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def dict_literal(text: str) -> dict:
+    """A Python dict literal, e.g. ``"{'action_repeat': 8}"``."""
+    try:
+        value = ast.literal_eval(text)
+    except (ValueError, SyntaxError) as error:
+        raise argparse.ArgumentTypeError(f"not a Python literal: {text!r} ({error})") from error
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"expected a dict literal such as \"{{'batch_size': 8}}\", got {text!r}")
+    return value
+
+
+def parse_args(argv: list[str] | None = None) -> tuple[argparse.Namespace, argparse.ArgumentParser]:
+    parser = argparse.ArgumentParser(
+        prog="benchmark_learning.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("task", choices=list(TASKS))
-    parser.add_argument("--algos", nargs="+", default=["dbd", "sac"], choices=["dbd", "dreamer", "sac", *BASELINE_POLICIES])
-    parser.add_argument("--steps", type=int, help="agent steps (default: 10k for pendulum, 30k for the cartpole tasks)")
-    parser.add_argument("--eval-freq", type=int, default=2000)
-    parser.add_argument("--eval-episodes", type=int, default=10)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--algos", nargs="+", default=["dbd", "sac"], choices=ALGOS)
+    parser.add_argument(
+        "--steps",
+        type=positive_int,
+        help="agent steps of each run (default: the task's: 10k for pendulum, 30k for the pixel cartpole tasks, "
+        "100k frames at the action repeat for cartpole-swingup-state, or a --zoo-config block's n_timesteps)",
+    )
+    parser.add_argument(
+        "--eval-freq",
+        type=positive_int,
+        help=f"agent steps between evaluations (default: 10k frames at the action repeat for cartpole-swingup-state, "
+        f"else {DEFAULT_EVAL_FREQ})",
+    )
+    parser.add_argument("--eval-episodes", type=positive_int, default=10)
+    parser.add_argument("--seeds", "--seed", type=int, nargs="+", default=[0], help="one run of every algo per seed")
+    parser.add_argument(
+        "--jobs",
+        type=positive_int,
+        default=1,
+        help="runs at a time, each a process with one torch thread (default 1: in here)",
+    )
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/learning"))
     parser.add_argument(
         "--hyperparams",
-        type=ast.literal_eval,
+        type=dict_literal,
         default={},
         help="overrides of the task's DBD/Dreamer keyword arguments, as a Python dict literal",
     )
     parser.add_argument(
         "--env-kwargs",
-        type=ast.literal_eval,
+        type=dict_literal,
         help="keyword arguments of gym.make for the training and evaluation envs, e.g. \"{'action_repeat': 8}\" "
         "(replaces the env_kwargs of a --zoo-config block, as rl_zoo3's --env-kwargs does)",
     )
     parser.add_argument(
-        "--frame-stack", type=int, help="stack the last N observations on the channel axis (SB3's VecFrameStack; default 1)"
+        "--frame-stack",
+        type=positive_int,
+        help="stack the last N observations on the channel axis (SB3's VecFrameStack; default 1)",
     )
     parser.add_argument(
         "--zoo-config",
         type=pathlib.Path,
         help="rl-zoo YAML file whose block for the task's training env id replaces the task's built-in keyword arguments",
     )
-    parser.add_argument("--tag", default="", help="suffix of the output folder (<out>/<task>/<algo><tag>/)")
-    parser.add_argument("--threads", type=int, help="torch intra-op threads (use 1 when other processes share the cores)")
-    args = parser.parse_args()
+    parser.add_argument("--tag", default="", help="suffix of the algo's output folder (<out>/<task>/<algo><tag>/seed<N>/)")
+    parser.add_argument(
+        "--threads", type=positive_int, help="torch intra-op threads (use 1 when other processes share the cores)"
+    )
+    parser.add_argument(
+        "--nice",
+        type=int,
+        help=f"add this to the niceness of each run (default: {RUN_NICENESS} for the processes of --jobs N > 1, else 0)",
+    )
+    summary = parser.add_mutually_exclusive_group()
+    summary.add_argument(
+        "--summary",
+        type=pathlib.Path,
+        help="the summary JSON to write, curves.png beside it (default: docs/results/cartpole-swingup-state/summary.json "
+        "for that task, <out>/<task>/summary.json for the others)",
+    )
+    summary.add_argument("--no-summary", action="store_true", help="write no summary (the runs of --jobs do not)")
+    args = parser.parse_args(argv)
+    if len(set(args.seeds)) < len(args.seeds):
+        parser.error(f"--seeds {' '.join(map(str, args.seeds))}: each seed once")
+    if len(set(args.algos)) < len(args.algos):
+        parser.error(f"--algos {' '.join(args.algos)}: each algo once")
+    return args, parser
+
+
+def main(argv: list[str] | None = None) -> None:
+    args, parser = parse_args(argv)
+    if args.nice and args.jobs == 1:  # with --jobs N > 1, each run's process does
+        os.nice(args.nice)
     if args.threads:
         th.set_num_threads(args.threads)
-    task = TASKS[args.task]
-    experiment: dict = {}
-    if args.zoo_config is not None:
-        try:
-            kwargs, experiment = zoo_block(args.zoo_config, task["train_env"])
-        except ValueError as error:
-            parser.error(str(error))
-        task = {**task, "kwargs": kwargs, "policy": experiment.get("policy", task["policy"])}
-    steps = args.steps or int(experiment.get("n_timesteps", task["steps"]))
-    frame_stack = args.frame_stack if args.frame_stack is not None else int(experiment.get("frame_stack", 1))
-    env_kwargs = args.env_kwargs if args.env_kwargs is not None else dict(experiment.get("env_kwargs") or {})
-    for algo in args.algos:
-        print(f"{args.task} / {algo}", flush=True)
-        folder = args.out / args.task / f"{algo}{args.tag}"
-        folder.mkdir(parents=True, exist_ok=True)
-        rows = run(
-            task,
-            algo,
-            steps,
-            args.eval_freq,
-            args.eval_episodes,
-            args.seed,
-            args.hyperparams,
-            env_kwargs,
-            save_path=folder / "model.zip",
-            frame_stack=frame_stack,
-        )
-        with open(folder / "curve.csv", "w", newline="") as file:
-            writer = csv.DictWriter(file, fieldnames=list(rows[0]))
-            writer.writeheader()
-            writer.writerows(rows)
-        last = rows[-1]
-        summary = f"{last['mean']:.1f} ± {last['std']:.1f} after {last['steps']} steps ({last['seconds']:.0f} s)"
-        print(f"{args.task} {algo}: {summary}")
+    try:
+        plan = plan_runs(args)
+    except ValueError as error:
+        parser.error(str(error))
+    threads = 1 if args.jobs > 1 else th.get_num_threads()
+    provenance = dict(
+        command=shell_line(["python", "scripts/benchmark_learning.py", *(sys.argv[1:] if argv is None else argv)]),
+        commit=git_commit(),
+        machine=f"{cpu_description()}, {args.jobs} run(s) at a time, {threads} torch thread(s) each, "
+        f"{load_average()} at the start",
+        started=utc_now(),
+    )
+    runs = [(algo, seed) for algo in args.algos for seed in args.seeds]
+    if args.jobs == 1:
+        for algo, seed in runs:
+            run_here(args, plan, algo, seed)
+    else:
+        failed = run_apart(args, plan, runs)
+        if failed:
+            raise SystemExit(f"benchmark_learning.py: {len(failed)} run(s) failed, no summary written: {'; '.join(failed)}")
+    if not args.no_summary:
+        path = args.summary or TASKS[args.task].get("summary") or args.out / args.task / "summary.json"
+        figure = write_summary(path, build_summary(args, plan, provenance))
+        print(f"wrote {path} and {figure}", flush=True)
 
 
 if __name__ == "__main__":

@@ -1,14 +1,32 @@
-"""scripts/benchmark_learning.py: the settings it takes from an rl-zoo YAML block."""
+"""scripts/benchmark_learning.py: the settings it takes from an rl-zoo YAML block, seeds run side by side, the summary."""
 
 import importlib.util
+import json
 import pathlib
+import shlex
 import sys
 
+import numpy as np
+import pandas as pd
 import pytest
 from torch import nn
 
+from sb3_dbd import DBD
+from conftest import TINY_ALGO_KWARGS
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 CPU_CONFIG = ROOT / "zoo_configs" / "dbd_cpu.yml"
+DREAMER_CPU_CONFIG = ROOT / "zoo_configs" / "dreamer_cpu.yml"
+STATE_TASK = "cartpole-swingup-state"
+STATE_ID = "sb3_dbd/cartpole-swingup-state-v0"
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+SUMMARY_KEYS = {
+    "task", "env_id", "eval_env_id", "policy", "frames", "action_repeat", "steps", "eval_freq", "eval_episodes",
+    "seeds", "env_kwargs", "hyperparams", "algos", "command", "commit", "machine", "started", "finished",
+}  # fmt: skip
+ALGO_KEYS = {"class", "zoo_config", "overrides", "returns", "seconds", "curve"}
+# Tiny networks, a first train() call after 75 steps and a second after 100.
+TINY_SCHEDULE = {**TINY_ALGO_KWARGS, "learning_starts": 50, "train_freq": 25}
 
 
 @pytest.fixture(scope="module")
@@ -16,7 +34,11 @@ def learning():
     spec = importlib.util.spec_from_file_location("benchmark_learning_script", ROOT / "scripts" / "benchmark_learning.py")
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
+    sys.path.insert(0, str(ROOT / "scripts"))  # its modules beside it: benchmark_timing, plot_learning
+    try:
+        spec.loader.exec_module(module)
+    finally:
+        sys.path.remove(str(ROOT / "scripts"))
     yield module
     sys.modules.pop(spec.name, None)
 
@@ -65,7 +87,9 @@ def test_main_runs_the_block_with_command_line_overrides(learning, tmp_path, mon
     assert call["env_kwargs"] == {"action_repeat": 8}  # and its env_kwargs
     assert call["task"]["kwargs"]["auxiliary_losses"] == {"self_prediction": {"horizon": 5}}
     assert call["hyperparams"] == {"batch_size": 8}
-    monkeypatch.setattr(sys, "argv", [*argv, "--zoo-config", str(CPU_CONFIG), "--steps", "500", "--frame-stack", "1"])
+    monkeypatch.setattr(
+        sys, "argv", [*argv, "--zoo-config", str(CPU_CONFIG), "--steps", "500", "--eval-freq", "250", "--frame-stack", "1"]
+    )
     learning.main()
     assert calls[-1]["steps"] == 500 and calls[-1]["frame_stack"] == 1
     monkeypatch.setattr(sys, "argv", [*argv, "--zoo-config", str(CPU_CONFIG), "--env-kwargs", "{'action_repeat': 4}"])
@@ -78,3 +102,177 @@ def test_main_runs_the_block_with_command_line_overrides(learning, tmp_path, mon
     with pytest.raises(SystemExit):
         learning.main()
     assert "none.yml: not a readable YAML file" in capsys.readouterr().err
+
+
+def test_the_state_task_runs_each_algo_with_its_block_and_summarises_the_seeds(learning, tmp_path, monkeypatch):
+    calls = []
+
+    def fake_run(task, algo, steps, eval_freq, n_eval_episodes, seed, hyperparams, env_kwargs, **kwargs):
+        calls.append(dict(task=task, algo=algo, steps=steps, eval_freq=eval_freq, episodes=n_eval_episodes, seed=seed))
+        calls[-1].update(env_kwargs=env_kwargs, frame_stack=kwargs["frame_stack"])
+        evaluations = np.arange(eval_freq, steps + 1, eval_freq)
+        offset = {"dbd": 0.0, "reward-only": 1.0, "dreamer": 2.0, "sac": 3.0}[algo]
+        return [dict(steps=s, seconds=s / 10, mean=offset + 10 * seed + s / 1250, std=1.0) for s in evaluations]
+
+    monkeypatch.setattr(learning, "run", fake_run)
+    summary_path = tmp_path / "results" / "summary.json"
+    argv = [STATE_TASK, "--algos", "dbd", "reward-only", "dreamer", "sac", "--seeds", "0", "1", "--out", str(tmp_path)]
+    learning.main([*argv, "--summary", str(summary_path)])
+    assert [(call["algo"], call["seed"]) for call in calls] == [
+        (algo, seed) for algo in ("dbd", "reward-only", "dreamer", "sac") for seed in (0, 1)
+    ]
+    for call in calls:  # 100k frames at the blocks' action repeat 8, an evaluation every 10k frames
+        assert (call["steps"], call["eval_freq"], call["episodes"]) == (12_500, 1250, 10)
+        assert call["env_kwargs"] == {"action_repeat": 8} and call["frame_stack"] == 1
+        assert call["task"]["policy"] == "MlpPolicy" and call["task"]["train_env"] == STATE_ID
+    kwargs = {call["algo"]: call["task"]["kwargs"] for call in calls}
+    assert kwargs["dbd"] == kwargs["reward-only"] == learning.zoo_block(CPU_CONFIG, STATE_ID)[0]
+    assert kwargs["dreamer"] == learning.zoo_block(DREAMER_CPU_CONFIG, STATE_ID)[0]
+    assert kwargs["dbd"]["gradient_steps"] == 100 and kwargs["dreamer"]["reconstruction_coef"] == 1.0
+    assert (tmp_path / STATE_TASK / "reward-only" / "seed1" / "curve.csv").is_file()
+
+    summary = json.loads(summary_path.read_text())
+    assert set(summary) == SUMMARY_KEYS and list(summary["algos"]) == ["dbd", "reward-only", "dreamer", "sac"]
+    assert (summary["frames"], summary["action_repeat"], summary["steps"], summary["eval_freq"]) == (100_000, 8, 12_500, 1250)
+    assert summary["seeds"] == [0, 1] and summary["env_id"] == STATE_ID
+    assert summary["command"] == "python scripts/benchmark_learning.py " + " ".join([*argv, "--summary", str(summary_path)])
+    dbd = summary["algos"]["dbd"]
+    assert set(dbd) == ALGO_KEYS and dbd["class"] == "DBD" and dbd["zoo_config"] == "zoo_configs/dbd_cpu.yml"
+    assert dbd["curve"]["frames"] == list(range(10_000, 100_001, 10_000))
+    assert dbd["curve"]["returns"][1] == pytest.approx([10 + k for k in range(1, 11)])
+    assert dbd["curve"]["mean"] == pytest.approx([5 + k for k in range(1, 11)]) and dbd["returns"] == [10.0, 20.0]
+    assert summary["algos"]["reward-only"]["overrides"] == {"bisim_coef": 0.0}
+    assert summary["algos"]["dreamer"]["zoo_config"] == "zoo_configs/dreamer_cpu.yml"
+    assert summary["algos"]["sac"] | {"curve": None} == dict(
+        {"class": "SAC", "zoo_config": None, "overrides": {}, "curve": None}, returns=[13.0, 23.0], seconds=[1250.0] * 2
+    )
+    assert (summary_path.parent / "curves.png").read_bytes()[:8] == PNG_MAGIC
+
+    # scripts/plot_learning.py draws it again from the summary
+    plot_learning = sys.modules["plot_learning"]
+    again = tmp_path / "again.png"
+    plot_learning.main(["--summary", str(summary_path), "--out", str(again), "--baseline", "random=5"])
+    assert again.read_bytes()[:8] == PNG_MAGIC
+    figure = plot_learning.plot_summary(summary)
+    labels = [line.get_label() for line in figure.axes[0].get_lines() if not line.get_label().startswith("_")]
+    assert labels == [f"{algo}, {what}" for algo in summary["algos"] for what in ("each seed", "mean of 2")]
+    assert figure.axes[0].get_xlabel().startswith("frames")
+    (tmp_path / "other.json").write_text('{"algos": {}}')
+    with pytest.raises(SystemExit, match=r"other\.json: missing \['task', 'frames', 'action_repeat', 'seeds'\]"):
+        plot_learning.main(["--summary", str(tmp_path / "other.json"), "--out", str(again)])
+    with pytest.raises(SystemExit, match=r"curve\.csv: not a readable JSON file"):
+        plot_learning.main(["--summary", str(tmp_path / STATE_TASK / "dbd" / "seed0" / "curve.csv"), "--out", str(again)])
+
+
+def test_reward_only_is_dbd_without_the_bisimulation_term_whatever_the_overrides(learning):
+    algo_class, kwargs = learning.algorithm("reward-only", {"bisim_coef": 0.5, "batch_size": 16}, {"bisim_coef": 2.0})
+    assert algo_class is DBD and kwargs == {"bisim_coef": 0.0, "batch_size": 16}
+    assert learning.algorithm("dbd", {"bisim_coef": 0.5}, {"batch_size": 8})[1] == {"bisim_coef": 0.5, "batch_size": 8}
+
+
+def test_action_repeat_comes_from_the_env_kwargs_the_registration_or_the_factory(learning):
+    assert learning.action_repeat(STATE_ID, {"action_repeat": 8}) == 8
+    assert learning.action_repeat(STATE_ID, {}) == 2  # make_state_env's default
+    assert learning.action_repeat(learning.STATE_ENV_ID, {}) == 8  # make_state_cartpole's default
+    assert learning.action_repeat("Pendulum-v1", {}) == 1  # takes none
+
+
+def test_seed_is_the_single_seed_form_of_seeds(learning):
+    args, _ = learning.parse_args(["pendulum", "--seed", "3"])
+    assert args.seeds == [3] and args.jobs == 1 and args.summary is None
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--jobs", "0"], "argument --jobs: must be at least 1, got 0"),
+        (["--steps", "-5"], "argument --steps: must be at least 1, got -5"),
+        (["--seeds"], "--seeds/--seed: expected at least one argument"),
+        (["--seeds", "0", "1", "0"], "--seeds 0 1 0: each seed once"),
+        (["--algos", "dbd", "sac", "dbd"], "--algos dbd sac dbd: each algo once"),
+        (["--algos", "ppo"], "invalid choice: 'ppo'"),
+        (["--steps", "1000", "--eval-freq", "2000"], "--eval-freq 2000 is more than the 1000 agent steps of a run"),
+        (["--steps", "1000"], "--eval-freq 1250 is more than the 1000 agent steps"),  # the task's 10k frames
+        (["--hyperparams", "[1]"], "expected a dict literal"),
+        (["--env-kwargs", "{'action_repeat':"], "not a Python literal"),
+        (["--summary", "s.json", "--no-summary"], "not allowed with argument"),
+    ],
+)
+def test_argument_errors_say_what_is_wrong(learning, capsys, extra, message):
+    with pytest.raises(SystemExit) as exit_info:
+        learning.main([STATE_TASK, "--algos", "dbd", *extra] if "--algos" not in extra else [STATE_TASK, *extra])
+    assert exit_info.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_each_run_is_this_script_for_one_algo_and_seed_with_one_thread_niced(learning, tmp_path):
+    args, _ = learning.parse_args([STATE_TASK, "--algos", "dbd", "sac", "--seeds", "4", "5", "--jobs", "2", "--tag=-a"])
+    args.out = tmp_path
+    plan = learning.plan_runs(args)
+    command = learning.run_command(args, plan, "sac", 5)
+    assert command[:6] == [
+        sys.executable,
+        str(ROOT / "scripts" / "benchmark_learning.py"),
+        STATE_TASK,
+        "--algos",
+        "sac",
+        "--seeds=5",
+    ]
+    assert {"--jobs=1", "--threads=1", "--nice=10", "--no-summary", "--steps=12500", "--eval-freq=1250"} <= set(command)
+    assert {"--tag=-a", "--env-kwargs={'action_repeat': 8}", f"--out={tmp_path}"} <= set(command)
+    child, _ = learning.parse_args(command[2:])
+    assert (child.algos, child.seeds, child.tag, child.env_kwargs, child.hyperparams) == (
+        ["sac"],
+        [5],
+        "-a",
+        {"action_repeat": 8},
+        {},
+    )
+    assert learning.run_folder(child, "sac", 5) == tmp_path / STATE_TASK / "sac-a" / "seed5"
+    words = ["python", "x.py", "--hyperparams", "{'policy_kwargs': {'hidden_size': 16}}", "--tag=-a", 'a"b', "/tmp/x y"]
+    line = learning.shell_line(words)  # the summary's command, as one would type it
+    assert shlex.split(line) == words and "--hyperparams \"{'policy_kwargs': {'hidden_size': 16}}\"" in line
+
+
+def test_algos_whose_blocks_differ_in_the_env_are_refused(learning, tmp_path, monkeypatch, capsys):
+    other = tmp_path / "dreamer.yml"
+    other.write_text(f"{STATE_ID}:\n  env_kwargs: {{action_repeat: 2}}\n  n_timesteps: 12500\n  policy: MlpPolicy\n")
+    task = learning.TASKS[STATE_TASK]
+    monkeypatch.setitem(learning.TASKS, STATE_TASK, {**task, "zoo_configs": {**task["zoo_configs"], "dreamer": other}})
+    with pytest.raises(SystemExit):
+        learning.main([STATE_TASK, "--algos", "dbd", "dreamer"])
+    err = capsys.readouterr().err
+    assert "dreamer.yml's block for 'sb3_dbd/cartpole-swingup-state-v0' differs from" in err
+    assert "dbd_cpu.yml's in ['env_kwargs']" in err
+
+
+@pytest.mark.slow  # four processes, each importing torch and SB3: about 30 s on 2 quiet cores
+def test_tiny_runs_two_at_a_time_write_their_curves_and_the_summary(learning, tmp_path):
+    summary_path = tmp_path / "summary.json"
+    out = tmp_path / "runs"
+    runs = [STATE_TASK, "--algos", "reward-only", "sac", "--seeds", "0", "1", "--jobs", "2", "--nice", "0"]
+    tiny = ["--steps", "100", "--eval-freq", "50", "--eval-episodes", "1", "--hyperparams", repr(TINY_SCHEDULE)]
+    learning.main([*runs, *tiny, "--out", str(out), "--summary", str(summary_path)])
+    summary = json.loads(summary_path.read_text())
+    assert set(summary) == SUMMARY_KEYS and list(summary["algos"]) == ["reward-only", "sac"]
+    assert (summary["frames"], summary["action_repeat"], summary["seeds"]) == (800, 8, [0, 1])
+    assert "2 run(s) at a time, 1 torch thread(s) each, load average" in summary["machine"]
+    for algo, entry in summary["algos"].items():
+        assert set(entry) == ALGO_KEYS
+        assert entry["curve"]["frames"] == [400, 800] and entry["curve"]["steps"] == [50, 100]
+        curves = [pd.read_csv(out / STATE_TASK / algo / f"seed{seed}" / "curve.csv") for seed in (0, 1)]
+        for seed, curve in enumerate(curves):
+            assert entry["curve"]["returns"][seed] == pytest.approx(curve["mean"].tolist())
+            assert entry["returns"][seed] == pytest.approx(curve["mean"].iloc[-1])
+            assert entry["seconds"][seed] == pytest.approx(curve["seconds"].iloc[-1])
+            assert (out / STATE_TASK / algo / f"seed{seed}" / "log.txt").is_file()
+            assert (out / STATE_TASK / algo / f"seed{seed}" / "model.zip").is_file() == (algo != "sac")
+        assert entry["curve"]["mean"] == pytest.approx(np.mean(entry["curve"]["returns"], axis=0))
+    # Whether the prior trains: NaN before the first train() call (after step 75), then DBD.train()'s means.
+    prior = pd.read_csv(out / STATE_TASK / "reward-only" / "seed0" / "curve.csv")
+    assert np.isnan(prior["kl_below_floor"].iloc[0]) and prior["kl_below_floor"].iloc[-1] == 0.0  # kl_free_nats=0
+    assert prior["prior_grad_norm"].iloc[-1] > 0 and np.isfinite(prior["open_loop_reward_error"].iloc[-1])
+    assert pd.read_csv(out / STATE_TASK / "sac" / "seed1" / "curve.csv")["kl_below_floor"].isna().all()
+    model = DBD.load(out / STATE_TASK / "reward-only" / "seed1" / "model.zip", device="cpu")
+    assert model.bisim_coef == 0.0 and model.observation_space.shape == (5,)
+    assert (tmp_path / "curves.png").read_bytes()[:8] == PNG_MAGIC
