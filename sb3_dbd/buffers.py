@@ -14,7 +14,7 @@ from sb3_dbd.type_aliases import SequenceReplayBufferSamples
 __all__ = ["SequenceReplayBuffer", "available_memory", "gather_windows", "terminations"]
 
 #: The arrays of the storage, first axis time (one row per entry), second axis env.
-STORAGE = ("observations", "actions", "rewards", "is_first", "is_terminal")
+STORAGE = ("observations", "actions", "rewards", "is_first", "is_terminal", "dones")
 
 
 def available_memory() -> int | None:
@@ -56,13 +56,16 @@ class SequenceReplayBuffer(ReplayBuffer):
 
     It has the constructor and ``add()`` signature of SB3's :class:`~stable_baselines3.common.buffers.ReplayBuffer`
     (so ``save_replay_buffer`` / ``load_replay_buffer`` and ``replay_buffer_class`` work), but stores data the
-    way Dreamer does: one entry per *observation*, holding ``(o_t, a_{t-1}, r_{t-1}, is_first, is_terminal)``.
+    way Dreamer does: one entry per *observation*, holding ``(o_t, a_{t-1}, r_{t-1}, is_first, is_terminal)``
+    and ``dones`` (``o_t`` ended its episode: terminated or truncated).
     The first observation of an episode gets an entry with a zero action and reward and ``is_first=1``; every
     ``add()`` then appends the next observation (``infos[i]["terminal_observation"]`` at the end of an
     episode, which SB3 passes as ``next_obs``), so the last reward and the termination are kept and no
     observation is stored twice. Each env writes its own time-ordered stream of ``buffer_size // n_envs``
     entries (a ring); windows are drawn inside one stream and never cross its write position. Windows may
-    span an episode boundary: ``is_first`` marks where the recurrent state must be reset.
+    span an episode boundary: ``is_first`` marks where the recurrent state must be reset. ``dones`` and
+    :attr:`timeouts` have the layout of SB3's ``ReplayBuffer`` (``(buffer_size, n_envs)``), so code written against it
+    finds them; ``timeouts`` is derived (``dones`` that are not terminations), not stored.
 
     Storage is allocated on the first ``add()`` (a buffer built only to load a model for evaluation costs
     nothing); construction warns when it would not fit in the available memory at capacity. Images stay uint8.
@@ -85,6 +88,7 @@ class SequenceReplayBuffer(ReplayBuffer):
     rewards: np.ndarray
     is_first: np.ndarray
     is_terminal: np.ndarray
+    dones: np.ndarray
 
     def __init__(
         self,
@@ -133,9 +137,9 @@ class SequenceReplayBuffer(ReplayBuffer):
 
     @property
     def entry_nbytes(self) -> int:
-        """Bytes of one entry: observation (of the observation space's dtype), action, reward and two flags."""
+        """Bytes of one entry: observation (of the observation space's dtype), action, reward and three flags."""
         observation = int(np.prod(self.obs_shape)) * np.dtype(self.observation_space.dtype).itemsize
-        return observation + 4 * self.action_dim + 4 + 2
+        return observation + 4 * self.action_dim + 4 + 3
 
     @property
     def capacity_nbytes(self) -> int:
@@ -150,7 +154,19 @@ class SequenceReplayBuffer(ReplayBuffer):
         self.rewards = np.zeros(shape, dtype=np.float32)
         self.is_first = np.zeros(shape, dtype=bool)
         self.is_terminal = np.zeros(shape, dtype=bool)
+        self.dones = np.zeros(shape, dtype=bool)
         self._allocated = True
+
+    @property
+    def timeouts(self) -> np.ndarray:
+        """
+        The episode ends that are time limits, not terminations, shape ``(buffer_size, n_envs)`` as SB3's
+        ``ReplayBuffer.timeouts``: ``dones & ~is_terminal`` (all False with ``handle_timeout_termination=False``,
+        where every end is a termination). A new array, computed from the storage.
+        """
+        if not self._allocated:
+            return np.zeros((self.buffer_size, self.n_envs), dtype=bool)
+        return self.dones & ~self.is_terminal
 
     @property
     def nbytes(self) -> int:
@@ -175,6 +191,8 @@ class SequenceReplayBuffer(ReplayBuffer):
     def __setstate__(self, state: dict[str, Any]) -> None:
         """Restore the attributes, putting the stored rows back into arrays of the full capacity."""
         state.setdefault("n_steps_added", 0)  # pickled before the counter existed
+        if state.get("_allocated") and "dones" not in state:  # pickled before episode ends were stored
+            state["dones"] = _episode_ends(state)
         if state.get("_allocated"):
             for name in STORAGE:
                 stored = state[name]
@@ -201,13 +219,16 @@ class SequenceReplayBuffer(ReplayBuffer):
         """Declare that every env was reset: the next ``add()`` opens a new episode in each stream."""
         self.episode_open[:] = False
 
-    def _write(self, env_indices: np.ndarray, obs: np.ndarray, action: np.ndarray, reward: np.ndarray, first: bool, terminal):
+    def _write(
+        self, env_indices: np.ndarray, obs: np.ndarray, action: np.ndarray, reward: np.ndarray, first: bool, terminal, done
+    ):
         slots = self.pos[env_indices]
         self.observations[slots, env_indices] = obs
         self.actions[slots, env_indices] = action
         self.rewards[slots, env_indices] = reward
         self.is_first[slots, env_indices] = first
         self.is_terminal[slots, env_indices] = terminal
+        self.dones[slots, env_indices] = done
         self.pos[env_indices] += 1
         wrapped = self.pos[env_indices] == self.buffer_size
         self.full[env_indices[wrapped]] = True
@@ -253,8 +274,8 @@ class SequenceReplayBuffer(ReplayBuffer):
 
         if starting.size:
             zeros = np.zeros((starting.size, self.action_dim), dtype=np.float32)
-            self._write(starting, obs[starting], zeros, np.zeros(starting.size, np.float32), True, False)
-        self._write(everyone, next_obs, action, reward, False, terminal)
+            self._write(starting, obs[starting], zeros, np.zeros(starting.size, np.float32), True, False, False)
+        self._write(everyone, next_obs, action, reward, False, terminal, done)
         self.episode_open = ~done
 
     def _check_finite(self, values: np.ndarray, what: str, env_indices: np.ndarray) -> None:
@@ -359,6 +380,21 @@ class SequenceReplayBuffer(ReplayBuffer):
         gather_windows(storage, time_indices, env_indices, out=staging.numpy())
         # PyTorch's pinned-memory allocator reuses `staging` only once this copy has completed.
         return staging.to(self.device, non_blocking=True)
+
+
+def _episode_ends(state: dict[str, Any]) -> np.ndarray:
+    """
+    ``dones`` of a buffer pickled before they were stored (its rows as pickled): an entry ended its episode where
+    the next entry of its stream opens one, and the newest entry of a stream where its episode was closed.
+    """
+    is_first, capacity = state["is_first"], state["buffer_size"]
+    dones = np.roll(is_first, -1, axis=0)  # the next entry of each row (the ring's first after its last)
+    for env in range(is_first.shape[1]):
+        size = capacity if state["full"][env] else int(state["pos"][env])
+        dones[size:, env] = False  # not written
+        if size:
+            dones[(state["pos"][env] - 1) % capacity, env] = not state["episode_open"][env]
+    return dones
 
 
 def gather_windows(

@@ -147,10 +147,10 @@ def test_non_finite_first_observation_is_refused_by_the_buffer():
 def test_buffer_larger_than_the_available_memory_warns_with_the_figure():
     image = spaces.Box(0, 255, (3, 64, 64), np.uint8)
     action = spaces.Box(-1, 1, (1,), np.float32)
-    capacity = 2 * available_memory() // 12_298 + 1
+    capacity = 2 * available_memory() // 12_299 + 1
     with pytest.warns(UserWarning, match=r"needs \d+\.\d\d GB at its capacity of .* GB of memory available") as record:
         buffer = SequenceReplayBuffer(capacity, image, action, sequence_length=8)
-    assert buffer.entry_nbytes == 3 * 64 * 64 + 4 + 4 + 2
+    assert buffer.entry_nbytes == 3 * 64 * 64 + 4 + 4 + 3  # image, action, reward and three flags
     assert f"{buffer.capacity_nbytes / 1e9:.2f} GB" in str(record[0].message)
     assert buffer.nbytes == 0  # nothing was allocated
     with warnings.catch_warnings():

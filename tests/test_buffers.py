@@ -45,6 +45,37 @@ def test_time_limit_ends_are_not_terminal():
     assert not buffer.episode_open[0]
 
 
+def test_dones_and_timeouts_have_sb3_layout_and_mark_the_last_entry_of_each_episode():
+    buffer = make_buffer(n_envs=2)
+    for step in range(5):  # env 0: episodes of 2 steps (terminated, then truncated at step 3); env 1 never ends
+        done = [step in (1, 3), False]
+        infos = [{"TimeLimit.truncated": step == 3}, {}]
+        buffer.add([[step], [step]], [[step + 1], [step + 1]], [[0.0], [0.0]], [0.0, 0.0], done, infos)
+    assert buffer.dones.shape == buffer.timeouts.shape == (10, 2) and buffer.dones.dtype == bool
+    # env 0's entries: first, o1, o2 (terminated), first, o3, o4 (truncated), first, o5
+    np.testing.assert_array_equal(buffer.dones[:8, 0], [0, 0, 1, 0, 0, 1, 0, 0])
+    np.testing.assert_array_equal(buffer.timeouts[:8, 0], [0, 0, 0, 0, 0, 1, 0, 0])
+    np.testing.assert_array_equal(buffer.is_terminal[:8, 0], [0, 0, 1, 0, 0, 0, 0, 0])
+    assert not buffer.dones[:, 1].any() and not buffer.timeouts.any(axis=0)[1]
+    assert not make_buffer(handle_timeout_termination=False).timeouts.any()  # before any add(), too
+
+
+def test_a_buffer_pickled_without_dones_gets_them_from_its_episode_starts():
+    buffer = make_buffer(buffer_size=8)
+    run_episodes(buffer, [3, 2, 2])  # 10 entries in a ring of 8: the newest episode closed
+    buffer.add([[300]], [[301]], [[0.0]], [0.0], [False], [{}])  # then one left open
+    state = buffer.__getstate__()
+    del state["dones"]
+    old = SequenceReplayBuffer.__new__(SequenceReplayBuffer)
+    old.__setstate__(state)
+    np.testing.assert_array_equal(old.dones, buffer.dones)
+    buffer.add([[301]], [[302]], [[0.0]], [0.0], [True], [{}])
+    state = buffer.__getstate__()
+    del state["dones"]
+    old.__setstate__(state)
+    np.testing.assert_array_equal(old.dones, buffer.dones)
+
+
 def test_samples_have_sequence_shapes_and_dtypes():
     image_space = spaces.Box(0, 255, (3, 8, 8), np.uint8)
     buffer = SequenceReplayBuffer(100, image_space, ACTION_SPACE, "cpu", 2, sequence_length=5)
