@@ -23,7 +23,14 @@ from sb3_dbd import memory
 from sb3_dbd.auxiliary import check_auxiliary_losses
 from sb3_dbd.bisimulation import BISIM_LATENTS, BISIM_PAIRINGS, bisimulation_term
 from sb3_dbd.buffers import SequenceReplayBuffer, terminations
-from sb3_dbd.checks import check_finite_losses, check_ranges
+from sb3_dbd.checks import (
+    CheckedKeywords,
+    check_finite_losses,
+    check_policy_kwargs,
+    check_ranges,
+    check_update_memory,
+    undone_unless_finite,
+)
 from sb3_dbd.losses import kl_loss, lambda_return, return_range, symexp, symlog
 from sb3_dbd.persistence import CrashSafeSaving
 from sb3_dbd.policies import Actor, CnnPolicy, DBDPolicy, MlpPolicy, MultiInputPolicy
@@ -62,7 +69,7 @@ def gradient_norm(module: nn.Module) -> th.Tensor:
     return th.linalg.vector_norm(th.stack(norms)) if norms else th.zeros(())
 
 
-class DBD(CrashSafeSaving, OffPolicyAlgorithm):
+class DBD(CheckedKeywords, CrashSafeSaving, OffPolicyAlgorithm):
     """
     Deep Bisimulation Dreaming: a Dreamer-v1 agent whose world model has no observation decoder; its stochastic
     latents are instead regularised so that their L1 distances match a bisimulation metric (eq. 3 of the DBD
@@ -155,6 +162,7 @@ class DBD(CrashSafeSaving, OffPolicyAlgorithm):
     actor: Actor
     critic: nn.Module
     _tb_log_name: ClassVar[str] = "DBD"
+    saved_state_dicts: ClassVar[tuple[str, ...]] = ("policy", "world_model.optimizer", "actor.optimizer", "critic.optimizer")
 
     def __init__(
         self,
@@ -286,6 +294,8 @@ class DBD(CrashSafeSaving, OffPolicyAlgorithm):
             raise ValueError("Set reconstruction_coef > 0 instead of policy_kwargs['use_decoder'] to build the decoder")
         if "auxiliary_losses" in self.policy_kwargs:
             raise ValueError("Set auxiliary_losses on the algorithm, not in policy_kwargs")
+        check_policy_kwargs(self.policy_class, self.policy_kwargs)
+        check_update_memory(self)
 
     def _check_observations(self) -> None:
         if isinstance(self.observation_space, spaces.Dict):
@@ -547,9 +557,15 @@ class DBD(CrashSafeSaving, OffPolicyAlgorithm):
         return metrics
 
     def _gradient_step(self, batch: SequenceReplayBufferSamples) -> dict[str, th.Tensor]:
-        """One update: :meth:`_world_model_step` on ``batch``, then :meth:`_behavior_step` from its posterior."""
-        metrics, posterior = self._world_model_step(batch)
-        return {**metrics, **self._behavior_step(posterior)}
+        """
+        One update: :meth:`_world_model_step` on ``batch``, then :meth:`_behavior_step` from its posterior. If either
+        raises (a non-finite loss) or the update leaves a parameter non-finite, every parameter and optimizer state is
+        put back as it was before the update (:func:`sb3_dbd.checks.undone_unless_finite`).
+        """
+        optimizers = [self.world_model.optimizer, self.actor.optimizer, self.critic.optimizer]
+        with undone_unless_finite(self.policy, optimizers, self._n_updates + 1):
+            metrics, posterior = self._world_model_step(batch)
+            return {**metrics, **self._behavior_step(posterior)}
 
     def train(self, gradient_steps: int, batch_size: int = 50) -> None:
         """
@@ -705,4 +721,4 @@ class DBD(CrashSafeSaving, OffPolicyAlgorithm):
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
-        return ["policy", "world_model.optimizer", "actor.optimizer", "critic.optimizer"], []
+        return list(self.saved_state_dicts), []

@@ -10,14 +10,18 @@ import pathlib
 import pickle
 import re
 import zipfile
-from collections.abc import Iterator
-from typing import BinaryIO
+from collections.abc import Iterator, Sequence
+from typing import BinaryIO, ClassVar
+
+from stable_baselines3.common.utils import get_device
 
 from sb3_dbd.buffers import SequenceReplayBuffer
 
 __all__ = [
     "CrashSafeSaving",
     "atomic_write",
+    "check_device",
+    "check_model_members",
     "check_policy_module",
     "remove_stale_temporaries",
     "remove_stale_temporaries_in",
@@ -141,6 +145,13 @@ def _fsync_folder(folder: pathlib.Path) -> None:
         os.close(descriptor)
 
 
+def _model_file(path: str | pathlib.Path | io.BufferedIOBase) -> str | pathlib.Path | io.BufferedIOBase:
+    """``path``, or ``path`` + ``.zip`` where only that exists (as SB3's ``load`` finds it)."""
+    if isinstance(path, str | pathlib.Path) and not os.path.exists(path) and os.path.exists(f"{path}.zip"):
+        return f"{path}.zip"
+    return path
+
+
 def saved_policy_module(path: str | pathlib.Path | io.BufferedIOBase) -> str | None:
     """
     The module of the policy class recorded in an SB3 model zip (e.g. ``"stable_baselines3.sac.policies"``).
@@ -148,8 +159,7 @@ def saved_policy_module(path: str | pathlib.Path | io.BufferedIOBase) -> str | N
     :param path: The zip (a path, with or without ``.zip``, or an open binary file, rewound afterwards).
     :return: The module, or ``None`` if the file is not a readable SB3 zip (SB3's ``load`` then says why).
     """
-    if isinstance(path, str | pathlib.Path) and not os.path.exists(path) and os.path.exists(f"{path}.zip"):
-        path = f"{path}.zip"
+    path = _model_file(path)
     position = path.tell() if isinstance(path, io.IOBase) and path.seekable() else None
     try:
         with zipfile.ZipFile(path) as archive:
@@ -184,12 +194,59 @@ def check_policy_module(path: str | pathlib.Path | io.BufferedIOBase, package: s
     )
 
 
+def check_model_members(path: str | pathlib.Path | io.BufferedIOBase, state_dicts: Sequence[str], algo_name: str) -> None:
+    """
+    Raise if the model zip at ``path`` lacks a member its algorithm saves, or its ``data`` member (the saved
+    attributes, JSON) does not parse; a file that is not a zip is left to SB3's ``load``, whose error is caught.
+
+    :param path: The zip (a path, with or without ``.zip``, or an open binary file, rewound afterwards).
+    :param state_dicts: The state dicts the algorithm saves, one ``<name>.pth`` member each (``"actor.optimizer"``).
+    :param algo_name: Name of the class loading it, for the message.
+    :raises ValueError: Naming the file and the missing or unreadable member.
+    """
+    path = _model_file(path)
+    position = path.tell() if isinstance(path, io.IOBase) and path.seekable() else None
+    try:
+        with zipfile.ZipFile(path) as archive:
+            names = set(archive.namelist())
+            data = archive.read("data") if "data" in names else None
+    except (OSError, zipfile.BadZipFile, EOFError):
+        return
+    finally:
+        if position is not None:
+            path.seek(position)  # type: ignore[union-attr]
+    cause = f"Could not load a {algo_name} model from {path}"
+    missing = [f"{name}.pth" for name in state_dicts if f"{name}.pth" not in names]
+    if data is None or missing:
+        members = ", ".join(["data"] * (data is None) + missing)
+        raise ValueError(f"{cause}: the zip lacks {members}, which {algo_name} saves: the file is incomplete")
+    try:
+        json.loads(data)
+    except (UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise ValueError(f"{cause}: its data member (the saved attributes, JSON) is truncated or corrupt ({error})") from error
+
+
+def check_device(device: object) -> None:
+    """
+    :raises ValueError: Naming ``device`` if torch cannot parse it (``"gpu"``), with the strings it takes.
+    """
+    try:
+        get_device(device)  # type: ignore[arg-type]
+    except (RuntimeError, TypeError, ValueError) as error:
+        raise ValueError(
+            f"device={device!r} is not a torch device: use 'auto', 'cpu', 'cuda', 'cuda:<index>' or 'mps' ({error})"
+        ) from error
+
+
 class CrashSafeSaving:
     """
     The saving and loading of :class:`~sb3_dbd.DBD`, on top of SB3's (the class comes before ``OffPolicyAlgorithm``
     in its bases): files are written atomically and streamed, and every file that cannot be loaded into the model
     raises a ``ValueError`` that says why.
     """
+
+    #: The state dicts a saved model holds, one ``<name>.pth`` member of its zip each (``_get_torch_save_params``).
+    saved_state_dicts: ClassVar[tuple[str, ...]] = ()
 
     def save(self, path: str | pathlib.Path | io.BufferedIOBase, exclude=None, include=None) -> None:
         """
@@ -245,10 +302,13 @@ class CrashSafeSaving:
         cls, path, env=None, device="auto", custom_objects=None, print_system_info=False, force_reset=True, **kwargs
     ):  # type: ignore[override]
         """
-        SB3's ``load``; a corrupt or truncated file, or the file of another algorithm's model (e.g. ``SAC``), raises
-        a ``ValueError`` naming it.
+        SB3's ``load``; a device string torch does not know, a corrupt or truncated file, a zip without one of the
+        members the model saves, or the file of another algorithm's model (e.g. ``SAC``) raises a ``ValueError``
+        naming it.
         """
+        check_device(device)
         check_policy_module(path, "sb3_dbd", cls.__name__)
+        check_model_members(path, cls.saved_state_dicts, cls.__name__)
         try:
             return super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
         except (zipfile.BadZipFile, EOFError, KeyError, pickle.UnpicklingError, RuntimeError, AssertionError) as error:

@@ -15,8 +15,9 @@ from torch.distributions import Normal
 from torch.nn import functional as F
 
 from sb3_dbd.auxiliary import AUXILIARY_LOSSES, HeadDims, build_auxiliary_losses
+from sb3_dbd.checks import is_finite_number, is_integer, require
 from sb3_dbd.losses import tanh_gaussian_log_prob
-from sb3_dbd.torch_layers import ConvDecoder, ConvEncoder, MlpDecoder, MlpEncoder, build_mlp
+from sb3_dbd.torch_layers import ConvDecoder, ConvEncoder, MlpDecoder, MlpEncoder, activation_class, build_mlp
 from sb3_dbd.type_aliases import LatentState
 from sb3_dbd.world_model import RSSM, WorldModel
 
@@ -101,7 +102,8 @@ class DBDPolicy(BasePolicy):
         dict with keys ``pi`` (actor) / ``qf`` or ``vf`` (critic) / ``reward`` / ``continuation`` / the name of an
         auxiliary loss (its head); ``None`` uses Dreamer v1's depths (reward 2, value 3, actor 4, continuation 3
         layers of ``hidden_size``; auxiliary heads 2).
-    :param activation_fn: Activation of the MLPs (Dreamer v1: ELU).
+    :param activation_fn: Activation of the MLPs (Dreamer v1: ELU): a ``torch.nn`` class or its name (``"elu"``,
+        ``"relu"``, ``"tanh"``, ``"silu"``, ...: :data:`sb3_dbd.torch_layers.ACTIVATIONS`).
     :param deter_size: Width of the deterministic state ``h`` (200).
     :param stoch_size: Width of the stochastic state ``s`` (30).
     :param rssm_hidden_size: Hidden width of the RSSM (200).
@@ -155,6 +157,21 @@ class DBDPolicy(BasePolicy):
             raise ValueError(f"DBD policies need a Box action space, got {action_space}")
         if isinstance(observation_space, spaces.Dict):
             raise ValueError("DBD policies do not support Dict observations; wrap the env in gymnasium's FlattenObservation")
+        activation_fn = activation_class(activation_fn)
+        _check_sizes(
+            deter_size=deter_size,
+            stoch_size=stoch_size,
+            rssm_hidden_size=rssm_hidden_size,
+            hidden_size=hidden_size,
+            cnn_depth=cnn_depth,
+        )
+        require(
+            is_finite_number(rssm_min_std) and rssm_min_std > 0,
+            "policy_kwargs['rssm_min_std']",
+            rssm_min_std,
+            "a finite number > 0 (the floor of the RSSM's standard deviations)",
+        )
+        _check_net_arch(net_arch)
         super().__init__(
             observation_space,
             action_space,
@@ -389,12 +406,40 @@ class DBDPolicy(BasePolicy):
         return actions_np, state
 
 
+#: What each size of :class:`DBDPolicy` is, for the messages.
+SIZES = {
+    "deter_size": "the width of the deterministic state h",
+    "stoch_size": "the width of the stochastic state s",
+    "rssm_hidden_size": "the hidden width of the RSSM",
+    "hidden_size": "the width of the reward, value and actor MLPs",
+    "cnn_depth": "the channels of the first convolution",
+}
+
+
+def _check_sizes(**sizes: Any) -> None:
+    """Each size an integer >= 1, else a ``ValueError`` naming it, what it is and the value given."""
+    for name, value in sizes.items():
+        require(is_integer(value) and value >= 1, f"policy_kwargs['{name}']", value, f"an integer >= 1 ({SIZES[name]})")
+
+
+def _check_net_arch(net_arch: Any) -> None:
+    """``None``, a list of widths, or a dict of such lists; each width an integer >= 1."""
+    lists = net_arch.items() if isinstance(net_arch, dict) else [(None, net_arch)] if net_arch is not None else []
+    for key, widths in lists:
+        name = "policy_kwargs['net_arch']" + (f"['{key}']" if key is not None else "")
+        valid = isinstance(widths, list | tuple) and all(is_integer(width) and width >= 1 for width in widths)
+        require(valid, name, widths, "a list of layer widths, each an integer >= 1 (e.g. [400, 400])")
+
+
 class CnnPolicy(DBDPolicy):
     """:class:`DBDPolicy` for image observations (Dreamer-v1 :class:`ConvEncoder`)."""
 
     def __init__(self, observation_space: spaces.Space, *args, **kwargs):
         if not is_image_space(observation_space, check_channels=False):
-            raise ValueError(f"CnnPolicy needs image observations (uint8 Box of shape (C, H, W)), got {observation_space}")
+            raise ValueError(
+                f"CnnPolicy needs image observations (a uint8 Box of shape (C, H, W)), got {observation_space}: "
+                'for vector observations use MlpPolicy, e.g. DBD("MlpPolicy", env)'
+            )
         kwargs.setdefault("features_extractor_class", ConvEncoder)
         super().__init__(observation_space, *args, **kwargs)
 

@@ -10,10 +10,45 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 from torch.nn import functional as F
 
-__all__ = ["ConvDecoder", "ConvEncoder", "MlpDecoder", "MlpEncoder", "build_mlp"]
+__all__ = ["ACTIVATIONS", "ConvDecoder", "ConvEncoder", "MlpDecoder", "MlpEncoder", "activation_class", "build_mlp"]
+
+#: Activation classes by name (lower case, no underscores), for an ``activation_fn`` given as text (YAML, CLI).
+ACTIVATIONS: dict[str, type[nn.Module]] = {
+    **{
+        cls.__name__.lower(): cls
+        for cls in (
+            nn.ELU, nn.ReLU, nn.LeakyReLU, nn.Tanh, nn.SiLU, nn.GELU, nn.SELU, nn.CELU, nn.Mish, nn.Sigmoid,
+            nn.Softplus, nn.Softsign, nn.Hardtanh, nn.Hardswish, nn.ReLU6,
+        )
+    },
+    "swish": nn.SiLU,
+}  # fmt: skip
 
 # Activations whose backward pass needs only their output, so they may overwrite their input.
 _IN_PLACE_SAFE = (nn.ReLU, nn.ELU)
+
+
+def activation_class(activation: type[nn.Module] | str) -> type[nn.Module]:
+    """
+    The activation class ``activation`` names: a ``torch.nn`` class as it is, or a name of :data:`ACTIVATIONS`
+    (any case, with or without underscores or an ``nn.`` prefix: ``"elu"``, ``"leaky_relu"``, ``"nn.SiLU"``).
+
+    :raises ValueError: For an unknown name, or anything else than a ``torch.nn.Module`` class.
+    """
+    names = ", ".join(ACTIVATIONS)
+    if isinstance(activation, str):
+        key = activation.strip().lower().removeprefix("torch.").removeprefix("nn.").replace("_", "")
+        if key in ACTIVATIONS:
+            return ACTIVATIONS[key]
+        raise ValueError(
+            f"activation_fn={activation!r} is not an activation: use one of {names}, or a torch.nn class such as nn.ELU"
+        )
+    if isinstance(activation, type) and issubclass(activation, nn.Module):
+        return activation
+    hint = f" (the class, not an instance: nn.{type(activation).__name__})" if isinstance(activation, nn.Module) else ""
+    raise ValueError(
+        f"activation_fn must be a torch.nn class such as nn.ELU{hint}, or one of the names {names}; got {activation!r}"
+    )
 
 
 def in_place(activation_fn: type[nn.Module]) -> nn.Module:

@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import difflib
 import inspect
 import json
 import os
@@ -65,6 +64,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_dbd import hyperparams_opt
 from sb3_dbd.callbacks import CheckpointWithBufferCallback, HeldOutEvalCallback, ProgressCSVCallback, checkpoint_buffer_path
+from sb3_dbd.checks import keyword_parameters, unknown_key
 from sb3_dbd.dbd import DBD
 from sb3_dbd.dreamer import Dreamer
 from sb3_dbd.persistence import remove_stale_temporaries_in
@@ -77,7 +77,7 @@ from sb3_dbd.trained_env import (
     env_action_repeat,
     read_trained_env,
 )
-from sb3_dbd.zoo_keys import ZOO_KEYS
+from sb3_dbd.zoo_keys import ZOO_KEYS, yaml_numbers
 
 __all__ = [
     "ALGOS",
@@ -138,16 +138,7 @@ def register() -> None:
 
 def constructor_parameters(algo_class: type) -> set[str]:
     """Keyword arguments accepted by ``algo_class(...)``, following ``**kwargs`` up the class hierarchy."""
-    names: set[str] = set()
-    for cls in algo_class.__mro__:
-        init = cls.__dict__.get("__init__")
-        if init is None:
-            continue
-        parameters = inspect.signature(init).parameters.values()
-        names.update(p.name for p in parameters if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY))
-        if not any(p.kind == p.VAR_KEYWORD for p in parameters):
-            break
-    return names - {"self", "env", "_init_setup_model"}
+    return set(keyword_parameters(algo_class)) - {"env", "_init_setup_model"}
 
 
 def check_hyperparameters(algo_class: type, hyperparams: dict[str, Any], where: str) -> None:
@@ -169,7 +160,7 @@ def check_hyperparameters(algo_class: type, hyperparams: dict[str, Any], where: 
         elif key in NOISE_KEYS:
             problems.append(f"'{key}' is not supported by {algo_class.__name__} (use exploration_noise)")
         else:
-            problems.append(_unknown_key(key, [*valid, *ZOO_KEYS]))
+            problems.append(unknown_key(key, [*valid, *ZOO_KEYS]))
     if problems:
         raise ZooConfigError(
             f"Invalid hyperparameters for {algo_class.__name__} in {where}: {'; '.join(problems)}.\n"
@@ -177,16 +168,11 @@ def check_hyperparameters(algo_class: type, hyperparams: dict[str, Any], where: 
         )
 
 
-def _unknown_key(key: str, valid: Sequence[str]) -> str:
-    close = difflib.get_close_matches(key, valid, n=1)
-    return f"unknown key '{key}'" + (f" (did you mean '{close[0]}'?)" if close else "")
-
-
 def _check_keys(given: dict[str, Any], valid: set[str], what: str) -> None:
     """:raises ZooConfigError: Naming ``what``, each key of ``given`` not in ``valid`` with a close match, and ``valid``."""
     unknown = sorted(set(given) - valid)
     if unknown:
-        problems = "; ".join(_unknown_key(key, sorted(valid)) for key in unknown)
+        problems = "; ".join(unknown_key(key, sorted(valid)) for key in unknown)
         raise ZooConfigError(f"Invalid {what}: {problems}.\nValid keys: {', '.join(sorted(valid))}.")
 
 
@@ -340,6 +326,7 @@ class ExperimentManager(zoo_exp_manager.ExperimentManager):
         return params
 
     def _preprocess_hyperparams(self, hyperparams: dict[str, Any]):
+        hyperparams = yaml_numbers(hyperparams)  # YAML 1.1 reads 1e-3 as a string
         block_sets_env_kwargs = "env_kwargs" in hyperparams
         check_callback_kwargs(hyperparams.get("callback"), self._where())
         hyperparams, env_wrapper, callbacks, vec_env_wrapper = super()._preprocess_hyperparams(hyperparams)
