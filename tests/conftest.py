@@ -1,6 +1,14 @@
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+# One torch thread in the test process and in the processes it starts (set before torch is imported, which reads it):
+# tests are small, and two threads on two shared cores ran many times slower (docs/benchmarks.md, "Training under
+# load"). Set OMP_NUM_THREADS to run them with more.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import torch  # after the environment it reads
+
+torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
 
 #: Tiny networks so every test runs in seconds on a CPU.
 TINY_POLICY_KWARGS = dict(deter_size=16, stoch_size=4, rssm_hidden_size=16, hidden_size=16, cnn_depth=4)

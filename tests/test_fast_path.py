@@ -7,8 +7,10 @@ parameters; ``scripts/benchmark_train.py --baseline naive`` times it against a s
 import copy
 import subprocess
 import sys
+from contextlib import contextmanager
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch as th
 from stable_baselines3.common.envs import FakeImageEnv
@@ -28,7 +30,9 @@ ALGO_KWARGS = dict(TINY_ALGO_KWARGS, max_grad_norm=1e9, policy_kwargs=dict(TINY_
 
 
 def image_env():
-    return FakeImageEnv(screen_height=64, screen_width=64, n_channels=3, discrete=False)
+    env = FakeImageEnv(screen_height=64, screen_width=64, n_channels=3, discrete=False)
+    env.observation_space.seed(0)  # its images: the same in every run
+    return env
 
 
 @pytest.fixture(scope="module")
@@ -55,12 +59,70 @@ def update(model, batch, seed=3):
     return {name: value.item() for name, value in model._gradient_step(batch).items()}
 
 
-def assert_same_update(expected_model, actual_model, batch, loss_rtol, param_atol):
+def sample(model, batch_size=4, seed=0):
+    """Windows of ``model``'s buffer drawn with their own seed (not the test order's state of NumPy's generator)."""
+    state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        return model.replay_buffer.sample(batch_size)
+    finally:
+        np.random.set_state(state)
+
+
+@contextmanager
+def one_thread():
+    """One torch thread, so that every sum of a kernel adds its terms in the same order from run to run."""
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
+    try:
+        yield
+    finally:
+        th.set_num_threads(threads)
+
+
+def assert_same_gradient(name, expected, actual, rtol):
+    """``actual`` equals ``expected`` (a parameter's gradient, or both None) up to ``rtol`` of its largest element."""
+    assert (actual is None) == (expected is None), name
+    if expected is None:
+        return
+    scale = expected.abs().max().item()
+    difference = (actual - expected).abs().max().item()
+    share = difference / scale if scale > 0 else float("inf") if difference > 0 else 0.0
+    assert difference <= rtol * scale, (
+        f"{name}: the gradients differ by up to {difference:.3g}, {share:.3g} of its largest gradient ({scale:.3g}); "
+        f"allowed: {rtol:g} of it"
+    )
+
+
+def assert_same_weights(name, starts, expected, actual, rtol):
+    """
+    ``actual`` equals ``expected`` (float32 weights after steps from ``starts`` whose gradients agree up to ``rtol``)
+    up to ``rtol`` of the largest step, plus one float32 step (steps that differ in their last bits can round the new
+    weight to the neighbouring float32: 1.5e-8 apart at 0.2), plus how far apart they started.
+    """
+    expected, actual = expected.detach(), actual.detach()
+    spacing = th.nextafter(expected.abs(), th.tensor(float("inf"))) - expected.abs()
+    largest_step = (expected - starts[0]).abs().max().item()
+    difference = (actual - expected).abs()
+    assert (difference <= spacing + rtol * largest_step + (starts[1] - starts[0]).abs()).all(), (
+        f"{name}: the weights differ by up to {difference.max().item():.3g}, {(difference / spacing).max().item():.3g} "
+        f"float32 steps; allowed: one float32 step plus {rtol:g} of the largest step ({largest_step:.3g})"
+    )
+
+
+def assert_same_update(expected_model, actual_model, batch, loss_rtol, gradient_rtol):
+    """
+    The losses agree up to ``loss_rtol``, the gradients of the update up to ``gradient_rtol`` of each parameter's
+    largest one, and so the weights after it (plain SGD: each step is the gradient times the learning rate).
+    """
+    starts = [[p.detach().clone() for p in model.policy.parameters()] for model in (expected_model, actual_model)]
     expected, actual = update(expected_model, batch), update(actual_model, batch)
     for name in LOSSES:
         assert actual[name] == pytest.approx(expected[name], rel=loss_rtol), name
-    for (name, a), b in zip(expected_model.policy.named_parameters(), actual_model.policy.parameters(), strict=True):
-        th.testing.assert_close(b, a, rtol=0, atol=param_atol, msg=name)
+    named = expected_model.policy.named_parameters()
+    for (name, a), b, *start in zip(named, actual_model.policy.parameters(), *starts, strict=True):
+        assert_same_gradient(name, a.grad, b.grad, gradient_rtol)
+        assert_same_weights(name, start, a, b, gradient_rtol)
 
 
 def test_channels_last_is_the_default_and_gives_the_contiguous_update(trained):
@@ -68,7 +130,12 @@ def test_channels_last_is_the_default_and_gives_the_contiguous_update(trained):
     assert default.channels_last and default.world_model.image_memory_format == th.channels_last
     assert default.world_model.encoder.cnn[0].weight.is_contiguous(memory_format=th.channels_last)
     assert not contiguous.world_model.encoder.cnn[0].weight.is_contiguous(memory_format=th.channels_last)
-    assert_same_update(contiguous, default, trained.replay_buffer.sample(4), loss_rtol=1e-5, param_atol=1e-8)
+    # The two layouts run the convolutions as different kernels, whose float32 sums add their terms in another order:
+    # the gradients may differ by rounding, which the recurrent steps carry on. Measured on one thread, on eight sets of
+    # images: up to 3.4e-6 of a parameter's largest gradient, and weights equal or one float32 apart. With the fixed
+    # images and one thread the comparison gives the same result in every run; 1e-4 leaves a margin of 30.
+    with one_thread():
+        assert_same_update(contiguous, default, sample(trained), loss_rtol=1e-5, gradient_rtol=1e-4)
 
 
 def behaviour_by_hand(policy, posterior, horizon, gamma, td_lambda):
@@ -137,10 +204,12 @@ def test_compiled_update_gives_the_eager_update(trained):
     compile_update(compiled, backend="aot_eager")  # dynamo and AOTAutograd graphs, run by the eager kernels
     assert compiled.world_model.compiled_update_mode == "default"
     assert compiled.policy.state_dict().keys() == eager.policy.state_dict().keys()
-    batch = trained.replay_buffer.sample(4)
-    # The decomposed kernels (e.g. ELU as exp(x) - 1) round differently from the fused eager ones.
-    assert_same_update(eager, compiled, batch, loss_rtol=1e-4, param_atol=1e-8)
-    assert_same_update(eager, compiled, batch, loss_rtol=1e-4, param_atol=1e-8)  # the second update replays the graphs
+    batch = sample(trained)
+    # The decomposed kernels (e.g. ELU as exp(x) - 1) round differently from the fused eager ones: measured up to
+    # 2.5e-6 of a parameter's largest gradient.
+    with one_thread():
+        assert_same_update(eager, compiled, batch, loss_rtol=1e-4, gradient_rtol=1e-4)
+        assert_same_update(eager, compiled, batch, loss_rtol=1e-4, gradient_rtol=1e-4)  # the second replays the graphs
 
 
 def test_compile_update_rejects_cuda_graphs_off_a_gpu_and_a_second_compile(trained):
