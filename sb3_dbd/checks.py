@@ -46,6 +46,10 @@ POLICY_ARGUMENTS = ("self", "observation_space", "action_space", "lr_schedule")
 ALGORITHM_POLICY_ARGUMENTS = ("actor_learning_rate", "critic_learning_rate", "auxiliary_losses")
 
 
+#: The most updates per round for each entry the replay buffer can hold (``gradient_steps <= 1000 * buffer_size``).
+MAX_UPDATES_PER_ENTRY = 1000
+
+
 @functools.cache
 def keyword_parameters(cls: type) -> dict[str, inspect.Parameter]:
     """
@@ -147,15 +151,17 @@ def check_ranges(algo: OffPolicyAlgorithm) -> None:
         value = getattr(algo, name)
         require(is_integer(value) and value >= minimum, name, value, f"an integer >= {minimum}")
     size = algo.buffer_size
-    # A larger batch only repeats windows; a round of more updates than the buffer holds entries never ends in practice.
+    # A larger batch only repeats windows; a round of more than MAX_UPDATES_PER_ENTRY updates per entry the buffer can
+    # hold is a typo, not a schedule (and a round that never ends).
     batch = algo.batch_size
     require(batch <= size, "batch_size", batch, f"at most buffer_size={size} (windows are drawn from its entries)")
-    steps = algo.gradient_steps
+    steps, most = algo.gradient_steps, MAX_UPDATES_PER_ENTRY * size
     require(
-        is_integer(steps) and (1 <= steps <= size or steps == -1),
+        is_integer(steps) and (1 <= steps <= most or steps == -1),
         "gradient_steps",
         steps,
-        f"an integer in [1, buffer_size={size}] (updates per round, at most one per entry the buffer holds), or -1",
+        f"an integer in [1, {most}] (updates per round, at most {MAX_UPDATES_PER_ENTRY} per entry of "
+        f"buffer_size={size}), or -1",
     )
     require(
         is_integer(algo._stats_window_size) and algo._stats_window_size >= 1,

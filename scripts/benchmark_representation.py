@@ -26,10 +26,13 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import contextlib
+import fcntl
 import json
 import pathlib
 import sys
 import time
+from collections.abc import Iterator
 from typing import Any
 
 import matplotlib
@@ -441,15 +444,27 @@ def main(argv: list[str] | None = None) -> None:
             name: {key: summarise([run[key] for run in runs]) for key in runs[0]} for name, runs in per_model.items()
         }
     config = _config(args, argv)
-    results, runs, provenance = merge_results(args.out / "results.json", results, config, fresh=args.fresh)
-    for env_id in args.env:
-        plot_metrics(args.out / f"{env_id}-metrics.png", env_id, results[env_id])
-        merged = save_scatters(args.out / f"{env_id}-scatter.npz", scatters, fresh=args.fresh)
-        plot_scatter(args.out / f"{env_id}-scatter.png", env_id, merged)
-    output = {"config": config, "runs": runs, "provenance": provenance, "results": results}
-    (args.out / "results.json").write_text(json.dumps(output, indent=2))
-    write_readme(args.out / "README.md", results, config, runs, provenance)
+    with exclusive(args.out / ".results.lock"):  # runs of other envs into the same OUT may end at the same time
+        results, runs, provenance = merge_results(args.out / "results.json", results, config, fresh=args.fresh)
+        for env_id in args.env:
+            plot_metrics(args.out / f"{env_id}-metrics.png", env_id, results[env_id])
+            merged = save_scatters(args.out / f"{env_id}-scatter.npz", scatters, fresh=args.fresh)
+            plot_scatter(args.out / f"{env_id}-scatter.png", env_id, merged)
+        output = {"config": config, "runs": runs, "provenance": provenance, "results": results}
+        (args.out / "results.json").write_text(json.dumps(output, indent=2))
+        write_readme(args.out / "README.md", results, config, runs, provenance)
     print(f"Wrote {args.out / 'results.json'} and {args.out / 'README.md'}")
+
+
+@contextlib.contextmanager
+def exclusive(path: pathlib.Path) -> Iterator[None]:
+    """Hold an exclusive lock on ``path`` (created if missing) for the block: one process at a time merges and writes."""
+    with open(path, "a") as file:
+        fcntl.flock(file, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(file, fcntl.LOCK_UN)
 
 
 #: Settings that must agree for the results of two runs to sit in one table.

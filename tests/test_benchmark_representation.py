@@ -162,3 +162,18 @@ def test_a_row_from_a_run_before_a_metric_existed_shows_a_dash(bench, tmp_path):
     assert "–" not in rows["| dbd"]
     bench.plot_metrics(tmp_path / "metrics.png", ENV, results[ENV])
     assert (tmp_path / "metrics.png").read_bytes()[:8] == PNG_MAGIC
+
+
+def test_merging_runs_hold_an_exclusive_lock(bench, tmp_path):
+    import subprocess
+    import sys
+
+    lock = tmp_path / ".results.lock"
+    probe = (
+        "import fcntl, sys\n"
+        "file = open(sys.argv[1], 'a')\n"
+        "try:\n    fcntl.flock(file, fcntl.LOCK_EX | fcntl.LOCK_NB)\nexcept BlockingIOError:\n    sys.exit(3)\n"
+    )
+    with bench.exclusive(lock):
+        assert subprocess.run([sys.executable, "-c", probe, str(lock)]).returncode == 3  # another process must wait
+    assert subprocess.run([sys.executable, "-c", probe, str(lock)]).returncode == 0
