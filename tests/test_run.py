@@ -257,7 +257,11 @@ def test_unsupported_spaces_raise_clear_errors():
             r"Set auxiliary_losses on the algorithm, not in policy_kwargs",
         ),
         ({"policy_kwargs": {**TINY_POLICY_KWARGS, "use_decoder": True}}, r"Set reconstruction_coef > 0 instead of"),
-        ({"policy_kwargs": {**TINY_POLICY_KWARGS, "rssm_min_std": 0.0}}, r"min_std must be positive .* got 0.0"),
+        (
+            {"policy_kwargs": {**TINY_POLICY_KWARGS, "rssm_min_std": 0.0}},
+            r"policy_kwargs\['rssm_min_std'\] must be a finite number > 0 \(the floor of the RSSM's standard deviations\), "
+            r"got 0.0",
+        ),
         ({"replay_buffer_kwargs": {"sequence_length": 3}}, "sequence_length"),
         ({"tau": 0.0}, "tau"),
         ({"target_update_interval": 0}, "target_update_interval"),
