@@ -117,7 +117,7 @@ def update_steps(model: BaseAlgorithm, gradient_steps: int, show_bar: bool = Fal
     if verbose:
         seconds = time.perf_counter() - start
         rate = gradient_steps / seconds if seconds > 0 else float("inf")
-        print(f"Update phase done: {steps} in {seconds:.1f} s ({rate:.2f} steps/s)")
+        print(f"Update phase done: {steps} in {seconds:.2f} s ({rate:.2f} steps/s)")
 
 
 def _progress() -> Progress:

@@ -55,7 +55,7 @@ def main() -> None:
             raise RuntimeError("DBDPolicy.preprocess changed the values of SB3's preprocess_obs")
         base, fast = compare_ms(baseline, ours, args.repeats, args.rounds)
         name = "channels_last" if channels_last else "contiguous"
-        print(f"{name:<15} {base:>12.1f} {fast:>24.1f} {base / fast:>8.2f}x", flush=True)
+        print(f"{name:<15} {base:>12.3f} {fast:>24.3f} {base / fast:>8.2f}x", flush=True)  # small batches take microseconds
 
 
 if __name__ == "__main__":
