@@ -421,6 +421,7 @@ def main(argv: list[str] | None = None) -> None:
         timing = time_models(args)
         (args.out / "timing.json").write_text(json.dumps({"args": _config(args, argv), **timing}, indent=2))
         return
+    commit = git_commit()  # of the code that runs, before this run's own results change the work tree
     results: dict[str, dict[str, dict]] = {}
     for env_id in args.env:
         env = make_env(env_id, args)
@@ -443,7 +444,7 @@ def main(argv: list[str] | None = None) -> None:
         results[env_id] = {
             name: {key: summarise([run[key] for run in runs]) for key in runs[0]} for name, runs in per_model.items()
         }
-    config = _config(args, argv)
+    config = {**_config(args, argv), "commit": commit}
     with exclusive(args.out / ".results.lock"):  # runs of other envs into the same OUT may end at the same time
         results, runs, provenance = merge_results(args.out / "results.json", results, config, fresh=args.fresh)
         for env_id in args.env:
