@@ -292,8 +292,6 @@ class DBD(CheckedKeywords, CrashSafeSaving, OffPolicyAlgorithm):
         self._check_observations()
         if "use_decoder" in self.policy_kwargs:
             raise ValueError("Set reconstruction_coef > 0 instead of policy_kwargs['use_decoder'] to build the decoder")
-        if "auxiliary_losses" in self.policy_kwargs:
-            raise ValueError("Set auxiliary_losses on the algorithm, not in policy_kwargs")
         check_policy_kwargs(self.policy_class, self.policy_kwargs)
         check_update_memory(self)
 
