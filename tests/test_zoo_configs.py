@@ -4,13 +4,12 @@ import inspect
 import pathlib
 import re
 
-import gymnasium as gym
 import pytest
 import yaml
-from gymnasium.envs.registration import load_env_creator
 
 import sb3_dbd  # noqa: F401  (registers the sb3_dbd/... env ids)
 from sb3_dbd import DBD
+from sb3_dbd.trained_env import env_action_repeat
 
 CONFIGS = sorted((pathlib.Path(__file__).parent.parent / "zoo_configs").glob("*.yml"))
 #: Dreamer v1 (danijar/dreamer define_config): 100 updates every 1,000 frames.
@@ -23,9 +22,9 @@ def env_blocks(path: pathlib.Path) -> dict[str, dict]:
 
 def action_repeat(env_id: str, block: dict) -> int:
     """The block's ``env_kwargs`` action repeat, else the registered env's default."""
-    spec = gym.spec(env_id)
-    default = inspect.signature(load_env_creator(spec.entry_point)).parameters["action_repeat"].default
-    return block.get("env_kwargs", {}).get("action_repeat", spec.kwargs.get("action_repeat", default))
+    repeat = env_action_repeat(env_id, block.get("env_kwargs"))
+    assert repeat is not None, f"{env_id} has no action_repeat"
+    return repeat
 
 
 def updates_per_1000_frames(env_id: str, block: dict) -> float:
