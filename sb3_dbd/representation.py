@@ -290,7 +290,7 @@ def prior_metrics(model: DBD, dataset: PairedDataset, n_windows: int = 512, cont
     How well the prior, which imagination rolls forward, follows the held-out video: :func:`~sb3_dbd.open_loop.open_loop_error`
     on ``n_windows`` windows of the held-out view (``context`` filtered observations, then the prior's samples rolled
     forward under the recorded actions), as ``open_loop_reward_error_<k>`` for ``k`` in :data:`OPEN_LOOP_STEPS`: the
-    reward error over steps ``1 … k`` relative to the reward spread (about 1 or more: no better than the average reward).
+    reward error over steps ``1 … k`` relative to the best constant's, the median reward (1 or more: chance).
     The windows are drawn from the current random states, which are restored afterwards.
 
     :param model: the (fitted or untrained) model

@@ -45,13 +45,12 @@ from matplotlib.figure import Figure
 from benchmark_timing import cpu_description, git_commit, load_average
 
 from sb3_dbd import DBD, Dreamer
-from sb3_dbd.datasets import PairedDataset, collect_paired, parse_env_id
+from sb3_dbd.datasets import TRAINING_VIEWS, PairedDataset, collect_paired, parse_env_id
 from sb3_dbd.representation import (
     bisimulation_scatter,
-    dataset_buffer,
     evaluate_representation,
     fit_world_model,
-    model_images,
+    model_buffer,
 )
 
 #: eq. 3 of the paper as written: the posterior sample, γ = 0.99, reward scale 1, the partner's next state under the
@@ -365,9 +364,7 @@ def time_models(args: argparse.Namespace) -> dict:
     timing["models"] = {}
     env = make_env(env_id, args)
     models = {name: make_model(name, env, args, seed=0) for name in args.models}
-    first = next(iter(models.values()))
-    channels_first = model_images(first, fit.observations["A"][:1]).shape[1] == 3
-    buffer = dataset_buffer(fit, sequence_length=args.sequence_length, device=first.device, channels_first=channels_first)
+    buffer = model_buffer(next(iter(models.values())), fit, TRAINING_VIEWS, args.sequence_length)
     steps: dict[str, list[Clock]] = {name: [] for name in models}
     for round_ in range(args.time_steps + 1):  # the models take turns; round 0 is a warm-up
         for name, model in models.items():
