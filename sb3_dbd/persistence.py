@@ -56,20 +56,13 @@ def remove_stale_temporaries(path: pathlib.Path) -> list[pathlib.Path]:
     :param path: The target of the saves.
     :return: The files removed.
     """
-    removed = []
-    prefix, suffix = f".{path.name}.", ".tmp"
-    for candidate in path.parent.iterdir():  # not glob: the name may hold glob characters
-        name = candidate.name
-        pid = name[len(prefix) : -len(suffix)] if name.startswith(prefix) and name.endswith(suffix) else ""
-        if pid.isdigit() and _remove_if_dead(candidate, int(pid)):
-            removed.append(candidate)
-    return removed
+    return remove_stale_temporaries_in(path.parent, name=path.name)
 
 
 _TEMPORARY = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.tmp$")
 
 
-def remove_stale_temporaries_in(folder: str | pathlib.Path, prefix: str = "") -> list[pathlib.Path]:
+def remove_stale_temporaries_in(folder: str | pathlib.Path, prefix: str = "", name: str | None = None) -> list[pathlib.Path]:
     """
     Remove the temporaries that killed saves left in ``folder``, whatever file they were writing: a step-numbered
     checkpoint is never saved to the same path again, so :func:`remove_stale_temporaries` alone would never see its
@@ -77,6 +70,7 @@ def remove_stale_temporaries_in(folder: str | pathlib.Path, prefix: str = "") ->
 
     :param folder: The folder (nothing happens if it does not exist).
     :param prefix: Only temporaries of files whose name starts with it (e.g. a checkpoint's ``name_prefix``).
+    :param name: Only temporaries of the file of this name (:func:`remove_stale_temporaries`).
     :return: The files removed.
     """
     folder = pathlib.Path(folder)
@@ -86,6 +80,8 @@ def remove_stale_temporaries_in(folder: str | pathlib.Path, prefix: str = "") ->
     for candidate in sorted(folder.iterdir()):
         match = _TEMPORARY.match(candidate.name)
         if match is None or not match["name"].startswith(prefix) or not candidate.is_file():
+            continue
+        if name is not None and match["name"] != name:
             continue
         if _remove_if_dead(candidate, int(match["pid"])):
             removed.append(candidate)
