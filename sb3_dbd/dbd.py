@@ -412,13 +412,21 @@ class DBD(CheckedKeywords, CrashSafeSaving, OffPolicyAlgorithm):
             losses[f"{name}_loss"] = term.loss(batch, posterior, embed, self.world_model)
         return losses, posterior
 
+    def _weighted_world_model_terms(self, losses: dict[str, th.Tensor]) -> dict[str, th.Tensor]:
+        """The terms of the world-model loss, each with its weight, by the name of its loss in ``losses``."""
+        weights = {
+            "reward_loss": self.reward_coef,
+            "kl_loss_clamped": self.kl_coef,
+            "continuation_loss": 1.0,
+            "bisim_loss": self.bisim_coef,
+            "reconstruction_loss": self.reconstruction_coef,
+            **{f"{name}_loss": term.coef for name, term in self.world_model.auxiliary.items()},
+        }
+        return {name: weight * losses[name] for name, weight in weights.items() if name in losses}
+
     def _weighted_world_model_loss(self, losses: dict[str, th.Tensor]) -> th.Tensor:
-        total = self.reward_coef * losses["reward_loss"] + self.kl_coef * losses["kl_loss_clamped"]
-        total = total + losses.get("continuation_loss", 0.0)
-        total = total + self.bisim_coef * losses.get("bisim_loss", 0.0)
-        for name, term in self.world_model.auxiliary.items():
-            total = total + term.coef * losses[f"{name}_loss"]
-        return total + self.reconstruction_coef * losses.get("reconstruction_loss", 0.0)
+        reward, *others = self._weighted_world_model_terms(losses).values()
+        return sum(others, reward)
 
     # ------------------------------------------------------------------ behaviour
     def _behavior_losses(self, posterior: RSSMState) -> dict[str, th.Tensor]:
