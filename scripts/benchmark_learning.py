@@ -38,7 +38,11 @@ the unweighted world-model losses on 8 fresh batches of the replay buffer (``rew
 ``bisim_loss``, ``self_prediction_loss``), and whether the prior trains, as ``DBD.train`` logged them, averaged over
 the ``train()`` calls since the previous evaluation (empty before the first): ``kl_below_floor`` (the fraction of
 updates whose KL sat under ``kl_free_nats``, so that the prior got no gradient) and ``prior_grad_norm`` (the gradient
-norm of the prior network). The trained DBD/Dreamer model is saved next to the curve (``model.zip``).
+norm of the prior network); ``open_loop_reward_error_5`` and ``_15`` (the open-loop reward error over steps 1…k
+divided by the reward spread: 1 or more is chance); and the critic on the deterministic evaluation's real states,
+``critic_value`` against ``return_that_followed`` (the discounted return to the episode's end, over the first half of
+each episode) with their ``value_return_correlation``. The trained DBD/Dreamer model is saved next to the curve
+(``model.zip``).
 
 ``--seeds S [S ...]`` runs every algo with each seed (``--seed S`` is the same option). ``--jobs N`` runs N of the
 (algo, seed) runs at a time, each as a process of this script with one torch thread, niced by 10 (``--nice``), its
@@ -109,6 +113,7 @@ import sb3_dbd  # noqa: F401  (registers the pixel env ids)
 from sb3_dbd import DBD, Dreamer
 from sb3_dbd.metrics import linear_probe_r2
 from sb3_dbd.zoo_keys import ZOO_KEYS
+from sb3_dbd.losses import symexp
 from sb3_dbd.open_loop import open_loop_error, preserved_random_state
 
 # Modules beside this script (scripts/ is on the path when it runs)
@@ -132,6 +137,11 @@ LOSS_COLUMNS = (
 )
 # What DBD.train() logs of the prior (train/<name>), averaged over the train() calls between two evaluations.
 TRAIN_COLUMNS = ("kl_below_floor", "prior_grad_norm")
+# The open-loop reward error over steps 1…k relative to the reward spread (OpenLoopError.relative_reward_error).
+RELATIVE_OPEN_LOOP_STEPS = (5, 15)
+RELATIVE_OPEN_LOOP_COLUMNS = tuple(f"open_loop_reward_error_{k}" for k in RELATIVE_OPEN_LOOP_STEPS)
+# The critic at the evaluation's real states against the discounted return that followed (value_calibration).
+VALUE_COLUMNS = ("critic_value", "return_that_followed", "value_return_correlation")
 # Model-based algos: the class, and the keyword arguments that make the algo what it is (set over every other).
 ALGORITHMS = {"dbd": (DBD, {}), "reward-only": (DBD, {"bisim_coef": 0.0}), "dreamer": (Dreamer, {})}
 ALGOS = (*ALGORITHMS, "sac", *BASELINE_POLICIES)
@@ -257,6 +267,42 @@ def fraction_at_bound(scaled_actions: np.ndarray) -> float:
     return float(np.mean(np.abs(scaled_actions) > 0.99))
 
 
+def value_calibration(values: list[float], rewards: list[float], dones: list[bool], gamma: float) -> dict[str, float]:
+    """
+    The critic's values at the states of evaluation episodes against the discounted return that followed each,
+    ``G_t = Σ_k γ^k r_{t+k}`` to the episode's end, over the first half of every episode (where the truncation at its end
+    weighs at most ``γ^(T/2)``).
+
+    :param values: the critic's value of the model state after each observation, one per step
+    :param rewards: the reward of each step's action
+    :param dones: whether the episode ended with that step
+    :param gamma: the discount
+    :return: ``critic_value`` and ``return_that_followed`` (their means) and ``value_return_correlation`` (Pearson's r;
+        NaN without two distinct values), all NaN without a finished episode
+    """
+    if not (len(values) == len(rewards) == len(dones)):
+        raise ValueError(f"one value, reward and done per step: got {len(values)}, {len(rewards)} and {len(dones)}")
+    kept_values, kept_returns, start = [], [], 0
+    for end in np.flatnonzero(dones):
+        following, returns = 0.0, []
+        for reward in reversed(rewards[start : end + 1]):
+            following = reward + gamma * following
+            returns.append(following)
+        half = (end + 1 - start) // 2
+        kept_values += values[start : start + half]
+        kept_returns += returns[::-1][:half]
+        start = end + 1
+    if not kept_values:
+        return dict.fromkeys(VALUE_COLUMNS, np.nan)
+    value_array, return_array = np.asarray(kept_values), np.asarray(kept_returns)
+    distinct = value_array.std() > 0 and return_array.std() > 0
+    return dict(
+        critic_value=float(value_array.mean()),
+        return_that_followed=float(return_array.mean()),
+        value_return_correlation=float(np.corrcoef(value_array, return_array)[0, 1]) if distinct else np.nan,
+    )
+
+
 def probe_scores(latents: list[np.ndarray], states: list[np.ndarray]) -> tuple[float, list[float]]:
     """:return: the linear probe's held-out R² over all state dimensions and for each one (NaN without samples)."""
     if len(latents) < 3:
@@ -311,6 +357,9 @@ class CurveCallback(BaseCallback):
         if self.num_timesteps % self.eval_freq == 0:
             at_bound: list[float] = []
             latents: list[np.ndarray] = []
+            values: list[float] = []
+            rewards: list[float] = []
+            dones: list[bool] = []
             states: list[np.ndarray] = []
             # info["state"] belongs to the observation after the step; the posterior in `states` to the one before.
             state_before: np.ndarray | None = None
@@ -321,6 +370,9 @@ class CurveCallback(BaseCallback):
                 if not (self.probe_latents and locals_["i"] == 0):  # once per step: the posterior after obs
                     return
                 latent = np.concatenate([locals_["states"][0][0], locals_["states"][1][0]])
+                values.append(self._critic_value(locals_["states"]))
+                rewards.append(float(locals_["rewards"][0]))
+                dones.append(bool(locals_["dones"][0]))
                 if self.probe_observations:
                     latents.append(latent)
                     states.append(np.asarray(locals_["observations"][0], dtype=np.float64).ravel())
@@ -343,6 +395,7 @@ class CurveCallback(BaseCallback):
             # The sampling policy too (the one the actor is trained as).
             stochastic_mean, stochastic_std = evaluate_policy(self.model, self.eval_env, self.n_eval_episodes)
             model_errors = {**self._open_loop_errors(), **self._model_losses(), **self._train_means()}
+            model_errors.update(value_calibration(values, rewards, dones, self.model.gamma))
             self.start += time.perf_counter() - now  # the probe and this evaluation are kept out of the wall-clock
             self.rows.append(
                 dict(
@@ -371,6 +424,13 @@ class CurveCallback(BaseCallback):
             )
         return True
 
+    @th.no_grad()
+    def _critic_value(self, state) -> float:
+        """The critic's value of the first env's model state ``(h, s, a_prev)`` as ``predict`` returns it."""
+        deter, stoch = (th.as_tensor(part[:1], device=self.model.device) for part in state[:2])
+        output = self.model.critic(th.cat([stoch, deter], dim=-1)).squeeze(-1).float()
+        return float(symexp(output) if self.model.symlog_values else output)
+
     def _model_losses(self, n_batches: int = 8) -> dict[str, float]:
         if not isinstance(self.model, DBD) or self.num_timesteps <= self.model.learning_starts:
             return dict.fromkeys(LOSS_COLUMNS, np.nan)
@@ -384,8 +444,11 @@ class CurveCallback(BaseCallback):
 
     def _open_loop_errors(self) -> dict[str, float]:
         if not isinstance(self.model, DBD) or self.num_timesteps <= self.model.learning_starts:
-            return dict.fromkeys(OPEN_LOOP_COLUMNS, np.nan)
-        return open_loop_error(self.model, n_windows=256).summary()
+            return dict.fromkeys(OPEN_LOOP_COLUMNS + RELATIVE_OPEN_LOOP_COLUMNS, np.nan)
+        errors = open_loop_error(self.model, n_windows=256)
+        horizon = open_loop_error(self.model, n_windows=256, horizon=max(RELATIVE_OPEN_LOOP_STEPS))
+        relative = {f"open_loop_reward_error_{k}": horizon.relative_reward_error(k) for k in RELATIVE_OPEN_LOOP_STEPS}
+        return {**errors.summary(), **relative}
 
 
 def baseline_policy_rows(eval_env, n_eval_episodes: int, policy: str, seed: int = 0) -> list[dict]:
@@ -421,7 +484,9 @@ def baseline_policy_rows(eval_env, n_eval_episodes: int, policy: str, seed: int 
             stochastic_std=std,
             probe_r2=np.nan,
             probe_r2_per_dim="",
-            **dict.fromkeys(OPEN_LOOP_COLUMNS + LOSS_COLUMNS + TRAIN_COLUMNS, np.nan),
+            **dict.fromkeys(
+                OPEN_LOOP_COLUMNS + RELATIVE_OPEN_LOOP_COLUMNS + LOSS_COLUMNS + TRAIN_COLUMNS + VALUE_COLUMNS, np.nan
+            ),
         )
     ]
 

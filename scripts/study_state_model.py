@@ -8,8 +8,9 @@ Every model of a command is fitted on the same replayed data, a fixed behaviour 
   (:func:`sb3_dbd.open_loop.open_loop_error`);
 - ``probe_r2_posterior``: held-out R² of a ridge probe from the deterministic filter's ``[s, h]`` to the physical state
   (angles as cosine and sine), fitted on the training episodes;
-- ``probe_r2_prior_5`` / ``_15``: the same probe (fitted on posterior states) on the model states the prior reaches
-  after k sampled open-loop steps, scored against the state reached: whether imagination stays where the code says;
+- ``probe_r2_prior_5`` / ``_15``: held-out R² of a ridge probe from the model state the prior reaches after k sampled
+  open-loop steps (from each filtered state, under the recorded actions) to the state the episode reached, fitted on
+  the training episodes' rollouts: how much of the state imagination still knows after k steps;
 - ``prior_kl``: KL(filtered posterior ‖ prior) on the held-out episodes; ``latent_l1_norm`` (posterior means),
   ``posterior_std`` (mean σ), ``latent_signal_to_noise``;
 - ``grad_share_<loss>``: the norm of each weighted world-model loss's gradient over the world model's parameters, as a
@@ -168,6 +169,19 @@ def rollout_starts(is_first: np.ndarray, steps: int) -> np.ndarray:
     return t[starts[t + steps] == starts[t]]
 
 
+def reached_states(model: DBD, data: StateEpisodes, deter: th.Tensor, mean: th.Tensor, steps: int):
+    """
+    The model states the prior reaches after ``steps`` sampled open-loop steps from each filtered state under the
+    recorded actions, ``(M, feature_dim)``, and the probe targets of the states the episodes reached, ``(M, ·)``.
+    """
+    starts = rollout_starts(data.is_first, steps)
+    actions = th.as_tensor(data.actions, device=model.device)
+    plan = th.stack([actions[starts + j] for j in range(1, steps + 1)])  # a_t … a_{t+k-1}, stored with o_{t+1} …
+    reached = model.world_model.rssm.rollout(deter[starts], mean[starts], plan)[-1]
+    targets = state_targets(data.states, data.angle_columns)[starts + steps]
+    return reached.cpu().numpy().astype(np.float64), targets
+
+
 @th.no_grad()
 def metrics(model: DBD, train: StateEpisodes, test: StateEpisodes, test_buffer: SequenceReplayBuffer) -> dict:
     """The study's metrics of ``model`` (see the module docstring)."""
@@ -180,14 +194,12 @@ def metrics(model: DBD, train: StateEpisodes, test: StateEpisodes, test_buffer: 
     train_targets = state_targets(train.states, train.angle_columns)
     targets = state_targets(test.states, test.angle_columns)
     result = {"probe_r2_posterior": probe_r2_transfer(train_features, train_targets, features, targets)}
-    actions = th.as_tensor(test.actions, device=model.device)
     with preserved_random_state(model.device):
         th.manual_seed(0)
         for k in OPEN_LOOP_STEPS:
-            starts = rollout_starts(test.is_first, k)
-            steps = th.stack([actions[starts + j] for j in range(1, k + 1)])  # a_t … a_{t+k-1}, stored with o_{t+1…}
-            reached = rssm.rollout(deter[starts], mean[starts], steps)[-1].cpu().numpy().astype(np.float64)
-            result[f"probe_r2_prior_{k}"] = probe_r2_transfer(train_features, train_targets, reached, targets[starts + k])
+            fitted, fitted_targets = reached_states(model, train, train_deter, train_mean, k)
+            reached, reached_targets = reached_states(model, test, deter, mean, k)
+            result[f"probe_r2_prior_{k}"] = probe_r2_transfer(fitted, fitted_targets, reached, reached_targets)
         errors = open_loop_error(model, 512, 5, max(OPEN_LOOP_STEPS), buffer=test_buffer)
     result.update({f"open_loop_reward_error_{k}": errors.relative_reward_error(k) for k in OPEN_LOOP_STEPS})
     prior_mean, prior_std = rssm.prior(deter)

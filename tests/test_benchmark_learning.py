@@ -272,7 +272,22 @@ def test_tiny_runs_two_at_a_time_write_their_curves_and_the_summary(learning, tm
     prior = pd.read_csv(out / STATE_TASK / "reward-only" / "seed0" / "curve.csv")
     assert np.isnan(prior["kl_below_floor"].iloc[0]) and prior["kl_below_floor"].iloc[-1] == 0.0  # kl_free_nats=0
     assert prior["prior_grad_norm"].iloc[-1] > 0 and np.isfinite(prior["open_loop_reward_error"].iloc[-1])
+    assert np.isnan(prior["open_loop_reward_error_5"].iloc[0]) and np.isfinite(prior["open_loop_reward_error_15"].iloc[-1])
+    assert prior["value_return_correlation"].between(-1, 1).all() and np.isfinite(prior["critic_value"]).all()
     assert pd.read_csv(out / STATE_TASK / "sac" / "seed1" / "curve.csv")["kl_below_floor"].isna().all()
     model = DBD.load(out / STATE_TASK / "reward-only" / "seed1" / "model.zip", device="cpu")
     assert model.bisim_coef == 0.0 and model.observation_space.shape == (5,)
     assert (tmp_path / "curves.png").read_bytes()[:8] == PNG_MAGIC
+
+
+def test_value_calibration_scores_the_first_half_of_each_finished_episode(learning):
+    # gamma 0.5, rewards 1: the returns that followed are 1.875, 1.75, 1.5 and 1; the first half is t = 0, 1.
+    values, rewards, dones = [1.0, 2.0, 3.0, 4.0, 9.0], [1.0] * 5, [False, False, False, True, False]
+    calibration = learning.value_calibration(values, rewards, dones, gamma=0.5)
+    assert calibration == pytest.approx(
+        dict(critic_value=1.5, return_that_followed=1.8125, value_return_correlation=-1.0)
+    )  # the unfinished episode (the last step) is left out
+    assert all(np.isnan(v) for v in learning.value_calibration([1.0], [1.0], [False], 0.9).values())
+    assert np.isnan(learning.value_calibration([1.0, 1.0], [1.0, 0.0], [False, True], 0.9)["value_return_correlation"])
+    with pytest.raises(ValueError, match="one value, reward and done per step: got 2, 1 and 1"):
+        learning.value_calibration([1.0, 2.0], [1.0], [True], 0.9)
