@@ -286,7 +286,10 @@ def main(argv: list[str] | None = None) -> None:
     if args.checkpoints[0] < 1:
         parser.error("--checkpoints and --updates must be >= 1")
     for text in args.variant:
-        parse_variant(text)
+        try:
+            parse_variant(text)
+        except argparse.ArgumentTypeError as error:
+            parser.error(str(error))
     started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     results = study(args)
     summary = {

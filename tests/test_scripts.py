@@ -2,6 +2,7 @@
 at tiny sizes. The others (evaluate, open_loop, plot_learning, probe_*, report, run_grid, benchmark_learning) are
 tested in their own files."""
 
+import json
 import os
 import re
 import subprocess
@@ -189,3 +190,29 @@ def test_gpu_checks_stops_before_any_benchmark_without_cuda(tmp_path):
     assert result.returncode != 0
     assert "needs a CUDA device, and torch.cuda.is_available() is False" in result.stdout + result.stderr
     assert sorted(p.name for p in (tmp_path / "gpu").iterdir()) == ["device.txt"]
+
+
+def test_study_state_model_scores_each_model_at_each_checkpoint(tmp_path):
+    out = tmp_path / "study.json"
+    tiny = {
+        "batch_size": 4,
+        "sequence_length": 8,
+        "policy_kwargs": dict(deter_size=8, stoch_size=4, rssm_hidden_size=8, hidden_size=8),
+    }
+    variant = "tiny-dbd=dbd:" + json.dumps(tiny)
+    run_script(
+        "study_state_model.py", "sb3_dbd/cartpole-swingup-state-v0", "--models", "tiny-dbd", "--variant", variant,
+        "--updates", "4", "--checkpoints", "2", "--train-episodes", "2", "--test-episodes", "1", "--out", str(out),
+    )  # fmt: skip
+    summary = json.loads(out.read_text())
+    rows = summary["models"]["tiny-dbd"]["rows"]
+    assert [row["updates"] for row in rows] == [2, 4] and summary["models"]["tiny-dbd"]["base"] == "dbd"
+    for row in rows:
+        assert 0 <= row["open_loop_reward_error_5"] < 10 and row["probe_r2_posterior"] <= 1 and row["prior_kl"] >= 0
+        shares = [value for name, value in row.items() if name.startswith("grad_share_")]
+        assert {"grad_share_reward_loss", "grad_share_kl_loss", "grad_share_bisim_loss"} <= set(row)
+        assert sum(shares) == pytest.approx(1.0)
+    result = run(
+        sys.executable, str(SCRIPTS / "study_state_model.py"), "sb3_dbd/cartpole-swingup-state-v0", "--variant", "bad"
+    )
+    assert result.returncode != 0 and "--variant takes NAME=BASE:JSON, got 'bad'" in result.stderr
