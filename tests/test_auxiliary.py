@@ -5,7 +5,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.envs import FakeImageEnv
 
 from conftest import TINY_ALGO_KWARGS, TINY_POLICY_KWARGS
-from sb3_dbd import DBD, Dreamer, policies
+from sb3_dbd import DBD, Dreamer
 from sb3_dbd.auxiliary import (
     AUXILIARY_LOSSES,
     AuxiliaryLoss,
@@ -197,16 +197,6 @@ def test_a_registered_term_is_built_checked_optimised_and_logged(monkeypatch):
         DBD("MlpPolicy", "Pendulum-v1", auxiliary_losses={"embedding_scale": {"targt": 1.0}}, **TINY_ALGO_KWARGS)
 
 
-@pytest.fixture
-def head_dims_with_stoch_dim(monkeypatch):
-    """The policy builds its auxiliary heads' sizes with the stochastic width of ``TINY_POLICY_KWARGS``."""
-
-    def head_dims(*args, **kwargs) -> HeadDims:
-        return HeadDims(*args, **{"stoch_dim": TINY_POLICY_KWARGS["stoch_size"], **kwargs})
-
-    monkeypatch.setattr(policies, "HeadDims", head_dims)
-
-
 def inverse_dynamics_term(model: DBD, hidden_sizes=(8,)) -> InverseDynamics:
     world_model = model.world_model
     dims = HeadDims(
@@ -262,7 +252,7 @@ def test_inverse_dynamics_needs_the_stochastic_width():
 
 
 @pytest.mark.parametrize("algo", [DBD, Dreamer])
-def test_inverse_dynamics_learns_with_a_finite_loss_and_is_saved_with_its_head(tmp_path, algo, head_dims_with_stoch_dim):
+def test_inverse_dynamics_learns_with_a_finite_loss_and_is_saved_with_its_head(tmp_path, algo):
     config = {"inverse_dynamics": {"coef": 2.0}}
     model = algo("MlpPolicy", pendulum(), seed=0, auxiliary_losses=config, **TINY_ALGO_KWARGS)
     term = model.world_model.auxiliary["inverse_dynamics"]
