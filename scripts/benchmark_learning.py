@@ -17,6 +17,11 @@
   seeded env every 10k frames (1,250 agent steps). DBD and ``reward-only`` take their keyword arguments from the id's
   block of ``zoo_configs/dbd_cpu.yml``, Dreamer from ``zoo_configs/dreamer_cpu.yml``; ``sac`` is SB3's SAC at its
   defaults, the model-free peer measured in the same run.
+- ``cartpole-swingup_sparse-state`` and ``cartpole-swingup_sparse-state-noise32``: the same protocol on the sparse
+  swing-up (reward 1 only with the pole within about 6° of upright and the cart within 0.25 of the centre, else 0),
+  without and with 32 dimensions of Gaussian noise appended to the observation
+  (``sb3_dbd/cartpole-swingup_sparse-state-noise32-v0``), each with its blocks and its
+  ``docs/results/<task>/summary.json``.
 
 Algos: ``dbd``, ``reward-only`` (DBD with ``bisim_coef=0``, everything else as DBD's), ``dreamer``, ``sac`` (SB3's
 SAC at its defaults), and the policies that do not learn, ``random`` and ``zero`` (evaluated once, at step 0).
@@ -259,6 +264,18 @@ TASKS = {
         zoo_configs={"dbd": DBD_CPU_CONFIG, "reward-only": DBD_CPU_CONFIG, "dreamer": DREAMER_CPU_CONFIG},
         summary=ROOT / "docs" / "results" / "cartpole-swingup-state" / "summary.json",
     ),
+    **{
+        task: dict(
+            train_env=f"sb3_dbd/{task}-v0",
+            eval_env=f"sb3_dbd/{task}-v0",
+            policy="MlpPolicy",
+            frames=100_000,
+            eval_frames=10_000,
+            zoo_configs={"dbd": DBD_CPU_CONFIG, "reward-only": DBD_CPU_CONFIG, "dreamer": DREAMER_CPU_CONFIG},
+            summary=ROOT / "docs" / "results" / task / "summary.json",
+        )
+        for task in ("cartpole-swingup_sparse-state", "cartpole-swingup_sparse-state-noise32")
+    },
 }
 
 
@@ -813,13 +830,13 @@ def parse_args(argv: list[str] | None = None) -> tuple[argparse.Namespace, argpa
         "--steps",
         type=positive_int,
         help="agent steps of each run (default: the task's: 10k for pendulum, 30k for the pixel cartpole tasks, "
-        "100k frames at the action repeat for cartpole-swingup-state, or a --zoo-config block's n_timesteps)",
+        "100k frames at the action repeat for the cartpole-swingup state tasks, or a --zoo-config block's n_timesteps)",
     )
     parser.add_argument(
         "--eval-freq",
         type=positive_int,
-        help=f"agent steps between evaluations (default: 10k frames at the action repeat for cartpole-swingup-state, "
-        f"else {DEFAULT_EVAL_FREQ})",
+        help="agent steps between evaluations (default: 10k frames at the action repeat for the cartpole-swingup state "
+        f"tasks, else {DEFAULT_EVAL_FREQ})",
     )
     parser.add_argument("--eval-episodes", type=positive_int, default=10)
     parser.add_argument("--seeds", "--seed", type=int, nargs="+", default=[0], help="one run of every algo per seed")
@@ -865,8 +882,8 @@ def parse_args(argv: list[str] | None = None) -> tuple[argparse.Namespace, argpa
     summary.add_argument(
         "--summary",
         type=pathlib.Path,
-        help="the summary JSON to write, curves.png beside it (default: docs/results/cartpole-swingup-state/summary.json "
-        "for that task, <out>/<task>/summary.json for the others)",
+        help="the summary JSON to write, curves.png beside it (default: docs/results/<task>/summary.json for the "
+        "cartpole-swingup state tasks, <out>/<task>/summary.json for the others)",
     )
     summary.add_argument("--no-summary", action="store_true", help="write no summary (the runs of --jobs do not)")
     args = parser.parse_args(argv)

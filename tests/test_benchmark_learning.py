@@ -6,6 +6,7 @@ import pathlib
 import shlex
 import sys
 
+import gymnasium as gym
 import numpy as np
 import pandas as pd
 import pytest
@@ -291,3 +292,18 @@ def test_value_calibration_scores_the_first_half_of_each_finished_episode(learni
     assert np.isnan(learning.value_calibration([1.0, 1.0], [1.0, 0.0], [False, True], 0.9)["value_return_correlation"])
     with pytest.raises(ValueError, match="one value, reward and done per step: got 2, 1 and 1"):
         learning.value_calibration([1.0, 2.0], [1.0], [True], 0.9)
+
+
+@pytest.mark.parametrize(
+    "task, obs_dim", [("cartpole-swingup_sparse-state", 5), ("cartpole-swingup_sparse-state-noise32", 37)]
+)
+def test_the_sparse_state_tasks_run_their_blocks_into_their_results_folders(learning, task, obs_dim):
+    entry = learning.TASKS[task]
+    assert entry["summary"] == ROOT / "docs" / "results" / task / "summary.json"
+    assert entry["train_env"] == entry["eval_env"] == f"sb3_dbd/{task}-v0" and entry["frames"] == 100_000
+    kwargs, experiment = learning.zoo_block(CPU_CONFIG, entry["train_env"])
+    assert experiment["env_kwargs"] == {"action_repeat": 8} and kwargs["gradient_steps"] == 100
+    assert learning.zoo_block(DREAMER_CPU_CONFIG, entry["train_env"])[0]["reconstruction_coef"] == 1.0
+    env = gym.make(entry["train_env"], **experiment["env_kwargs"])
+    assert env.observation_space.shape == (obs_dim,)
+    env.close()
