@@ -290,7 +290,7 @@ def main(argv: list[str] | None = None) -> None:
             parse_variant(text)
         except argparse.ArgumentTypeError as error:
             parser.error(str(error))
-    started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    started, commit = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), git_commit()
     results = study(args)
     summary = {
         "env_id": args.env_id,
@@ -299,7 +299,7 @@ def main(argv: list[str] | None = None) -> None:
         "seed": args.seed,
         "models": results,
         "command": " ".join(["python", "scripts/study_state_model.py", *(argv if argv is not None else sys.argv[1:])]),
-        "commit": git_commit(),
+        "commit": commit,
         "machine": f"{cpu_description()}, {th.get_num_threads()} torch threads, {load_average()}",
         "started": started,
         "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
