@@ -11,6 +11,8 @@ Every model of a command is fitted on the same replayed data, a fixed behaviour 
 - ``probe_r2_prior_5`` / ``_15``: held-out R² of a ridge probe from the model state the prior reaches after k sampled
   open-loop steps (from each filtered state, under the recorded actions) to the state the episode reached, fitted on
   the training episodes' rollouts: how much of the state imagination still knows after k steps;
+- ``probe_r2_distractors`` (ids with distractor dimensions): the same probe's R² for the distractor dimensions of the
+  observation: how much of them the state holds;
 - ``prior_kl``: KL(filtered posterior ‖ prior) on the held-out episodes; ``latent_l1_norm`` (posterior means),
   ``posterior_std`` (mean σ), ``latent_signal_to_noise``;
 - ``grad_share_<loss>``: the norm of each weighted world-model loss's gradient over the world model's parameters, as a
@@ -47,6 +49,7 @@ import sb3_dbd  # noqa: F401  (registers the sb3_dbd/... ids)
 from sb3_dbd import DBD, Dreamer
 from sb3_dbd.buffers import SequenceReplayBuffer
 from sb3_dbd.datasets import BehaviourMixture, _hinge_angle_columns, cartpole_controller
+from sb3_dbd.envs.distractors import DistractorDims
 from sb3_dbd.losses import kl_loss
 from sb3_dbd.open_loop import open_loop_error, preserved_random_state
 from sb3_dbd.representation_metrics import probe_r2_transfer, state_targets
@@ -75,6 +78,7 @@ class StateEpisodes:
     :param rewards: ``(N,)`` ``r_{t-1}``, zero where ``is_first``
     :param is_first: ``(N,)`` bool
     :param angle_columns: ``(state_dim,)`` bool, the hinge angles among the state's columns
+    :param distractor_dims: how many distractor dimensions end each observation (0: none)
     """
 
     observations: np.ndarray
@@ -83,6 +87,7 @@ class StateEpisodes:
     rewards: np.ndarray
     is_first: np.ndarray
     angle_columns: np.ndarray
+    distractor_dims: int = 0
 
 
 def collect(env_id: str, env_kwargs: dict, n_episodes: int, seed: int) -> StateEpisodes:
@@ -108,6 +113,7 @@ def collect(env_id: str, env_kwargs: dict, n_episodes: int, seed: int) -> StateE
             first, done = False, terminated or truncated
     physics = env.unwrapped.physics
     angle_columns = _hinge_angle_columns(physics.model, len(rows["states"][0]))
+    distractors = next((wrapper for wrapper in wrappers(env) if isinstance(wrapper, DistractorDims)), None)
     env.close()
     return StateEpisodes(
         observations=np.asarray(rows["observations"], dtype=np.float32),
@@ -116,7 +122,17 @@ def collect(env_id: str, env_kwargs: dict, n_episodes: int, seed: int) -> StateE
         rewards=np.asarray(rows["rewards"], dtype=np.float32),
         is_first=np.asarray(rows["is_first"], dtype=bool),
         angle_columns=angle_columns,
+        distractor_dims=0 if distractors is None else distractors.dims,
     )
+
+
+def wrappers(env: gym.Env):
+    """``env`` and every env it wraps, outermost first."""
+    while True:
+        yield env
+        if not isinstance(env, gym.Wrapper):
+            return
+        env = env.env
 
 
 def episodes_buffer(data: StateEpisodes, sequence_length: int, device: th.device) -> SequenceReplayBuffer:
@@ -194,6 +210,11 @@ def metrics(model: DBD, train: StateEpisodes, test: StateEpisodes, test_buffer: 
     train_targets = state_targets(train.states, train.angle_columns)
     targets = state_targets(test.states, test.angle_columns)
     result = {"probe_r2_posterior": probe_r2_transfer(train_features, train_targets, features, targets)}
+    if test.distractor_dims:  # how much of the distractor dimensions the filter's state holds (0: none)
+        noise = slice(-test.distractor_dims, None)
+        result["probe_r2_distractors"] = probe_r2_transfer(
+            train_features, train.observations[:, noise], features, test.observations[:, noise]
+        )
     with preserved_random_state(model.device):
         th.manual_seed(0)
         for k in OPEN_LOOP_STEPS:

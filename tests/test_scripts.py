@@ -201,7 +201,7 @@ def test_study_state_model_scores_each_model_at_each_checkpoint(tmp_path):
     }
     variant = "tiny-dbd=dbd:" + json.dumps(tiny)
     run_script(
-        "study_state_model.py", "sb3_dbd/cartpole-swingup-state-v0", "--models", "tiny-dbd", "--variant", variant,
+        "study_state_model.py", "sb3_dbd/cartpole-swingup_sparse-state-noise32-v0", "--models", "tiny-dbd", "--variant", variant,
         "--updates", "4", "--checkpoints", "2", "--train-episodes", "2", "--test-episodes", "1", "--out", str(out),
     )  # fmt: skip
     summary = json.loads(out.read_text())
@@ -209,6 +209,7 @@ def test_study_state_model_scores_each_model_at_each_checkpoint(tmp_path):
     assert [row["updates"] for row in rows] == [2, 4] and summary["models"]["tiny-dbd"]["base"] == "dbd"
     for row in rows:
         assert 0 <= row["open_loop_reward_error_5"] < 10 and row["probe_r2_posterior"] <= 1 and row["prior_kl"] >= 0
+        assert row["probe_r2_distractors"] <= 1  # the 32 noise dimensions
         shares = [value for name, value in row.items() if name.startswith("grad_share_")]
         assert {"grad_share_reward_loss", "grad_share_kl_loss", "grad_share_bisim_loss"} <= set(row)
         assert sum(shares) == pytest.approx(1.0)
