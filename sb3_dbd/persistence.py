@@ -16,6 +16,7 @@ from typing import BinaryIO, ClassVar
 from stable_baselines3.common.utils import get_device
 
 from sb3_dbd.buffers import SequenceReplayBuffer
+from sb3_dbd.removed_options import ADDED_OPTIONS
 
 __all__ = [
     "CrashSafeSaving",
@@ -190,7 +191,9 @@ def check_policy_module(path: str | pathlib.Path | io.BufferedIOBase, package: s
     )
 
 
-def check_model_members(path: str | pathlib.Path | io.BufferedIOBase, state_dicts: Sequence[str], algo_name: str) -> None:
+def check_model_members(
+    path: str | pathlib.Path | io.BufferedIOBase, state_dicts: Sequence[str], algo_name: str
+) -> set[str] | None:
     """
     Raise if the model zip at ``path`` lacks a member its algorithm saves, or its ``data`` member (the saved
     attributes, JSON) does not parse; a file that is not a zip is left to SB3's ``load``, whose error is caught.
@@ -198,6 +201,7 @@ def check_model_members(path: str | pathlib.Path | io.BufferedIOBase, state_dict
     :param path: The zip (a path, with or without ``.zip``, or an open binary file, rewound afterwards).
     :param state_dicts: The state dicts the algorithm saves, one ``<name>.pth`` member each (``"actor.optimizer"``).
     :param algo_name: Name of the class loading it, for the message.
+    :return: The names of the saved attributes (None for a file that is not a zip).
     :raises ValueError: Naming the file and the missing or unreadable member.
     """
     path = _model_file(path)
@@ -217,9 +221,10 @@ def check_model_members(path: str | pathlib.Path | io.BufferedIOBase, state_dict
         members = ", ".join(["data"] * (data is None) + missing)
         raise ValueError(f"{cause}: the zip lacks {members}, which {algo_name} saves: the file is incomplete")
     try:
-        json.loads(data)
+        attributes = json.loads(data)
     except (UnicodeDecodeError, json.JSONDecodeError) as error:
         raise ValueError(f"{cause}: its data member (the saved attributes, JSON) is truncated or corrupt ({error})") from error
+    return set(attributes) if isinstance(attributes, dict) else set()
 
 
 def check_device(device: object) -> None:
@@ -300,11 +305,14 @@ class CrashSafeSaving:
         """
         SB3's ``load``; a device string torch does not know, a corrupt or truncated file, a zip without one of the
         members the model saves, or the file of another algorithm's model (e.g. ``SAC``) raises a ``ValueError``
-        naming it.
+        naming it. A model saved before an option of :data:`~sb3_dbd.removed_options.ADDED_OPTIONS` existed gets the
+        value it was trained with.
         """
         check_device(device)
         check_policy_module(path, "sb3_dbd", cls.__name__)
-        check_model_members(path, cls.saved_state_dicts, cls.__name__)
+        saved = check_model_members(path, cls.saved_state_dicts, cls.__name__)
+        if saved is not None:
+            kwargs = {**{name: value for name, value in ADDED_OPTIONS.items() if name not in saved}, **kwargs}
         try:
             return super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
         except (zipfile.BadZipFile, EOFError, KeyError, pickle.UnpicklingError, RuntimeError, AssertionError) as error:

@@ -3,12 +3,13 @@
 The reasons and figures of each removal are recorded in docs/lab/2026-12-18-lean-api.md. A saved model whose removed
 options are all at their "off" value loads as before; one that used a removed option is refused with a ``ValueError``
 naming it. ``self_prediction_horizon`` / ``self_prediction_coef`` moved into ``auxiliary_losses`` and are migrated,
-head included. A model saved when ``use_continuation`` defaulted to True keeps its continuation head.
+head included. A model saved when ``use_continuation`` defaulted to True keeps its continuation head. A model saved before
+an option of :data:`ADDED_OPTIONS` existed loads with the value it was trained with.
 """
 
 from typing import Any
 
-__all__ = ["REMOVED_OPTIONS", "migrate_saved_options", "migrate_saved_parameters"]
+__all__ = ["ADDED_OPTIONS", "REMOVED_OPTIONS", "migrate_saved_options", "migrate_saved_parameters"]
 
 #: Each removed option with the value that left it off (``None``: a weight, used only with its horizon).
 REMOVED_OPTIONS: dict[str, Any] = {
@@ -19,6 +20,15 @@ REMOVED_OPTIONS: dict[str, Any] = {
     "inverse_dynamics_coef": 0.0,
     "image_shift": 0,
     "bisim_latent_distance": "l1",
+}
+
+#: Each option added after models were saved, with the value that gives the training such a model had: ``load`` gives a
+#: model saved without it this value, not the constructor's default, which may differ.
+ADDED_OPTIONS: dict[str, Any] = {
+    "bisim_target": "sample",
+    "bisim_normalization": "none",
+    "bisim_max_norm": None,
+    "bisim_distance": "l1",
 }
 
 _OLD_HEAD = "world_model.self_prediction_head."

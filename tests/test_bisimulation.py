@@ -13,6 +13,7 @@ from torch.nn import functional as F
 
 from sb3_dbd import DBD, Dreamer
 from sb3_dbd.bisimulation import BISIM_PAIRINGS, bisimulation_term
+from sb3_dbd.removed_options import ADDED_OPTIONS
 from sb3_dbd.type_aliases import RSSMState, SequenceReplayBufferSamples
 
 #: The paper's eq. (3) as written: the reparameterised sample, reward scale 1, both states under the row's action.
@@ -271,3 +272,7 @@ def test_a_model_saved_before_the_variants_loads_with_their_defaults():
     assert not any(name in saved for name in names)
     model = DBD.load(path, device="cpu")
     assert tuple(getattr(model, name) for name in names) == ("sample", "none", None, "l1")
+    # Whatever the constructor's defaults are: the values such a model was trained with, unless load is told otherwise.
+    assert {name: getattr(model, name) for name in names} == ADDED_OPTIONS
+    told = DBD.load(path, device="cpu", bisim_normalization="layer_norm")
+    assert (told.bisim_normalization, told.bisim_target) == ("layer_norm", "sample")
