@@ -27,7 +27,8 @@ rl_zoo3's own ``train`` / ``enjoy`` / ``record_video`` entry points unchanged, s
   (:class:`~sb3_dbd.callbacks.CheckpointWithBufferCallback`; rl_zoo3 saves the buffer only at the end), and
   ``-i <run>/rl_model_<N>_steps.zip`` resumes with that checkpoint's buffer;
 - with ``-i``, continues the step count of the loaded model (``-n`` more steps, no second ``learning_starts``
-  warm-up, checkpoints named by the total) and removes the temporaries of killed saves in the folder it resumes from;
+  warm-up, checkpoints named by the total), records that model in ``run.json`` (``trained_agent``, ``null`` for a
+  fresh run) and removes the temporaries of killed saves in the folder it resumes from;
 - with ``--progress``, shows the project's bars (:class:`sb3_dbd.progress.ProgressBarCallback`: time left at the
   average rate, and a bar over each update phase) instead of SB3's;
 - gives a ``--storage`` database a connect timeout (:data:`STORAGE_CONNECT_TIMEOUT`), and fails with the URL (password
@@ -382,7 +383,9 @@ class ExperimentManager(zoo_exp_manager.ExperimentManager):
         action_repeat = env_action_repeat(self.env_name.gym_id, self.env_kwargs)
         if action_repeat is not None:
             info["action_repeat"] = action_repeat
-        info.update(n_timesteps=self.n_timesteps, conf_file=self.config)
+        # The -i model a resumed run continues from (its n_timesteps are then the steps added to that model's).
+        trained_agent = self.trained_agent if self.continue_training else None
+        info.update(n_timesteps=self.n_timesteps, conf_file=self.config, trained_agent=trained_agent)
         scale = config_scale(self.config)
         if scale is not None:
             info["scale"] = scale

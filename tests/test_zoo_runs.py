@@ -2,6 +2,7 @@
 temporary files of killed saves."""
 
 import io
+import json
 import re
 import socket
 import subprocess
@@ -101,6 +102,17 @@ def test_resume_with_i_continues_the_count_without_a_second_warm_up(tmp_path, ca
     assert not any(path.exists() for path in stale) and in_use.exists()
     names = ", ".join(sorted(path.name for path in stale))
     assert f"Removed 2 temporary files of killed saves in {first}: {names}" in out
+
+
+def test_run_json_names_the_model_a_resumed_run_continues_from(tmp_path):
+    config = pendulum_config(tmp_path / "tiny.yml", n_timesteps=50, learning_starts=1000)  # no update: quick runs
+    train(config, tmp_path / "logs")
+    first = tmp_path / "logs" / "dbd" / "Pendulum-v1_1"
+    trained_agent = str(first / "Pendulum-v1.zip")
+    train(config, tmp_path / "logs", "-i", trained_agent, "-n", "50")
+    assert json.loads((first / "run.json").read_text())["trained_agent"] is None
+    resumed = json.loads((tmp_path / "logs" / "dbd" / "Pendulum-v1_2" / "run.json").read_text())
+    assert resumed["trained_agent"] == trained_agent and resumed["n_timesteps"] == 50
 
 
 def test_checkpoint_callback_removes_dead_saves_temporaries_when_it_starts(tmp_path, live_pid):
