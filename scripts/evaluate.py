@@ -6,7 +6,8 @@ Usage::
         [--out results.json]
 
 The env defaults to the held-out (``-video-test-``) counterpart of the env the model was trained on, read from
-``run.json`` (written by ``python -m sb3_dbd.zoo train``) or rl_zoo3's ``args.yml`` next to the model. It is made
+``run.json`` (written by ``python -m sb3_dbd.zoo train``) or rl_zoo3's ``args.yml`` next to the model; a state id,
+which has none, is evaluated on itself, and the script says so. It is made
 with the ``gym.make`` arguments of the training env (rl_zoo3's ``config.yml`` / ``args.yml``: e.g. the YAML block's
 ``action_repeat``), the distractor choice aside, so the model acts at the action repeat it was trained at
 (``run.json``'s ``action_repeat``); ``--env-kwargs`` add to them, and an ``action_repeat`` other than the trained one
@@ -41,7 +42,8 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecEnv, VecFrameStack, VecNormalize
 
 from sb3_dbd import DBD, Dreamer
-from sb3_dbd.evaluation import evaluate_returns, heldout_env_id, stack_frames_as_trained
+from sb3_dbd.callbacks import heldout_counterpart, no_heldout_counterpart
+from sb3_dbd.evaluation import evaluate_returns, stack_frames_as_trained
 from sb3_dbd.trained_env import (
     ActionRepeatMismatch,
     TrainedEnv,
@@ -58,7 +60,9 @@ ALGOS = {"dbd": DBD, "dreamer": Dreamer, "hybrid": Dreamer}
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("model", type=Path, help="path of the saved model (.zip)")
-    parser.add_argument("--env", default=None, help="env id (default: held-out counterpart of the training env)")
+    parser.add_argument(
+        "--env", default=None, help="env id (default: held-out counterpart of the training env, a state id itself)"
+    )
     parser.add_argument(
         "--env-kwargs",
         type=ast.literal_eval,
@@ -74,6 +78,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--device", default="auto", help="torch device")
     parser.add_argument("--out", type=Path, default=None, help="JSON output (default: next to the model)")
     return parser.parse_args(argv)
+
+
+def default_env_id(train_id: str) -> str:
+    """The held-out counterpart of ``train_id``; ``train_id`` itself, said on stdout, if it has none (a state id)."""
+    heldout = heldout_counterpart(train_id)
+    if heldout is None:
+        print(f"{no_heldout_counterpart(train_id)}: evaluating on the training env itself")
+        return train_id
+    return heldout
 
 
 def evaluation_env_kwargs(env_id: str, trained: TrainedEnv, explicit: dict) -> dict:
@@ -121,7 +134,7 @@ def main(argv: list[str] | None = None) -> dict:
                 f"evaluate.py: error: cannot tell which env the model was trained on ({trained.where()} next to "
                 f"{args.model}); pass --env"
             )
-        env_id = heldout_env_id(trained.env_id)
+        env_id = default_env_id(trained.env_id)
     env_kwargs = evaluation_env_kwargs(env_id, trained, args.env_kwargs)
     action_repeat = env_action_repeat(env_id, env_kwargs) if env_id in gym.registry else None
     line = action_repeat_line(env_id, env_kwargs, trained)

@@ -1,11 +1,14 @@
 """A model is scored, watched and recorded at the action repeat of its run (scripts/evaluate.py, zoo enjoy/record)."""
 
+import json
 import sys
 from pathlib import Path
 
 import pytest
 import yaml
 
+from conftest import TINY_ALGO_KWARGS
+from sb3_dbd import DBD
 from sb3_dbd.trained_env import TrainedEnv, read_trained_env
 from sb3_dbd.zoo import main
 
@@ -101,6 +104,19 @@ def test_evaluate_says_when_nothing_records_the_training_env(tmp_path, run_folde
     )
     kwargs = evaluate_script.evaluation_env_kwargs(TEST_ID, read_trained_env(lone), {"max_episode_steps": 5})
     assert kwargs == {"max_episode_steps": 5}
+
+
+def test_evaluate_scores_a_state_model_on_its_own_id_and_says_it_is_not_held_out(tmp_path, capsys):
+    state_id = "sb3_dbd/cartpole-swingup_sparse-state-noise32-v0"
+    model = tmp_path / "run" / "model.zip"
+    DBD("MlpPolicy", state_id, seed=0, **TINY_ALGO_KWARGS).save(model)
+    (model.parent / "run.json").write_text(json.dumps({"algo": "dbd", "env_id": state_id}))
+    report = evaluate_script.main([str(model), "-n", "1", "--env-kwargs", "{'max_episode_steps': 5}"])
+    assert report["env_id"] == report["train_env_id"] == state_id and report["ep_lengths"] == [5]
+    assert (
+        f"{state_id} has no held-out counterpart (a state id: there are no distractor videos to hold out): "
+        "evaluating on the training env itself"
+    ) in capsys.readouterr().out
 
 
 def test_zoo_record_makes_the_env_at_the_trained_action_repeat(run_folder, tmp_path, capsys):

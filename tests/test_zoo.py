@@ -15,8 +15,8 @@ import pytest
 import yaml
 
 from sb3_dbd import DBD
-from sb3_dbd.callbacks import HeldOutEvalCallback
-from sb3_dbd.envs import ENV_IDS
+from sb3_dbd.callbacks import HeldOutEvalCallback, heldout_counterpart
+from sb3_dbd.envs import ENV_IDS, STATE_ENV_IDS
 from sb3_dbd.zoo import ExperimentManager, ZooConfigError, check_hyperparameters, main, register
 
 REPO = Path(__file__).resolve().parents[1]
@@ -85,6 +85,37 @@ def test_train_writes_a_loadable_model_and_the_report_layout(trained):
         assert data["results"].shape == (2, 1)
     with np.load(run_dir / "latents.npz") as data:
         assert data["latents"].shape == (50, 4) and data["states"].shape == (50, 4)
+
+
+@pytest.mark.parametrize("train_id", STATE_ENV_IDS)
+def test_a_state_id_has_no_heldout_counterpart(train_id):
+    assert heldout_counterpart(train_id) is None
+
+
+@pytest.mark.parametrize("train_id", ["sb3_dbd/cartpole-swingup-video-train-v0", "sb3_dbd/cartpole-swingup-v0"])
+def test_a_pixel_id_has_its_video_test_counterpart(train_id):
+    assert heldout_counterpart(train_id) == "sb3_dbd/cartpole-swingup-video-test-v0"
+
+
+def test_train_on_a_state_id_skips_the_heldout_evaluation_and_says_so_once(tmp_path):
+    state_id = "sb3_dbd/cartpole-swingup_sparse-state-noise32-v0"
+    callback = [{"sb3_dbd.callbacks.HeldOutEvalCallback": {"eval_freq": 50, "n_eval_episodes": 1}}]
+    policy_kwargs = "dict(deter_size=16, stoch_size=4, rssm_hidden_size=16, hidden_size=16)"
+    block = {"policy": "MlpPolicy", "n_timesteps": 100, "learning_starts": 1000, "policy_kwargs": policy_kwargs}
+    config = write_config(tmp_path / "state.yml", state_id, **block, callback=callback)
+    command = ["train", "--algo", "dbd", "--env", state_id, "--conf-file", str(config), "-f", str(tmp_path / "logs")]
+    with pytest.warns(UserWarning, match="no held-out counterpart") as record:
+        main([*command, "--seed", "0", "--num-threads", "1", "--eval-freq", "-1", "--log-interval", "1", *SHORT_EPISODES])
+    skipped = [str(warning.message) for warning in record if "no held-out counterpart" in str(warning.message)]
+    assert skipped == [
+        f"HeldOutEvalCallback: {state_id} has no held-out counterpart (a state id: there are no distractor videos to "
+        "hold out), so no held-out evaluation is run; pass eval_env_id to evaluate on another id"
+    ]
+    run_dir = tmp_path / "logs" / "dbd" / f"{state_id.replace('/', '-')}_1"
+    assert DBD.load(run_dir / f"{state_id.replace('/', '-')}.zip").num_timesteps == 100
+    assert not (run_dir / "heldout_evaluations.npz").exists() and not (run_dir / "latents.npz").exists()
+    columns = pd.read_csv(run_dir / "progress.csv").columns
+    assert "rollout/ep_rew_mean" in columns and not any(column.startswith("eval/heldout/") for column in columns)
 
 
 def test_enjoy_runs_the_trained_model(trained):
