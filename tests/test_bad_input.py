@@ -398,6 +398,12 @@ def test_load_names_a_device_string_torch_does_not_know(tmp_path):
         DBD.load(tmp_path / "model", device="gpu")
 
 
+@pytest.mark.parametrize("algo", [DBD, Dreamer])
+def test_construction_names_a_device_string_torch_does_not_know(algo):
+    with pytest.raises(ValueError, match=r"^device='gpu' is not a torch device: use 'auto', 'cpu', 'cuda', 'cuda:<index>'"):
+        make(algo, device="gpu")
+
+
 def rewritten(source, target, change):
     """A copy of the zip ``source`` in which ``change(name, data)`` replaces each member (None: left out)."""
     with zipfile.ZipFile(source) as original, zipfile.ZipFile(target, "w") as copy:
