@@ -32,7 +32,7 @@ from sb3_dbd.checks import (
     undone_unless_finite,
 )
 from sb3_dbd.losses import kl_loss, lambda_return, return_range, symexp, symlog
-from sb3_dbd.persistence import CrashSafeSaving
+from sb3_dbd.persistence import CrashSafeSaving, check_device
 from sb3_dbd.policies import Actor, CnnPolicy, DBDPolicy, MlpPolicy, MultiInputPolicy
 from sb3_dbd.progress import ProgressBarCallback, update_steps
 from sb3_dbd.removed_options import migrate_saved_options, migrate_saved_parameters
@@ -230,6 +230,7 @@ class DBD(CheckedKeywords, CrashSafeSaving, OffPolicyAlgorithm):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ):
+        check_device(device)  # before SB3 reads it: a clear error naming the argument, as in load
         super().__init__(
             policy,
             env,
