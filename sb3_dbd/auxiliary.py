@@ -146,7 +146,8 @@ class SelfPrediction(AuxiliaryLoss):
         if sequence_length is not None and horizon >= sequence_length:
             raise ValueError(
                 f"auxiliary_losses['self_prediction']['horizon'] ({horizon}) must be shorter than sequence_length "
-                f"({sequence_length}): the predicted embeddings are compared with the window's"
+                f"({sequence_length}): the predicted embeddings are compared with the window's. Use a shorter horizon, "
+                "a longer sequence_length, or auxiliary_losses={} for no auxiliary term"
             )
 
     def loss(

@@ -1,5 +1,6 @@
 """Deep Bisimulation Dreaming (DBD) as an SB3 off-policy algorithm."""
 
+import copy
 import warnings
 from collections import defaultdict
 from collections.abc import Iterator
@@ -39,12 +40,17 @@ from sb3_dbd.removed_options import migrate_saved_options, migrate_saved_paramet
 from sb3_dbd.type_aliases import LatentState, RSSMState, SequenceReplayBufferSamples
 from sb3_dbd.world_model import WorldModel
 
-__all__ = ["DBD"]
+__all__ = ["DBD", "DEFAULT_AUXILIARY_LOSSES"]
 
 SelfDBD = TypeVar("SelfDBD", bound="DBD")
 
 #: Updates at the start of a run over which a KL that never leaves its floor is warned about.
 KL_FLOOR_WARNING_UPDATES = 100
+
+#: DBD's default auxiliary terms: self-prediction of the encoder's embeddings 1…5 steps ahead through the prior. With
+#: the bisimulation term alone the latent's state did not survive imagination and DBD trailed rewards alone from states
+#: (214.5 against 594.9 with it, docs/lab/2026-12-21-why-dbd-trails.md). ``auxiliary_losses={}`` turns it off.
+DEFAULT_AUXILIARY_LOSSES: dict[str, dict[str, Any]] = {"self_prediction": {"horizon": 5}}
 
 #: Precisions of the training forward passes: plain float32, or bfloat16 autocast (mixed precision).
 PRECISIONS = ("float32", "bfloat16")
@@ -129,9 +135,9 @@ class DBD(CheckedKeywords, CrashSafeSaving, OffPolicyAlgorithm):
     :param bisim_distance: Distances of the metric: ``"l1"`` (default, L1 between latents, W2 between next-state
         Gaussians) or ``"cosine"`` (SimSR, Zang et al. 2022: ``1 − cos`` of latents and of next-state means, in
         ``[0, 2]``, so ``bisim_reward_scale`` should bring ``(1 − c_T)·k·|Δr|`` to that range).
-    :param auxiliary_losses: Auxiliary world-model losses beside the paper's, ``{name: {parameter: value}}``, e.g.
-        ``{"self_prediction": {"horizon": 5}}`` (None: none; :mod:`sb3_dbd.auxiliary`). Each is logged as
-        ``train/<name>_loss``.
+    :param auxiliary_losses: Auxiliary world-model losses beside the paper's, ``{name: {parameter: value}}``
+        (:mod:`sb3_dbd.auxiliary`; ``{}`` or None: none). The default is :data:`DEFAULT_AUXILIARY_LOSSES`, a 5-step
+        self-prediction of the encoder's embeddings. Each is logged as ``train/<name>_loss``.
     :param actor_entropy_coef: Weight ``η`` of an entropy bonus on the actor (0: Dreamer v1; DreamerV3 uses 3e-4).
     :param normalize_returns: Divide the actor's objective by ``max(1, S)``, ``S`` a running average of the 5th–95th
         percentile range of the λ-returns (False; DreamerV3).
@@ -207,7 +213,7 @@ class DBD(CheckedKeywords, CrashSafeSaving, OffPolicyAlgorithm):
         bisim_normalization: str = "none",
         bisim_max_norm: float | None = None,
         bisim_distance: str = "l1",
-        auxiliary_losses: dict[str, dict[str, Any]] | None = None,
+        auxiliary_losses: dict[str, dict[str, Any]] | None = DEFAULT_AUXILIARY_LOSSES,
         actor_entropy_coef: float = 0.0,
         normalize_returns: bool = False,
         return_scale_decay: float = 0.99,
@@ -278,7 +284,7 @@ class DBD(CheckedKeywords, CrashSafeSaving, OffPolicyAlgorithm):
         self.bisim_normalization = bisim_normalization
         self.bisim_max_norm = bisim_max_norm
         self.bisim_distance = bisim_distance
-        self.auxiliary_losses = auxiliary_losses
+        self.auxiliary_losses = copy.deepcopy(auxiliary_losses)
         self.actor_entropy_coef = actor_entropy_coef
         self.normalize_returns = normalize_returns
         self.return_scale_decay = return_scale_decay
@@ -635,7 +641,7 @@ class DBD(CheckedKeywords, CrashSafeSaving, OffPolicyAlgorithm):
             warnings.warn(
                 f"The KL sat under its floor kl_free_nats={self.kl_free_nats} in all of the first "
                 f"{KL_FLOOR_WARNING_UPDATES} updates, so the prior p(s_t | h_t), which imagination rolls forward, got no "
-                "gradient from it and the actor learns in an untrained model (train/kl_below_floor, "
+                "gradient from it: nothing fits it to the filter's states (train/kl_below_floor, "
                 "train/prior_grad_norm). Set kl_free_nats=0 (DBD's default, with kl_balance=0.8), or lower it below "
                 "train/kl_loss.",
                 stacklevel=2,

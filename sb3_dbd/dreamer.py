@@ -13,9 +13,9 @@ __all__ = ["Dreamer"]
 class Dreamer(DBD):
     """
     The Dreamer (v1) baseline: the same agent with a convolutional observation decoder trained by pixel
-    reconstruction and no bisimulation term (``reconstruction_coef=1``, ``bisim_coef=0``), and Dreamer v1's KL (3 free
-    nats, unbalanced), which the decoder keeps above its floor. Any other :class:`DBD` argument is accepted; a non-zero
-    ``bisim_coef`` gives the hybrid.
+    reconstruction and no bisimulation term (``reconstruction_coef=1``, ``bisim_coef=0``), Dreamer v1's KL (3 free
+    nats, unbalanced), which the decoder keeps above its floor, and no auxiliary term. Any other :class:`DBD` argument
+    is accepted; a non-zero ``bisim_coef`` gives the hybrid.
 
     :param policy: The policy (see :class:`DBD`).
     :param env: The environment.
@@ -23,6 +23,7 @@ class Dreamer(DBD):
     :param reconstruction_coef: Weight of the reconstruction loss (1).
     :param kl_free_nats: Floor of the batch-mean KL (3.0, Dreamer v1).
     :param kl_balance: KL balancing ``α`` (0.5: Dreamer v1's plain KL).
+    :param auxiliary_losses: Auxiliary world-model losses (None: none, as Dreamer v1; see :class:`DBD`).
     :param kwargs: Other :class:`DBD` arguments.
     """
 
@@ -36,6 +37,7 @@ class Dreamer(DBD):
         reconstruction_coef: float = 1.0,
         kl_free_nats: float = 3.0,
         kl_balance: float = 0.5,
+        auxiliary_losses: dict[str, dict[str, Any]] | None = None,
         **kwargs: Any,
     ):
         super().__init__(
@@ -45,5 +47,6 @@ class Dreamer(DBD):
             reconstruction_coef=reconstruction_coef,
             kl_free_nats=kl_free_nats,
             kl_balance=kl_balance,
+            auxiliary_losses=auxiliary_losses,
             **kwargs,
         )

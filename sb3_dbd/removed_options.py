@@ -25,6 +25,7 @@ REMOVED_OPTIONS: dict[str, Any] = {
 #: Each option added after models were saved, with the value that gives the training such a model had: ``load`` gives a
 #: model saved without it this value, not the constructor's default, which may differ.
 ADDED_OPTIONS: dict[str, Any] = {
+    "auxiliary_losses": None,
     "bisim_target": "sample",
     "bisim_normalization": "none",
     "bisim_max_norm": None,

@@ -6,6 +6,7 @@ from stable_baselines3.common.envs import FakeImageEnv
 
 from conftest import TINY_ALGO_KWARGS, TINY_POLICY_KWARGS
 from sb3_dbd import DBD, Dreamer
+from sb3_dbd.dbd import DEFAULT_AUXILIARY_LOSSES
 from sb3_dbd.auxiliary import (
     AUXILIARY_LOSSES,
     AuxiliaryLoss,
@@ -99,11 +100,19 @@ def test_one_update_logs_the_self_prediction_loss_of_its_batch():
     assert 0.0 < expected.item() < 2.0
 
 
-def test_no_auxiliary_loss_by_default():
+def test_dbd_self_predicts_five_steps_by_default_and_dreamer_has_no_auxiliary_term():
     model = DBD("MlpPolicy", pendulum(), seed=0, **TINY_ALGO_KWARGS)
     model.learn(120)
-    assert model.auxiliary_losses is None and len(model.world_model.auxiliary) == 0
-    assert "train/self_prediction_loss" not in model.logger.name_to_value
+    assert model.auxiliary_losses == DEFAULT_AUXILIARY_LOSSES == {"self_prediction": {"horizon": 5}}
+    assert list(model.world_model.auxiliary) == ["self_prediction"]
+    assert model.world_model.auxiliary["self_prediction"].coef == 1
+    assert np.isfinite(model.logger.name_to_value["train/self_prediction_loss"])
+    model.auxiliary_losses["self_prediction"]["horizon"] = 3  # the model's own copy, not the default
+    assert DEFAULT_AUXILIARY_LOSSES == {"self_prediction": {"horizon": 5}}
+    for algo, kwargs in ((Dreamer, {}), (DBD, {"auxiliary_losses": {}}), (DBD, {"auxiliary_losses": None})):
+        model = algo("MlpPolicy", pendulum(), seed=0, **kwargs, **TINY_ALGO_KWARGS)
+        model.learn(120)
+        assert len(model.world_model.auxiliary) == 0 and "train/self_prediction_loss" not in model.logger.name_to_value
 
 
 @pytest.mark.parametrize("algo", [DBD, Dreamer])

@@ -273,6 +273,6 @@ def test_a_model_saved_before_the_variants_loads_with_their_defaults():
     model = DBD.load(path, device="cpu")
     assert tuple(getattr(model, name) for name in names) == ("sample", "none", None, "l1")
     # Whatever the constructor's defaults are: the values such a model was trained with, unless load is told otherwise.
-    assert {name: getattr(model, name) for name in names} == ADDED_OPTIONS
+    assert {name: getattr(model, name) for name in (*names, "auxiliary_losses")} == ADDED_OPTIONS
     told = DBD.load(path, device="cpu", bisim_normalization="layer_norm")
     assert (told.bisim_normalization, told.bisim_target) == ("layer_norm", "sample")

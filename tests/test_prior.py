@@ -37,7 +37,11 @@ def distracted_swingup_model(**kwargs) -> DBD:
     )
 
 
-@pytest.mark.parametrize("kl", [{}, {"kl_free_nats": 3.0, "kl_balance": 0.5}], ids=["defaults", "dreamer-v1-kl"])
+# The KL alone under Dreamer v1's: without the default self-prediction, which rolls the prior too.
+DREAMER_V1_KL = {"kl_free_nats": 3.0, "kl_balance": 0.5, "auxiliary_losses": {}}
+
+
+@pytest.mark.parametrize("kl", [{}, DREAMER_V1_KL], ids=["defaults", "dreamer-v1-kl"])
 def test_the_prior_trains_under_the_defaults_and_not_under_dreamer_v1_free_nats(kl):
     model = distracted_swingup_model(**kl)
     before = prior_parameters(model)

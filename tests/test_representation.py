@@ -192,7 +192,8 @@ def test_a_model_whose_prior_is_untrained_scores_at_chance_on_the_prior_metrics(
     assert set(OPEN_LOOP_STEPS) == {5, 15}
     for k, value in prior_metrics(untrained, heldout).items():  # a reward head that knows nothing: chance is 1
         assert value >= 1.0, k
-    trained, starved = _model(env, **kwargs), _model(env, kl_free_nats=1e6, **kwargs)  # the floor: no prior gradient
+    # The floor: no prior gradient from the KL (and no self-prediction, which rolls the prior too).
+    trained, starved = _model(env, **kwargs), _model(env, kl_free_nats=1e6, auxiliary_losses={}, **kwargs)
     starting_prior = [p.detach().clone() for p in starved.world_model.rssm.prior_net.parameters()]
     scores = {}
     for name, model in (("trained", trained), ("starved", starved)):

@@ -201,8 +201,9 @@ def test_study_state_model_scores_each_model_at_each_checkpoint(tmp_path):
     }
     variant = "tiny-dbd=dbd:" + json.dumps(tiny)
     run_script(
-        "study_state_model.py", "sb3_dbd/cartpole-swingup_sparse-state-noise32-v0", "--models", "tiny-dbd", "--variant", variant,
-        "--updates", "4", "--checkpoints", "2", "--train-episodes", "2", "--test-episodes", "1", "--out", str(out),
+        "study_state_model.py", "sb3_dbd/cartpole-swingup_sparse-state-noise32-v0",
+        "--models", "tiny-dbd", "--variant", variant, "--updates", "4", "--checkpoints", "2",
+        "--train-episodes", "2", "--test-episodes", "1", "--out", str(out),
     )  # fmt: skip
     summary = json.loads(out.read_text())
     rows = summary["models"]["tiny-dbd"]["rows"]
