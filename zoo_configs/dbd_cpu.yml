@@ -191,7 +191,7 @@ sb3_dbd/cartpole-swingup-state-v0: &dbd-state-cpu
   sequence_length: 32
   kl_free_nats: 0.0                    # no free nats and DreamerV2's KL balancing: the decoder-free prior trains
   kl_balance: 0.8
-  reconstruction_coef: 0.0             # no decoder; the bisimulation term at DBD's defaults
+  reconstruction_coef: 0.0             # no decoder; the bisimulation term and 5-step self-prediction at DBD's defaults
   policy_kwargs: "dict(deter_size=64, stoch_size=16, rssm_hidden_size=64, hidden_size=64)"
 
 sb3_dbd/cartpole-balance-state-v0:
