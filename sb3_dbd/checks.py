@@ -17,7 +17,7 @@ import torch as th
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from torch import nn
 
-from sb3_dbd.bisimulation import BISIM_DISTANCES, BISIM_NORMALIZATIONS, BISIM_TARGETS
+from sb3_dbd.bisimulation import BISIM_DISTANCES, BISIM_LATENTS, BISIM_NORMALIZATIONS, BISIM_PAIRINGS, BISIM_TARGETS
 from sb3_dbd.buffers import available_memory
 from sb3_dbd.type_aliases import SequenceReplayBufferSamples
 
@@ -210,15 +210,18 @@ def check_ranges(algo: OffPolicyAlgorithm) -> None:
             "gamma=1 cannot be the discount of the bisimulation metric (it must be in [0, 1) there): "
             "set bisim_gamma < 1 or gamma < 1"
         )
-    _check_bisimulation_variants(algo)
+    _check_bisimulation_choices(algo)
 
 
-def _check_bisimulation_variants(algo: OffPolicyAlgorithm) -> None:
+def _check_bisimulation_choices(algo: OffPolicyAlgorithm) -> None:
     """
-    ``bisim_target``, ``bisim_normalization`` and ``bisim_distance`` among their choices; ``bisim_max_norm`` given
-    exactly with ``bisim_normalization="max_norm"``, and a finite number > 0 there.
+    The bisimulation term's settings among their choices (``bisim_pairing``, ``bisim_latent``, ``bisim_target``,
+    ``bisim_normalization``, ``bisim_distance``); ``bisim_max_norm`` given exactly with
+    ``bisim_normalization="max_norm"``, and a finite number > 0 there.
     """
     for name, choices in (
+        ("bisim_pairing", BISIM_PAIRINGS),
+        ("bisim_latent", BISIM_LATENTS),
         ("bisim_target", BISIM_TARGETS),
         ("bisim_normalization", BISIM_NORMALIZATIONS),
         ("bisim_distance", BISIM_DISTANCES),

@@ -22,7 +22,7 @@ from torch.nn import functional as F
 
 from sb3_dbd import memory
 from sb3_dbd.auxiliary import check_auxiliary_losses
-from sb3_dbd.bisimulation import BISIM_LATENTS, BISIM_PAIRINGS, bisimulation_term
+from sb3_dbd.bisimulation import bisimulation_term
 from sb3_dbd.buffers import SequenceReplayBuffer, terminations
 from sb3_dbd.checks import (
     CheckedKeywords,
@@ -306,9 +306,6 @@ class DBD(CheckedKeywords, CrashSafeSaving, OffPolicyAlgorithm):
     # ------------------------------------------------------------------ setup
     def _check_hyperparameters(self) -> None:
         check_ranges(self)
-        for name, choices in (("bisim_pairing", BISIM_PAIRINGS), ("bisim_latent", BISIM_LATENTS)):
-            if getattr(self, name) not in choices:
-                raise ValueError(f"{name} must be one of {choices}, got {getattr(self, name)!r}")
         self._check_speed_options()
         if self.symlog_values and not self.uses_target_critic:
             warnings.warn(

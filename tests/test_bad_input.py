@@ -92,6 +92,8 @@ def test_out_of_range_hyperparameters_fail_at_construction_naming_the_argument_a
 @pytest.mark.parametrize(
     ("name", "value", "choices"),
     [
+        ("bisim_pairing", "nearest", r"\('own_action', 'same_action'\)"),
+        ("bisim_latent", "mode", r"\('mean', 'sample'\)"),
         ("bisim_target", "mode", r"\('sample', 'mean'\)"),
         ("bisim_normalization", "batch_norm", r"\('none', 'layer_norm', 'max_norm'\)"),
         ("bisim_normalization", None, r"\('none', 'layer_norm', 'max_norm'\)"),
