@@ -34,8 +34,14 @@ from stable_baselines3.common.vec_env import (
     sync_envs_normalization,
 )
 
-from sb3_dbd.envs import STATE_ENV_IDS
-from sb3_dbd.evaluation import LATENT_FEATURES, EvaluationResults, evaluate, heldout_env_id, representation_metrics
+from sb3_dbd.evaluation import (
+    LATENT_FEATURES,
+    EvaluationResults,
+    evaluate,
+    heldout_env_id,
+    no_heldout_counterpart,
+    representation_metrics,
+)
 from sb3_dbd.open_loop import open_loop_error
 from sb3_dbd.persistence import remove_stale_temporaries_in
 from sb3_dbd.trained_env import NOT_INHERITED as _NOT_INHERITED
@@ -46,9 +52,7 @@ __all__ = [
     "OpenLoopErrorCallback",
     "ProgressCSVCallback",
     "checkpoint_buffer_path",
-    "heldout_counterpart",
     "latest_checkpoint",
-    "no_heldout_counterpart",
     "training_env_id",
     "training_env_kwargs",
 ]
@@ -98,27 +102,6 @@ def _equal(a: Any, b: Any) -> bool:
         return False
 
 
-def heldout_counterpart(train_id: str) -> str | None:
-    """
-    The env on which an agent trained on ``train_id`` meets held-out distractors: the ``-video-test-`` counterpart of
-    a pixel id (:func:`~sb3_dbd.evaluation.heldout_env_id`), ``None`` for a state id of
-    :data:`sb3_dbd.envs.STATE_ENV_IDS` (``sb3_dbd/<domain>-<task>-state-v0``, with or without distractor dimensions),
-    which has no videos to hold out and no held-out split of its distractor dimensions.
-
-    :param train_id: Gymnasium id the agent is trained on.
-    :return: The held-out id, or ``None`` if ``train_id`` has none.
-    :raises ValueError: If ``train_id`` is neither a state id nor of a form with a held-out counterpart.
-    """
-    if train_id in STATE_ENV_IDS:
-        return None
-    return heldout_env_id(train_id)
-
-
-def no_heldout_counterpart(train_id: str) -> str:
-    """:return: What to say where a held-out evaluation of ``train_id`` is skipped (:func:`heldout_counterpart`)."""
-    return f"{train_id} has no held-out counterpart (a state id: there are no distractor videos to hold out)"
-
-
 def _mirror_wrappers(training_env: VecEnv, eval_env: VecEnv) -> VecEnv:
     """Wrap ``eval_env`` like ``training_env`` (frame stacking, normalisation, image transposition)."""
     chain = []
@@ -160,7 +143,7 @@ class HeldOutEvalCallback(EventCallback):
     ``python -m sb3_dbd.zoo train``, ``log_path`` defaults to the run folder.
 
     :param eval_env_id: Gymnasium id to evaluate on; ``None`` derives it from the training env id
-        (:func:`heldout_counterpart`). A training id without a held-out counterpart (a state id) is evaluated on
+        (:func:`~sb3_dbd.evaluation.heldout_env_id`). A training id without a held-out counterpart (a state id) is evaluated on
         nothing: the callback warns once and logs and writes nothing.
     :param eval_freq: Evaluate every ``eval_freq`` agent steps (summed over the training envs); <= 0 disables.
     :param n_eval_episodes: Episodes per evaluation.
@@ -255,7 +238,7 @@ class HeldOutEvalCallback(EventCallback):
         train_id = training_env_id(self.training_env)
         if train_id is None:
             raise ValueError("HeldOutEvalCallback: the training env has no gymnasium id; pass eval_env_id explicitly")
-        heldout = heldout_counterpart(train_id)
+        heldout = heldout_env_id(train_id)
         if heldout is None:
             warnings.warn(
                 f"HeldOutEvalCallback: {no_heldout_counterpart(train_id)}, so no held-out evaluation is run; pass "

@@ -23,6 +23,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.preprocessing import is_image_space, is_image_space_channels_first
 from stable_baselines3.common.vec_env import VecEnv, VecFrameStack
 
+from sb3_dbd.envs import STATE_ENV_IDS
 from sb3_dbd.metrics import linear_probe_r2, order_distance, rank_correlation
 
 __all__ = [
@@ -34,6 +35,7 @@ __all__ = [
     "frames_stacked",
     "heldout_env_id",
     "latent_features",
+    "no_heldout_counterpart",
     "representation_metrics",
     "stack_frames_as_trained",
 ]
@@ -45,18 +47,22 @@ _VIDEO_ID = re.compile(r"^(?P<base>.+)-video-(?P<split>train|test)-(?P<version>v
 _PROJECT_ID = re.compile(r"^(?P<base>sb3_dbd/.+)-(?P<version>v\d+)$")
 
 
-def heldout_env_id(env_id: str) -> str:
+def heldout_env_id(env_id: str) -> str | None:
     """
     The held-out-distractor counterpart of a training env id.
 
     ``sb3_dbd/cartpole-swingup-video-train-v0`` and the clean ``sb3_dbd/cartpole-swingup-v0`` both map to
     ``sb3_dbd/cartpole-swingup-video-test-v0``; a ``-video-test-`` id maps to itself. Any id of the form
-    ``<name>-video-train-v<N>`` maps to ``<name>-video-test-v<N>``.
+    ``<name>-video-train-v<N>`` maps to ``<name>-video-test-v<N>``. A state id of :data:`sb3_dbd.envs.STATE_ENV_IDS`
+    (``sb3_dbd/<domain>-<task>-state-v0``, with or without distractor dimensions) has none: no videos to hold out and
+    no held-out split of its distractor dimensions.
 
     :param env_id: Gymnasium id the agent is trained on.
-    :return: The id of the same task with held-out (test) videos.
-    :raises ValueError: If the id has no held-out counterpart (pass the evaluation id explicitly then).
+    :return: The id of the same task with held-out (test) videos; ``None`` for a state id.
+    :raises ValueError: If the id is no state id and has no held-out counterpart (pass the evaluation id explicitly then).
     """
+    if env_id in STATE_ENV_IDS:
+        return None
     match = _VIDEO_ID.match(env_id)
     if match is not None:
         return f"{match['base']}-video-test-{match['version']}"
@@ -67,6 +73,11 @@ def heldout_env_id(env_id: str) -> str:
         f"Cannot derive a held-out (-video-test-) env id from {env_id!r}: expected '<name>-video-train-v<N>' or "
         "'sb3_dbd/<domain>-<task>-v<N>'. Pass the evaluation env id explicitly (eval_env_id / --env)."
     )
+
+
+def no_heldout_counterpart(env_id: str) -> str:
+    """:return: What to say where a held-out evaluation of ``env_id`` is skipped (:func:`heldout_env_id` is None)."""
+    return f"{env_id} has no held-out counterpart (a state id: there are no distractor videos to hold out)"
 
 
 class EvaluationResults(NamedTuple):

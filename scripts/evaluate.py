@@ -42,8 +42,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecEnv, VecFrameStack, VecNormalize
 
 from sb3_dbd import DBD, Dreamer
-from sb3_dbd.callbacks import heldout_counterpart, no_heldout_counterpart
-from sb3_dbd.evaluation import evaluate_returns, stack_frames_as_trained
+from sb3_dbd.evaluation import evaluate_returns, heldout_env_id, no_heldout_counterpart, stack_frames_as_trained
 from sb3_dbd.trained_env import (
     ActionRepeatMismatch,
     TrainedEnv,
@@ -82,7 +81,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def default_env_id(train_id: str) -> str:
     """The held-out counterpart of ``train_id``; ``train_id`` itself, said on stdout, if it has none (a state id)."""
-    heldout = heldout_counterpart(train_id)
+    heldout = heldout_env_id(train_id)
     if heldout is None:
         print(f"{no_heldout_counterpart(train_id)}: evaluating on the training env itself")
         return train_id

@@ -15,7 +15,8 @@ import pytest
 import yaml
 
 from sb3_dbd import DBD
-from sb3_dbd.callbacks import HeldOutEvalCallback, heldout_counterpart
+from sb3_dbd.callbacks import HeldOutEvalCallback
+from sb3_dbd.evaluation import heldout_env_id
 from sb3_dbd.envs import ENV_IDS, STATE_ENV_IDS
 from sb3_dbd.zoo import ExperimentManager, ZooConfigError, check_hyperparameters, main, register
 
@@ -88,13 +89,13 @@ def test_train_writes_a_loadable_model_and_the_report_layout(trained):
 
 
 @pytest.mark.parametrize("train_id", STATE_ENV_IDS)
-def test_a_state_id_has_no_heldout_counterpart(train_id):
-    assert heldout_counterpart(train_id) is None
+def test_a_state_id_has_no_heldout_env_id(train_id):
+    assert heldout_env_id(train_id) is None
 
 
 @pytest.mark.parametrize("train_id", ["sb3_dbd/cartpole-swingup-video-train-v0", "sb3_dbd/cartpole-swingup-v0"])
 def test_a_pixel_id_has_its_video_test_counterpart(train_id):
-    assert heldout_counterpart(train_id) == "sb3_dbd/cartpole-swingup-video-test-v0"
+    assert heldout_env_id(train_id) == "sb3_dbd/cartpole-swingup-video-test-v0"
 
 
 def test_train_on_a_state_id_skips_the_heldout_evaluation_and_says_so_once(tmp_path):
