@@ -1,12 +1,14 @@
 """World-model-only fitting on a paired-render dataset, and the benchmark's metrics of the fitted latents.
 
-- :func:`dataset_buffer`: a :class:`~sb3_dbd.buffers.SequenceReplayBuffer` filled from a
-  :class:`~sb3_dbd.datasets.PairedDataset`, one stream per view, so that windows are sampled as in :meth:`DBD.train`.
+- :func:`trajectory_buffer`: a :class:`~sb3_dbd.buffers.SequenceReplayBuffer` filled with one trajectory, one env
+  stream per rendering of it, so that windows are sampled as in :meth:`DBD.train`; :func:`dataset_buffer` does it for
+  a :class:`~sb3_dbd.datasets.PairedDataset`, one stream per view.
 - :func:`fit_world_model`: ``K`` updates of a :class:`~sb3_dbd.DBD` / :class:`~sb3_dbd.Dreamer` world model by
   :meth:`DBD._world_model_step`, the step :meth:`DBD.train` takes (same losses, weights and optimizer); no actor or
   critic.
 - :func:`prior_metrics`: how far the prior, rolled forward as imagination rolls it, predicts the held-out rewards.
-- :func:`filter_views`: the filtered posterior (deterministic: posterior means) of every entry under each view.
+- :func:`filter_embeddings`, :func:`filter_views`: the filtered posterior (deterministic: posterior means) of every
+  entry of a trajectory's streams, of a dataset's views.
 - :func:`evaluate_representation`: the metrics of :mod:`sb3_dbd.representation_metrics` and :mod:`sb3_dbd.metrics`
   on the held-out-video renders.
 - :func:`bisimulation_scatter`: latent distances against an on-data bisimulation distance (Figure 2a of the paper).
@@ -44,11 +46,13 @@ __all__ = [
     "bisimulation_scatter",
     "dataset_buffer",
     "evaluate_representation",
+    "filter_embeddings",
     "filter_views",
     "fit_world_model",
     "model_buffer",
     "model_images",
     "prior_metrics",
+    "trajectory_buffer",
 ]
 
 
@@ -78,6 +82,55 @@ def model_images(model: DBD, images: np.ndarray) -> np.ndarray:
     )
 
 
+def trajectory_buffer(
+    observations: np.ndarray,
+    observation_space: spaces.Box,
+    actions: np.ndarray,
+    rewards: np.ndarray,
+    is_first: np.ndarray,
+    *,
+    sequence_length: int,
+    device: th.device | str = "cpu",
+) -> SequenceReplayBuffer:
+    """
+    A replay buffer holding one trajectory once per stream, each stream in its own env, added transition by transition
+    as :meth:`DBD.collect_rollouts` adds them. Episode ends are stored as time limits (the DeepMind Control tasks have
+    no terminal states). Entry ``t`` holds ``o_t`` and what led to it, as in :class:`~sb3_dbd.datasets.PairedDataset`.
+
+    :param observations: ``(N, V, *obs_shape)``: the observations of the ``V`` streams (e.g. renders under ``V`` videos)
+    :param observation_space: the space of one observation
+    :param actions: ``(N, action_dim)`` ``a_{t-1}``, shared by the streams
+    :param rewards: ``(N,)`` ``r_{t-1}``
+    :param is_first: ``(N,)`` bool, the first entry of each episode
+    :param sequence_length: length of the sampled windows
+    :param device: device of the sampled tensors
+    :return: the filled buffer; ``buffer.sample(batch_size)`` draws ``(batch_size, sequence_length)`` windows
+    """
+    n_streams = observations.shape[1]
+    buffer = SequenceReplayBuffer(
+        len(is_first) * n_streams,
+        observation_space,
+        spaces.Box(-1.0, 1.0, actions.shape[1:], np.float32),
+        device=device,
+        n_envs=n_streams,
+        sequence_length=sequence_length,
+    )
+    is_last = np.append(is_first[1:], True)
+    for t in range(1, len(is_first)):
+        if is_first[t]:
+            continue
+        done = bool(is_last[t])
+        buffer.add(
+            observations[t - 1],
+            observations[t],
+            np.repeat(actions[t][None], n_streams, axis=0),
+            np.full(n_streams, rewards[t]),
+            np.full(n_streams, done),
+            [{"TimeLimit.truncated": done} for _ in range(n_streams)],
+        )
+    return buffer
+
+
 def dataset_buffer(
     dataset: PairedDataset,
     views: Sequence[str] = TRAINING_VIEWS,
@@ -87,9 +140,7 @@ def dataset_buffer(
     channels_first: bool = False,
 ) -> SequenceReplayBuffer:
     """
-    A replay buffer holding the dataset once per view, each view in its own env stream, added transition by
-    transition as :meth:`DBD.collect_rollouts` adds them. Episode ends are stored as time limits (the DeepMind
-    Control tasks have no terminal states).
+    :func:`trajectory_buffer` of the dataset's renders, one stream per view.
 
     :param dataset: the paired dataset
     :param views: the views to store, e.g. the training videos ``("A", "B")``
@@ -102,29 +153,10 @@ def dataset_buffer(
     images = np.stack([dataset.observations[view] for view in views], axis=1)  # [N, V, H, W, 3]
     if channels_first:
         images = np.ascontiguousarray(images.transpose(0, 1, 4, 2, 3))  # [N, V, 3, H, W]
-    n_views = len(views)
-    buffer = SequenceReplayBuffer(
-        len(dataset) * n_views,
-        spaces.Box(0, 255, images.shape[2:], np.uint8),
-        spaces.Box(-1.0, 1.0, dataset.actions.shape[1:], np.float32),
-        device=device,
-        n_envs=n_views,
-        sequence_length=sequence_length,
+    space = spaces.Box(0, 255, images.shape[2:], np.uint8)
+    return trajectory_buffer(
+        images, space, dataset.actions, dataset.rewards, dataset.is_first, sequence_length=sequence_length, device=device
     )
-    is_last = dataset.is_last
-    for t in range(1, len(dataset)):
-        if dataset.is_first[t]:
-            continue
-        done = bool(is_last[t])
-        buffer.add(
-            images[t - 1],
-            images[t],
-            np.repeat(dataset.actions[t][None], n_views, axis=0),
-            np.full(n_views, dataset.rewards[t]),
-            np.full(n_views, done),
-            [{"TimeLimit.truncated": done} for _ in views],
-        )
-    return buffer
 
 
 def model_buffer(model: DBD, dataset: PairedDataset, views: Sequence[str], sequence_length: int) -> SequenceReplayBuffer:
@@ -184,28 +216,44 @@ def _embed(model: DBD, images: np.ndarray, chunk_size: int = 256) -> th.Tensor:
 
 
 @th.no_grad()
+def filter_embeddings(model: DBD, embeds: th.Tensor, actions: np.ndarray, is_first: np.ndarray) -> RSSMState:
+    """
+    Filter ``V`` streams of one trajectory from its first entry, with posterior means (no sampling), resetting the
+    state at each episode start as acting does.
+
+    :param model: the model
+    :param embeds: the encoder's embeddings of each stream's observations, ``(N, V, embed_dim)``
+    :param actions: ``(N, action_dim)`` ``a_{t-1}``, shared by the streams
+    :param is_first: ``(N,)`` bool, the first entry of each episode
+    :return: the posterior states, fields of shape ``(N, V, ·)``
+    """
+    model.policy.set_training_mode(False)
+    rssm = model.world_model.rssm
+    n_streams = embeds.shape[1]
+    actions = th.as_tensor(actions, device=model.device)
+    keep = th.as_tensor(~is_first, dtype=th.float32, device=model.device)
+    deter, stoch = rssm.initial(n_streams, model.device)
+    states: list[RSSMState] = []
+    for t in range(len(is_first)):
+        action = (actions[t] * keep[t]).expand(n_streams, -1)
+        state = rssm.filter_step(deter * keep[t], stoch * keep[t], action, embeds[t], deterministic=True)
+        deter, stoch = state.deter, state.stoch
+        states.append(state)
+    return RSSMState(*(th.stack(field) for field in zip(*states, strict=True)))
+
+
+@th.no_grad()
 def filter_views(model: DBD, dataset: PairedDataset, views: Sequence[str]) -> dict[str, tuple[RSSMState, th.Tensor]]:
     """
-    Filter every view of the dataset from its first entry, with posterior means (no sampling), resetting the state
-    at each episode start as acting does.
+    :func:`filter_embeddings` of every view of the dataset.
 
     :return: view -> ``(posterior, embed)``: the posterior states, fields of shape ``(N, ·)``, and the embeddings
         ``(N, embed_dim)``
     """
     views = _check_views(dataset, views)
     model.policy.set_training_mode(False)
-    rssm = model.world_model.rssm
     embeds = th.stack([_embed(model, dataset.observations[view]) for view in views], dim=1)  # [N, V, E]
-    actions = th.as_tensor(dataset.actions, device=model.device)
-    keep = th.as_tensor(~dataset.is_first, dtype=th.float32, device=model.device)
-    deter, stoch = rssm.initial(len(views), model.device)
-    states: list[RSSMState] = []
-    for t in range(len(dataset)):
-        action = (actions[t] * keep[t]).expand(len(views), -1)
-        state = rssm.filter_step(deter * keep[t], stoch * keep[t], action, embeds[t], deterministic=True)
-        deter, stoch = state.deter, state.stoch
-        states.append(state)
-    stacked = RSSMState(*(th.stack(field) for field in zip(*states, strict=True)))  # [N, V, ·]
+    stacked = filter_embeddings(model, embeds, dataset.actions, dataset.is_first)  # [N, V, ·]
     return {view: (RSSMState(*(field[:, index] for field in stacked)), embeds[:, index]) for index, view in enumerate(views)}
 
 

@@ -52,6 +52,7 @@ from sb3_dbd.datasets import BehaviourMixture, _hinge_angle_columns, cartpole_co
 from sb3_dbd.envs.distractors import DistractorDims
 from sb3_dbd.losses import kl_loss
 from sb3_dbd.open_loop import open_loop_error, preserved_random_state
+from sb3_dbd.representation import filter_embeddings, trajectory_buffer
 from sb3_dbd.representation_metrics import probe_r2_transfer, state_targets
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
@@ -136,45 +137,21 @@ def wrappers(env: gym.Env):
 
 
 def episodes_buffer(data: StateEpisodes, sequence_length: int, device: th.device) -> SequenceReplayBuffer:
-    """The episodes added transition by transition, as :meth:`DBD.collect_rollouts` adds them (ends as time limits)."""
-    buffer = SequenceReplayBuffer(
-        len(data.is_first),
-        spaces.Box(-np.inf, np.inf, data.observations.shape[1:], np.float32),
-        spaces.Box(-1.0, 1.0, data.actions.shape[1:], np.float32),
-        device=device,
-        sequence_length=sequence_length,
-    )
-    is_last = np.append(data.is_first[1:], True)
-    for t in range(1, len(data.is_first)):
-        if data.is_first[t]:
-            continue
-        done = bool(is_last[t])
-        buffer.add(
-            data.observations[t - 1][None],
-            data.observations[t][None],
-            data.actions[t][None],
-            np.array([data.rewards[t]]),
-            np.array([done]),
-            [{"TimeLimit.truncated": done}],
-        )
-    return buffer
+    """The episodes as one stream of :func:`~sb3_dbd.representation.trajectory_buffer`."""
+    space = spaces.Box(-np.inf, np.inf, data.observations.shape[1:], np.float32)
+    return trajectory_buffer(
+        data.observations[:, None], space, data.actions, data.rewards, data.is_first,
+        sequence_length=sequence_length, device=device,
+    )  # fmt: skip
 
 
 @th.no_grad()
 def filtered(model: DBD, data: StateEpisodes):
     """The deterministic filter (posterior means) over the episodes: ``(deter, mean, std)``, each ``(N, ·)``."""
-    rssm = model.world_model.rssm
     observations = model.policy.preprocess(th.as_tensor(data.observations, device=model.device))
-    embed = model.world_model.embed(observations[None])[0]
-    actions = th.as_tensor(data.actions, device=model.device)
-    keep = th.as_tensor(~data.is_first, dtype=th.float32, device=model.device)
-    deter, stoch = rssm.initial(1, model.device)
-    deters, means, stds = [], [], []
-    for t in range(len(data.is_first)):
-        state = rssm.filter_step(deter * keep[t], stoch * keep[t], actions[t : t + 1] * keep[t], embed[t : t + 1], True)
-        deter, stoch = state.deter, state.stoch
-        deters.append(deter[0]), means.append(state.mean[0]), stds.append(state.std[0])
-    return th.stack(deters), th.stack(means), th.stack(stds)
+    embeds = model.world_model.embed(observations[None])[0]  # [N, E]
+    state = filter_embeddings(model, embeds[:, None], data.actions, data.is_first)  # [N, 1, ·]
+    return state.deter[:, 0], state.mean[:, 0], state.std[:, 0]
 
 
 def rollout_starts(is_first: np.ndarray, steps: int) -> np.ndarray:
