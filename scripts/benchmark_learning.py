@@ -463,7 +463,10 @@ class CurveCallback(BaseCallback):
         if not isinstance(self.model, DBD) or self.num_timesteps <= self.model.learning_starts:
             return dict.fromkeys(OPEN_LOOP_COLUMNS + RELATIVE_OPEN_LOOP_COLUMNS, np.nan)
         errors = open_loop_error(self.model, n_windows=256)
-        horizon = open_loop_error(self.model, n_windows=256, horizon=max(RELATIVE_OPEN_LOOP_STEPS))
+        longest = max(RELATIVE_OPEN_LOOP_STEPS)
+        # The same windows and samples (open_loop_error restores the random state): roll out again only if the
+        # imagination horizon is not the longest of RELATIVE_OPEN_LOOP_STEPS.
+        horizon = errors if len(errors.open_loop_reward) == longest else open_loop_error(self.model, 256, horizon=longest)
         relative = {f"open_loop_reward_error_{k}": horizon.relative_reward_error(k) for k in RELATIVE_OPEN_LOOP_STEPS}
         return {**errors.summary(), **relative}
 
