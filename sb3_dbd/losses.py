@@ -206,7 +206,7 @@ def normalize_gaussian(mean: th.Tensor, std: th.Tensor, kind: str, radius: float
     """
     _check_same_shape("mean", mean, "std", std)
     normalised, scale = normalize_latent(mean, kind, radius)
-    return normalised, std * scale.unsqueeze(-1)
+    return normalised, std if kind == "none" else std * scale.unsqueeze(-1)  # "none": no product by ones per update
 
 
 def kl_loss(
