@@ -52,7 +52,8 @@ each episode) with their ``value_return_correlation``. The trained DBD/Dreamer m
 ``--seeds S [S ...]`` runs every algo with each seed (``--seed S`` is the same option). ``--jobs N`` runs N of the
 (algo, seed) runs at a time, each as a process of this script with one torch thread, niced by 10 (``--nice``), its
 output in ``log.txt`` beside its curve (two runs side by side on a 2-core machine); ``--jobs 1`` runs them one after
-the other in this process.
+the other in this process. Runs go seed by seed (every algo with the first seed, then with the next), so a grid
+stopped part-way has the same seeds for every algo.
 
 When every run has finished, the command writes a summary (``--summary PATH``; default
 ``docs/results/cartpole-swingup-state/summary.json`` for that task, ``--out/<task>/summary.json`` for the others) and
@@ -915,7 +916,8 @@ def main(argv: list[str] | None = None) -> None:
         f"{load_average()} at the start",
         started=utc_now(),
     )
-    runs = [(algo, seed) for algo in args.algos for seed in args.seeds]
+    # Seed by seed, so that a grid stopped part-way leaves every algo with the same seeds done.
+    runs = [(algo, seed) for seed in args.seeds for algo in args.algos]
     if args.jobs == 1:
         for algo, seed in runs:
             run_here(args, plan, algo, seed)
