@@ -53,7 +53,8 @@ each episode) with their ``value_return_correlation``. The trained DBD/Dreamer m
 (algo, seed) runs at a time, each as a process of this script with one torch thread, niced by 10 (``--nice``), its
 output in ``log.txt`` beside its curve (two runs side by side on a 2-core machine); ``--jobs 1`` runs them one after
 the other in this process. Runs go seed by seed (every algo with the first seed, then with the next), so a grid
-stopped part-way has the same seeds for every algo.
+stopped part-way has the same seeds for every algo; the same command with ``--resume`` keeps the runs whose curve holds
+every evaluation, makes the others and writes the summary of them all.
 
 When every run has finished, the command writes a summary (``--summary PATH``; default
 ``docs/results/cartpole-swingup-state/summary.json`` for that task, ``--out/<task>/summary.json`` for the others) and
@@ -676,6 +677,39 @@ def run_here(args: argparse.Namespace, plan: Plan, algo: str, seed: int) -> None
     print(f"{args.task} {algo} seed {seed}: {curve_line(folder)}", flush=True)
 
 
+def evaluation_steps(plan: Plan) -> list[int]:
+    """:return: The agent steps at which a run of ``plan`` evaluates: every ``eval_freq`` up to ``steps``."""
+    return list(range(plan.eval_freq, plan.steps + 1, plan.eval_freq))
+
+
+def runs_to_make(args: argparse.Namespace, plan: Plan, runs: list[tuple[str, int]]) -> list[tuple[str, int]]:
+    """
+    The ``runs`` that ``--resume`` still has to make: those without a finished curve in their :func:`run_folder`.
+
+    A finished curve is kept (and printed as ``[kept]``) when it evaluated at exactly the steps of ``plan``; a run whose
+    curve stopped part-way is made again from the start.
+
+    :raises ValueError: If a curve was evaluated at other steps than ``plan``'s (another ``--steps`` or ``--eval-freq``).
+    """
+    expected, left = evaluation_steps(plan), []
+    for algo, seed in runs:
+        path = run_folder(args, algo, seed) / CURVE_FILE
+        if not path.is_file():
+            left.append((algo, seed))
+            continue
+        steps = read_curve(path)["steps"].astype(int).tolist()
+        if steps != expected[: len(steps)]:
+            raise ValueError(
+                f"{path} was evaluated at steps {steps}, not every {plan.eval_freq} up to {plan.steps}: "
+                "it was made with other settings (give it another --out or --tag, or remove it)"
+            )
+        if len(steps) < len(expected):
+            left.append((algo, seed))
+            continue
+        print(f"[kept]   {algo} seed {seed}: {curve_line(path.parent)}", flush=True)
+    return left
+
+
 def run_command(args: argparse.Namespace, plan: Plan, algo: str, seed: int) -> list[str]:
     """:return: The command line of this script that makes one run of ``args`` alone, with one torch thread, niced."""
     niceness = RUN_NICENESS if args.nice is None else args.nice
@@ -889,6 +923,12 @@ def parse_args(argv: list[str] | None = None) -> tuple[argparse.Namespace, argpa
         help="the summary JSON to write, curves.png beside it (default: docs/results/<task>/summary.json for the "
         "cartpole-swingup state tasks, <out>/<task>/summary.json for the others)",
     )
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep the runs whose curve.csv in --out already holds every evaluation, and make only the others "
+        "(a grid finished over several sessions; the summary covers them all)",
+    )
     summary.add_argument("--no-summary", action="store_true", help="write no summary (the runs of --jobs do not)")
     args = parser.parse_args(argv)
     if len(set(args.seeds)) < len(args.seeds):
@@ -918,6 +958,11 @@ def main(argv: list[str] | None = None) -> None:
     )
     # Seed by seed, so that a grid stopped part-way leaves every algo with the same seeds done.
     runs = [(algo, seed) for seed in args.seeds for algo in args.algos]
+    if args.resume:
+        try:
+            runs = runs_to_make(args, plan, runs)
+        except ValueError as error:
+            parser.error(str(error))
     if args.jobs == 1:
         for algo, seed in runs:
             run_here(args, plan, algo, seed)

@@ -119,8 +119,8 @@ def test_the_state_task_runs_each_algo_with_its_block_and_summarises_the_seeds(l
     summary_path = tmp_path / "results" / "summary.json"
     argv = [STATE_TASK, "--algos", "dbd", "reward-only", "dreamer", "sac", "--seeds", "0", "1", "--out", str(tmp_path)]
     learning.main([*argv, "--summary", str(summary_path)])
-    assert [(call["algo"], call["seed"]) for call in calls] == [
-        (algo, seed) for algo in ("dbd", "reward-only", "dreamer", "sac") for seed in (0, 1)
+    assert [(call["algo"], call["seed"]) for call in calls] == [  # seed by seed
+        (algo, seed) for seed in (0, 1) for algo in ("dbd", "reward-only", "dreamer", "sac")
     ]
     for call in calls:  # 100k frames at the blocks' action repeat 8, an evaluation every 10k frames
         assert (call["steps"], call["eval_freq"], call["episodes"]) == (12_500, 1250, 10)
@@ -163,6 +163,32 @@ def test_the_state_task_runs_each_algo_with_its_block_and_summarises_the_seeds(l
         plot_learning.main(["--summary", str(tmp_path / "other.json"), "--out", str(again)])
     with pytest.raises(SystemExit, match=r"curve\.csv: not a readable JSON file"):
         plot_learning.main(["--summary", str(tmp_path / STATE_TASK / "dbd" / "seed0" / "curve.csv"), "--out", str(again)])
+
+
+def test_resume_keeps_the_finished_curves_and_remakes_the_rest(learning, tmp_path, monkeypatch, capsys):
+    calls = []
+
+    def fake_run(task, algo, steps, eval_freq, n_eval_episodes, seed, hyperparams, env_kwargs, **kwargs):
+        calls.append((algo, seed))
+        return [dict(steps=s, seconds=1.0, mean=float(seed), std=0.0) for s in range(eval_freq, steps + 1, eval_freq)]
+
+    monkeypatch.setattr(learning, "run", fake_run)
+    tiny = [STATE_TASK, "--steps", "100", "--eval-freq", "50", "--out", str(tmp_path)]
+    learning.main([*tiny, "--algos", "dbd", "sac", "--seeds", "0", "--no-summary"])
+    assert calls == [("dbd", 0), ("sac", 0)]
+    stopped = tmp_path / STATE_TASK / "dbd" / "seed1"  # a run stopped after its first evaluation
+    stopped.mkdir(parents=True)
+    learning.write_curve(stopped / "curve.csv", [dict(steps=50, seconds=1.0, mean=9.0, std=0.0)])
+    calls.clear()
+    learning.main([*tiny, "--algos", "dbd", "sac", "--seeds", "0", "1", "--resume", "--summary", str(tmp_path / "s.json")])
+    assert calls == [("dbd", 1), ("sac", 1)]
+    assert "[kept]   dbd seed 0: 0.0 ± 0.0 after 100 steps" in capsys.readouterr().out
+    summary = json.loads((tmp_path / "s.json").read_text())
+    assert summary["algos"]["dbd"]["returns"] == [0.0, 1.0] and summary["algos"]["sac"]["curve"]["steps"] == [50, 100]
+
+    with pytest.raises(SystemExit):  # curves of another schedule are not mixed in
+        learning.main([*tiny, "--algos", "dbd", "--seeds", "0", "--resume", "--eval-freq", "25", "--no-summary"])
+    assert "was evaluated at steps [50, 100], not every 25 up to 100" in capsys.readouterr().err
 
 
 def test_reward_only_is_dbd_without_the_bisimulation_term_whatever_the_overrides(learning):
