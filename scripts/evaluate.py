@@ -80,8 +80,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def default_env_id(train_id: str) -> str:
-    """The held-out counterpart of ``train_id``; ``train_id`` itself, said on stdout, if it has none (a state id)."""
-    heldout = heldout_env_id(train_id)
+    """
+    The held-out counterpart of ``train_id``; ``train_id`` itself, said on stdout, if it has none (a state id).
+
+    :raises SystemExit: If ``train_id`` is neither a state id nor of a form with a held-out counterpart (e.g.
+        ``Pendulum-v1``): then ``--env`` names the evaluation env.
+    """
+    try:
+        heldout = heldout_env_id(train_id)
+    except ValueError as error:
+        raise SystemExit(f"evaluate.py: error: {error}") from error
     if heldout is None:
         print(f"{no_heldout_counterpart(train_id)}: evaluating on the training env itself")
         return train_id

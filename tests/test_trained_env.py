@@ -119,6 +119,16 @@ def test_evaluate_scores_a_state_model_on_its_own_id_and_says_it_is_not_held_out
     ) in capsys.readouterr().out
 
 
+def test_evaluate_asks_for_the_env_where_the_training_id_has_no_derivable_counterpart(tmp_path):
+    model = tmp_path / "run" / "model.zip"
+    DBD("MlpPolicy", "Pendulum-v1", seed=0, **TINY_ALGO_KWARGS).save(model)
+    (model.parent / "run.json").write_text(json.dumps({"algo": "dbd", "env_id": "Pendulum-v1"}))
+    with pytest.raises(SystemExit, match=r"evaluate.py: error: Cannot derive a held-out .* from 'Pendulum-v1'.*--env"):
+        evaluate_script.main([str(model), "-n", "1"])
+    report = evaluate_script.main([str(model), "-n", "1", "--env", "Pendulum-v1", "--env-kwargs", "{'max_episode_steps': 5}"])
+    assert report["env_id"] == "Pendulum-v1" and report["ep_lengths"] == [5]
+
+
 def test_zoo_record_makes_the_env_at_the_trained_action_repeat(run_folder, tmp_path, capsys):
     # rl_zoo3's record alone reads env_kwargs from args.yml only, so the block's action repeat was lost.
     logs = str(run_folder.parent.parent)
