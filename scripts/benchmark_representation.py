@@ -248,6 +248,19 @@ def make_env(env_id: str, args: argparse.Namespace):
     return make_dmc_env(domain, task, distractor="video", action_repeat=args.action_repeat, size=args.size)
 
 
+def check_rewards_vary(paired: PairedDataset, option: str) -> None:
+    """
+    :raises SystemExit: If every reward of ``paired`` is the same (a sparse task on a short trajectory), so that the
+        reward errors relative to their spread are undefined; say which ``option`` makes it longer.
+    """
+    if np.ptp(paired.rewards[~paired.is_first]) == 0:
+        raise SystemExit(
+            f"benchmark_representation.py: error: every reward of the {len(paired)}-entry {paired.env_id} trajectory of "
+            f"seed {paired.seed} is {paired.rewards[-1]:g}, so no reward error can be scored: collect more entries "
+            f"({option})"
+        )
+
+
 def run_one(name: str, env, fit: PairedDataset, heldout: PairedDataset, args: argparse.Namespace, seed: int) -> dict:
     """Fit one model on ``fit`` and score it on ``heldout``, before and after: metric name -> value, and the scatter."""
     model = make_model(name, env, args, seed)
@@ -432,6 +445,8 @@ def main(argv: list[str] | None = None) -> None:
         for seed in args.seeds:
             fit = dataset(args, env_id, args.train_steps, seed)
             heldout = dataset(args, env_id, args.eval_steps, seed + EVAL_SEED_OFFSET)
+            for paired, option in ((fit, "--train-steps"), (heldout, "--eval-steps")):
+                check_rewards_vary(paired, option)
             for name in args.models:
                 run = run_one(name, env, fit, heldout, args, seed)
                 per_model[name].append(run["metrics"])

@@ -155,6 +155,14 @@ def test_a_second_run_merges_its_models_with_their_provenance(bench, tmp_path):
     assert list(json.loads((tmp_path / "results.json").read_text())["results"][ENV]) == ["dbd"]
 
 
+def test_a_trajectory_without_varied_rewards_is_refused_before_any_model_is_fitted(bench, tmp_path):
+    # --quick's 40 entries of the sparse swing-up never reach the upright pole that alone is rewarded.
+    with pytest.raises(SystemExit, match=r"every reward of the 40-entry cartpole-swingup_sparse trajectory of seed 0 is 0, "
+                       r"so no reward error can be scored: collect more entries \(--train-steps\)"):  # fmt: skip
+        bench.main(["--quick", "--env", "cartpole-swingup_sparse", "--out", str(tmp_path), "--models", "dbd", "--seeds", "0"])
+    assert not (tmp_path / "results.json").exists()
+
+
 def test_a_row_from_a_run_before_a_metric_existed_shows_a_dash(bench, tmp_path):
     measured = {metric: {"mean": 0.5, "std": 0.1, "values": [0.4, 0.6]} for metric in bench.TABLE_METRICS}
     earlier = {key: value for key, value in measured.items() if key not in ("prior_kl", "kl_below_floor")}
