@@ -22,6 +22,10 @@
   without and with 32 dimensions of Gaussian noise appended to the observation
   (``sb3_dbd/cartpole-swingup_sparse-state-noise32-v0``), each with its blocks and its
   ``docs/results/<task>/summary.json``.
+- ``cartpole-swingup-ar8``: the paper's task from pixels, ``sb3_dbd/cartpole-swingup-video-train-v0`` at action repeat
+  8 for 100k frames (12,500 agent steps), evaluated on the held-out ``-video-test-`` videos every 10k frames, with the
+  pixel blocks of ``zoo_configs/dbd_cpu.yml`` and ``dreamer_cpu.yml`` on the state blocks' schedule (:data:`AR8_SCHEDULE`:
+  Dreamer v1's 100 updates per 1,000 frames); its summary goes to ``docs/results/cartpole-swingup-ar8/summary.json``.
 
 Algos: ``dbd``, ``reward-only`` (DBD with ``bisim_coef=0``, everything else as DBD's), ``dreamer``, ``sac`` (SB3's
 SAC at its defaults), and the policies that do not learn, ``random`` and ``zero`` (evaluated once, at step 0).
@@ -57,18 +61,20 @@ stopped part-way has the same seeds for every algo; the same command with ``--re
 every evaluation, makes the others and writes the summary of them all.
 
 When every run has finished, the command writes a summary (``--summary PATH``; default
-``docs/results/cartpole-swingup-state/summary.json`` for that task, ``--out/<task>/summary.json`` for the others) and
-the figure of its curves, ``curves.png`` beside it (``scripts/plot_learning.py --summary`` draws it again). The summary
-holds ``task``, ``env_id``, ``eval_env_id``, ``policy``, ``frames`` (agent steps × action repeat of one run),
-``action_repeat``, ``steps``, ``eval_freq`` (agent steps), ``eval_episodes``, ``seeds``, ``env_kwargs``,
-``hyperparams`` (``--hyperparams``), and per algo (keyed ``<algo><tag>``): ``class``, ``zoo_config`` (the YAML file
-of its keyword arguments; null for the task's built-in ones, SAC and the policies that do not learn), ``overrides``
-(what was set over them), ``returns`` (per seed, in the order of ``seeds``: the mean return of the deterministic
-policy at the seed's last evaluation), ``seconds`` (per seed: the training wall-clock at that evaluation) and
-``curve``: ``frames`` and ``steps`` of the evaluations every seed made, ``returns`` (per seed, the mean return at each
-of them) and ``mean`` (their mean over the seeds at each); then ``command``, ``commit`` (``+changes`` when the work
-tree differed from it), ``machine`` (CPU, runs at a time, torch threads, load average at the start), ``started`` and
-``finished`` (UTC). A run that fails leaves its log and stops the command before the summary (exit status 1).
+``docs/results/<task>/summary.json`` for the cartpole-swingup state tasks and ``cartpole-swingup-ar8``,
+``--out/<task>/summary.json`` for the others) and the figure of its curves, ``curves.png`` beside it
+(``scripts/plot_learning.py --summary`` draws it again). The summary holds ``task``, ``env_id``, ``eval_env_id``,
+``policy``, ``frames`` (agent steps × action repeat of one run), ``action_repeat``, ``steps``, ``eval_freq`` (agent
+steps), ``eval_episodes``, ``seeds``, ``env_kwargs``, ``hyperparams`` (``--hyperparams``), and per algo (keyed
+``<algo><tag>``): ``class``, ``zoo_config`` (the YAML file of its keyword arguments; null for the task's built-in
+ones, SAC and the policies that do not learn), ``overrides`` (what was set over them: the task's schedule,
+``--hyperparams``, the algo's own), ``returns`` (per seed, in the order of ``seeds``: the mean return of the
+deterministic policy at the seed's last evaluation), ``seconds`` (per seed: the training wall-clock at that
+evaluation) and ``curve``: ``frames`` and ``steps`` of the evaluations every seed made, ``returns`` (per seed, the
+mean return at each of them) and ``mean`` (their mean over the seeds at each); then ``command``, ``commit``
+(``+changes`` when the work tree differed from it), ``machine`` (CPU, runs at a time, torch threads, load average at
+the start), ``started`` and ``finished`` (UTC). A run that fails leaves its log and stops the command before the
+summary (exit status 1).
 
 Usage::
 
@@ -236,6 +242,10 @@ def make_state_cartpole(action_repeat: int = 8, render_mode: str | None = None) 
 gym.register(STATE_ENV_ID, entry_point=make_state_cartpole)
 
 CARTPOLE_PIXELS = dict(policy="CnnPolicy", steps=30_000, kwargs=CARTPOLE_KWARGS)
+#: The pixel blocks' schedule moved to action repeat 8, as the state blocks have it: every transition of 100k frames
+#: kept, 5,000 frames of random actions, then 100 updates every 1,000 frames (Dreamer v1's ratio).
+AR8_SCHEDULE = dict(buffer_size=12_500, learning_starts=625, train_freq=125, gradient_steps=100)
+
 TASKS = {
     "pendulum": dict(
         train_env="Pendulum-v1", eval_env="Pendulum-v1", policy="MlpPolicy", steps=10_000, kwargs=PENDULUM_KWARGS
@@ -278,6 +288,18 @@ TASKS = {
         )
         for task in ("cartpole-swingup_sparse-state", "cartpole-swingup_sparse-state-noise32")
     },
+    # The paper's task at action repeat 8: a budget in frames, each algo's pixel block on the schedule above.
+    "cartpole-swingup-ar8": dict(
+        train_env="sb3_dbd/cartpole-swingup-video-train-v0",
+        eval_env="sb3_dbd/cartpole-swingup-video-test-v0",
+        policy="CnnPolicy",
+        frames=100_000,
+        eval_frames=10_000,
+        env_kwargs={"action_repeat": 8},
+        schedule=AR8_SCHEDULE,
+        zoo_configs={"dbd": DBD_CPU_CONFIG, "reward-only": DBD_CPU_CONFIG, "dreamer": DREAMER_CPU_CONFIG},
+        summary=ROOT / "docs" / "results" / "cartpole-swingup-ar8" / "summary.json",
+    ),
 }
 
 
@@ -608,14 +630,17 @@ def plan_runs(args: argparse.Namespace) -> Plan:
         if path is None:
             algo_kwargs[algo] = task["kwargs"]
             continue
-        algo_kwargs[algo], own = zoo_block(path, task["train_env"])
+        block, own = zoo_block(path, task["train_env"])
+        algo_kwargs[algo] = {**block, **task.get("schedule", {})}
         differing = [key for key in SHARED_KEYS if own.get(key) != experiment.get(key)]
         if differing:
             raise ValueError(
                 f"{path}'s block for {task['train_env']!r} differs from {reference}'s in {differing}: "
                 "the algos of one command run alike (pass --zoo-config FILE for all of them, or run them apart)"
             )
-    env_kwargs = args.env_kwargs if args.env_kwargs is not None else dict(experiment.get("env_kwargs") or {})
+    env_kwargs = (
+        args.env_kwargs if args.env_kwargs is not None else dict(experiment.get("env_kwargs") or task.get("env_kwargs") or {})
+    )
     repeat = action_repeat(task["train_env"], env_kwargs)
     if args.steps is not None:
         steps = args.steps
@@ -796,7 +821,8 @@ def build_summary(args: argparse.Namespace, plan: Plan, provenance: dict) -> dic
     for algo in args.algos:
         curves = [read_curve(run_folder(args, algo, seed)) for seed in args.seeds]
         algo_class = ALGORITHMS[algo][0].__name__ if algo in ALGORITHMS else "SAC" if algo == "sac" else f"{algo} policy"
-        overrides = {**args.hyperparams, **ALGORITHMS[algo][1]} if algo in ALGORITHMS else {}
+        schedule = plan.task.get("schedule", {}) if plan.zoo_configs.get(algo) else {}
+        overrides = {**schedule, **args.hyperparams, **ALGORITHMS[algo][1]} if algo in ALGORITHMS else {}
         algos[f"{algo}{args.tag}"] = dict(
             {"class": algo_class, "zoo_config": relative_path(plan.zoo_configs.get(algo)), "overrides": overrides},
             **algo_summary(curves, plan.action_repeat),
@@ -868,13 +894,14 @@ def parse_args(argv: list[str] | None = None) -> tuple[argparse.Namespace, argpa
         "--steps",
         type=positive_int,
         help="agent steps of each run (default: the task's: 10k for pendulum, 30k for the pixel cartpole tasks, "
-        "100k frames at the action repeat for the cartpole-swingup state tasks, or a --zoo-config block's n_timesteps)",
+        "100k frames at the action repeat for the cartpole-swingup state tasks and cartpole-swingup-ar8, or a "
+        "--zoo-config block's n_timesteps)",
     )
     parser.add_argument(
         "--eval-freq",
         type=positive_int,
         help="agent steps between evaluations (default: 10k frames at the action repeat for the cartpole-swingup state "
-        f"tasks, else {DEFAULT_EVAL_FREQ})",
+        f"tasks and cartpole-swingup-ar8, else {DEFAULT_EVAL_FREQ})",
     )
     parser.add_argument("--eval-episodes", type=positive_int, default=10)
     parser.add_argument("--seeds", "--seed", type=int, nargs="+", default=[0], help="one run of every algo per seed")
@@ -921,7 +948,7 @@ def parse_args(argv: list[str] | None = None) -> tuple[argparse.Namespace, argpa
         "--summary",
         type=pathlib.Path,
         help="the summary JSON to write, curves.png beside it (default: docs/results/<task>/summary.json for the "
-        "cartpole-swingup state tasks, <out>/<task>/summary.json for the others)",
+        "cartpole-swingup state tasks and cartpole-swingup-ar8, <out>/<task>/summary.json for the others)",
     )
     parser.add_argument(
         "--resume",

@@ -333,3 +333,37 @@ def test_the_sparse_state_tasks_run_their_blocks_into_their_results_folders(lear
     env = gym.make(entry["train_env"], **experiment["env_kwargs"])
     assert env.observation_space.shape == (obs_dim,)
     env.close()
+
+
+def test_the_pixel_task_at_action_repeat_8_runs_the_pixel_blocks_on_the_state_blocks_schedule(learning, tmp_path, monkeypatch):
+    calls = []
+
+    def fake_run(task, algo, steps, eval_freq, n_eval_episodes, seed, hyperparams, env_kwargs, **kwargs):
+        calls.append(dict(task=task, algo=algo, steps=steps, eval_freq=eval_freq, env_kwargs=env_kwargs))
+        return [dict(steps=s, seconds=1.0, mean=1.0, std=0.0) for s in range(eval_freq, steps + 1, eval_freq)]
+
+    monkeypatch.setattr(learning, "run", fake_run)
+    summary_path = tmp_path / "summary.json"
+    argv = ["cartpole-swingup-ar8", "--algos", "dbd", "dreamer", "random", "--out", str(tmp_path)]
+    learning.main([*argv, "--summary", str(summary_path)])
+    pixel_id = "sb3_dbd/cartpole-swingup-video-train-v0"
+    by_algo = {call["algo"]: call for call in calls}
+    for algo, config in (("dbd", CPU_CONFIG), ("dreamer", DREAMER_CPU_CONFIG)):
+        call = by_algo[algo]
+        assert (call["steps"], call["eval_freq"], call["env_kwargs"]) == (12_500, 1250, {"action_repeat": 8})
+        assert call["task"]["policy"] == "CnnPolicy" and call["task"]["eval_env"] == "sb3_dbd/cartpole-swingup-video-test-v0"
+        block = learning.zoo_block(config, pixel_id)[0]
+        assert block["train_freq"] == 100 and block["gradient_steps"] == 20  # the block's own, at action repeat 2
+        assert call["task"]["kwargs"] == {**block, **learning.AR8_SCHEDULE}
+    # 100 updates per 125 agent steps of 8 frames: Dreamer v1's 100 per 1,000 frames, as in the state blocks
+    state_block = learning.zoo_block(CPU_CONFIG, STATE_ID)[0]
+    assert {key: state_block[key] for key in learning.AR8_SCHEDULE} == learning.AR8_SCHEDULE
+    assert by_algo["random"]["env_kwargs"] == {"action_repeat": 8}
+    summary = json.loads(summary_path.read_text())
+    assert (summary["frames"], summary["action_repeat"], summary["env_kwargs"]) == (100_000, 8, {"action_repeat": 8})
+    assert summary["algos"]["dbd"]["overrides"] == learning.AR8_SCHEDULE
+    assert summary["algos"]["random"]["overrides"] == {}
+    assert (
+        learning.TASKS["cartpole-swingup-ar8"]["summary"]
+        == ROOT / "docs" / "results" / "cartpole-swingup-ar8" / "summary.json"
+    )
