@@ -16,7 +16,7 @@ import torch as th
 from torch import nn
 
 from sb3_dbd.checks import is_finite_number, is_integer
-from sb3_dbd.losses import inverse_dynamics_loss, self_prediction_loss, shift_left
+from sb3_dbd.losses import self_prediction_loss, shift_left
 from sb3_dbd.torch_layers import build_mlp
 from sb3_dbd.type_aliases import RSSMState, SequenceReplayBufferSamples
 from sb3_dbd.world_model import RSSM, WorldModel
@@ -25,7 +25,6 @@ __all__ = [
     "AUXILIARY_LOSSES",
     "AuxiliaryLoss",
     "HeadDims",
-    "InverseDynamics",
     "SelfPrediction",
     "build_auxiliary_losses",
     "check_auxiliary_losses",
@@ -43,8 +42,6 @@ class HeadDims:
     :param action_dim: Action dimension.
     :param hidden_sizes: Widths of a head's hidden layers (``net_arch[<name>]``, else two layers of ``hidden_size``).
     :param activation_fn: Activation class of the heads.
-    :param stoch_dim: Width of the stochastic state ``s`` (None: not given; a term whose head reads ``s`` alone
-        refuses to build without it).
     """
 
     feature_dim: int
@@ -52,7 +49,6 @@ class HeadDims:
     action_dim: int
     hidden_sizes: list[int]
     activation_fn: type[nn.Module]
-    stoch_dim: int | None = None
 
 
 class AuxiliaryLoss(nn.Module):
@@ -162,47 +158,8 @@ class SelfPrediction(AuxiliaryLoss):
         return self_prediction_loss(predicted, embed, batch.is_first)
 
 
-class InverseDynamics(AuxiliaryLoss):
-    """
-    Inverse dynamics (Kemertas & Aumentado-Armstrong 2021): a head predicts the action ``a_t`` from the posterior
-    means ``[μ_t, μ_{t+1}]`` of consecutive steps of one episode, scored by
-    :func:`~sb3_dbd.losses.inverse_dynamics_loss`. The gradient reaches the head and, through the means, the
-    posterior and the encoder: the state keeps what the agent's actions change.
-
-    :param dims: Sizes of the head (``[μ_t, μ_{t+1}] → a_t``); ``dims.stoch_dim`` is needed.
-    :param coef: Weight of the term (1.0).
-    :raises ValueError: If ``dims.stoch_dim`` is not given.
-    """
-
-    name: ClassVar[str] = "inverse_dynamics"
-
-    def __init__(self, dims: HeadDims, coef: float = 1.0):
-        super().__init__(dims, coef)
-        if dims.stoch_dim is None:
-            raise ValueError(
-                "auxiliary_losses['inverse_dynamics'] reads the posterior means: its HeadDims need stoch_dim, the "
-                "width of the stochastic state"
-            )
-        self.head = build_mlp(2 * dims.stoch_dim, dims.hidden_sizes, dims.action_dim, dims.activation_fn)
-
-    def loss(
-        self,
-        batch: SequenceReplayBufferSamples,
-        posterior: RSSMState,
-        embed: th.Tensor,
-        world_model: WorldModel,
-    ) -> th.Tensor:
-        pairs = th.cat([posterior.mean[:, :-1], posterior.mean[:, 1:]], dim=-1)  # [B, T-1, 2Z]
-        predicted = self.head(pairs).float()  # [B, T-1, A], float32 also under autocast
-        # a_t is stored with o_{t+1}; a pair counts where o_{t+1} does not start an episode.
-        return inverse_dynamics_loss(predicted, batch.actions[:, 1:], batch.is_first[:, 1:] == 0)
-
-
 #: The auxiliary terms by name.
-AUXILIARY_LOSSES: dict[str, type[AuxiliaryLoss]] = {
-    SelfPrediction.name: SelfPrediction,
-    InverseDynamics.name: InverseDynamics,
-}
+AUXILIARY_LOSSES: dict[str, type[AuxiliaryLoss]] = {SelfPrediction.name: SelfPrediction}
 
 
 def _did_you_mean(name: str, choices: list[str]) -> str:

@@ -17,7 +17,7 @@ import torch as th
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from torch import nn
 
-from sb3_dbd.bisimulation import BISIM_DISTANCES, BISIM_LATENTS, BISIM_NORMALIZATIONS, BISIM_PAIRINGS, BISIM_TARGETS
+from sb3_dbd.bisimulation import BISIM_LATENTS, BISIM_PAIRINGS
 from sb3_dbd.buffers import available_memory
 from sb3_dbd.type_aliases import SequenceReplayBufferSamples
 
@@ -214,34 +214,10 @@ def check_ranges(algo: OffPolicyAlgorithm) -> None:
 
 
 def _check_bisimulation_choices(algo: OffPolicyAlgorithm) -> None:
-    """
-    The bisimulation term's settings among their choices (``bisim_pairing``, ``bisim_latent``, ``bisim_target``,
-    ``bisim_normalization``, ``bisim_distance``); ``bisim_max_norm`` given exactly with
-    ``bisim_normalization="max_norm"``, and a finite number > 0 there.
-    """
-    for name, choices in (
-        ("bisim_pairing", BISIM_PAIRINGS),
-        ("bisim_latent", BISIM_LATENTS),
-        ("bisim_target", BISIM_TARGETS),
-        ("bisim_normalization", BISIM_NORMALIZATIONS),
-        ("bisim_distance", BISIM_DISTANCES),
-    ):
+    """The bisimulation term's settings among their choices (``bisim_pairing``, ``bisim_latent``)."""
+    for name, choices in (("bisim_pairing", BISIM_PAIRINGS), ("bisim_latent", BISIM_LATENTS)):
         value = getattr(algo, name)
         require(isinstance(value, str) and value in choices, name, value, f"one of {choices}")
-    radius = algo.bisim_max_norm
-    if algo.bisim_normalization != "max_norm":
-        if radius is not None:
-            raise ValueError(
-                f"bisim_max_norm={radius!r} is the radius of bisim_normalization='max_norm', but bisim_normalization is "
-                f"{algo.bisim_normalization!r}: set bisim_normalization='max_norm', or leave bisim_max_norm None"
-            )
-        return
-    if radius is None:
-        raise ValueError(
-            "bisim_normalization='max_norm' needs bisim_max_norm, the radius R > 0 the latents are capped at: set "
-            "bisim_max_norm (Kemertas & Aumentado-Armstrong's 0.5·bisim_reward_scale·r_max for rewards in [0, r_max])"
-        )
-    require(is_finite_number(radius) and radius > 0, "bisim_max_norm", radius, "a finite number > 0 (the radius R)")
 
 
 def _check_learning_rate(rate: Any, name: str, schedule: bool = False) -> None:

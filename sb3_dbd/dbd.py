@@ -122,19 +122,6 @@ class DBD(CheckedKeywords, CrashSafeSaving, OffPolicyAlgorithm):
         ``|Δr| + c_T·W2``; the paper's eq. 3 is ``k = 1``).
     :param bisim_latent: Latent the bisimulation loss regularises: ``"mean"`` (default, the posterior mean) or
         ``"sample"`` (the paper's reparameterised posterior sample).
-    :param bisim_target: State the target's next-state Gaussians are predicted from: ``"sample"`` (default, the prior
-        the filter computed from the posterior sample) or ``"mean"`` (the prior at ``f(h_t, μ_t, a_t)``: a
-        deterministic target, whose transition distance between equal states is zero whatever their samples).
-    :param bisim_normalization: Coordinates of the metric: ``"none"`` (default), ``"layer_norm"`` (LayerNorm without
-        affine parameters, as DBC's released encoder; the next-state Gaussians by the map of their own means) or
-        ``"max_norm"`` (latents and next-state means capped at the L2 norm ``bisim_max_norm``, Kemertas &
-        Aumentado-Armstrong 2021).
-    :param bisim_max_norm: The radius ``R > 0`` of ``"max_norm"`` (None otherwise). Kemertas' radius is
-        ``0.5·c_R/(1 − c_T)``: with the metric ``(1 − c_T)·k·|Δr| + c_T·W2`` and rewards in ``[0, r_max]`` per agent
-        step it is ``0.5·k·r_max``.
-    :param bisim_distance: Distances of the metric: ``"l1"`` (default, L1 between latents, W2 between next-state
-        Gaussians) or ``"cosine"`` (SimSR, Zang et al. 2022: ``1 − cos`` of latents and of next-state means, in
-        ``[0, 2]``, so ``bisim_reward_scale`` should bring ``(1 − c_T)·k·|Δr|`` to that range).
     :param auxiliary_losses: Auxiliary world-model losses beside the paper's, ``{name: {parameter: value}}``
         (:mod:`sb3_dbd.auxiliary`; ``{}`` or None: none). The default is :data:`DEFAULT_AUXILIARY_LOSSES`, a 5-step
         self-prediction of the encoder's embeddings. Each is logged as ``train/<name>_loss``.
@@ -209,10 +196,6 @@ class DBD(CheckedKeywords, CrashSafeSaving, OffPolicyAlgorithm):
         bisim_gamma: float | None = None,
         bisim_reward_scale: float = 100.0,
         bisim_latent: str = "mean",
-        bisim_target: str = "sample",
-        bisim_normalization: str = "none",
-        bisim_max_norm: float | None = None,
-        bisim_distance: str = "l1",
         auxiliary_losses: dict[str, dict[str, Any]] | None = DEFAULT_AUXILIARY_LOSSES,
         actor_entropy_coef: float = 0.0,
         normalize_returns: bool = False,
@@ -280,10 +263,6 @@ class DBD(CheckedKeywords, CrashSafeSaving, OffPolicyAlgorithm):
         self.bisim_gamma = bisim_gamma
         self.bisim_reward_scale = bisim_reward_scale
         self.bisim_latent = bisim_latent
-        self.bisim_target = bisim_target
-        self.bisim_normalization = bisim_normalization
-        self.bisim_max_norm = bisim_max_norm
-        self.bisim_distance = bisim_distance
         self.auxiliary_losses = copy.deepcopy(auxiliary_losses)
         self.actor_entropy_coef = actor_entropy_coef
         self.normalize_returns = normalize_returns
@@ -429,8 +408,7 @@ class DBD(CheckedKeywords, CrashSafeSaving, OffPolicyAlgorithm):
             losses["bisim_loss"] = bisimulation_term(
                 self.world_model.rssm, posterior, prior_mean, prior_std, batch, gamma,
                 pairing=self.bisim_pairing, latent=self.bisim_latent, reward_scale=self.bisim_reward_scale,
-                reward_head=self.world_model.reward, target=self.bisim_target, normalization=self.bisim_normalization,
-                max_norm=self.bisim_max_norm, distance=self.bisim_distance,
+                reward_head=self.world_model.reward,
             )  # fmt: skip
         if self.world_model.decoder is not None:
             losses["reconstruction_loss"] = self.world_model.reconstruction_loss(features, observations)

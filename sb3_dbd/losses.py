@@ -12,15 +12,9 @@ from torch.distributions import Normal, kl_divergence
 from torch.nn import functional as F
 
 __all__ = [
-    "BISIMULATION_DISTANCES",
-    "LATENT_NORMALIZATIONS",
     "bisimulation_loss",
-    "cosine_distance",
-    "inverse_dynamics_loss",
     "kl_loss",
     "lambda_return",
-    "normalize_gaussian",
-    "normalize_latent",
     "open_loop_masks",
     "return_range",
     "self_prediction_loss",
@@ -30,14 +24,6 @@ __all__ = [
     "tanh_gaussian_log_prob",
     "w2_diag_gaussian",
 ]
-
-#: Distances of the bisimulation loss: L1 between latents and W2 between next-state Gaussians (DBD's eq. 3), or one
-#: minus the cosine similarity of latents and of next-state means (SimSR, Zang et al. 2022).
-BISIMULATION_DISTANCES = ("l1", "cosine")
-#: Maps of the latents before the bisimulation metric (:func:`normalize_latent`).
-LATENT_NORMALIZATIONS = ("none", "layer_norm", "max_norm")
-#: The ``ε`` of ``"layer_norm"`` (``torch.nn.LayerNorm``'s default).
-LAYER_NORM_EPS = 1e-5
 
 
 def _check_same_shape(name_a: str, a: th.Tensor, name_b: str, b: th.Tensor) -> None:
@@ -82,7 +68,6 @@ def bisimulation_loss(
     partner_next_mean: th.Tensor,
     partner_next_std: th.Tensor,
     gamma: float,
-    distance: str = "l1",
 ) -> th.Tensor:
     """
     Bisimulation regulariser of DBD, eq. (3):
@@ -94,10 +79,6 @@ def bisimulation_loss(
     posterior sample, so gradients flow into it (and into ``partner_latent``); the target part
     (reward difference and transition distance) is detached here, as in DBC.
 
-    With ``distance="cosine"`` both distances are SimSR's (Zang et al. 2022): ``1 − cos(s_i, s'_i)`` is regularised
-    toward ``(1 − γ)|r_i − r'_i| + γ·(1 − cos(μ_i, μ'_i))`` of the next-state means (the standard deviations are not
-    used); :func:`cosine_distance` lies in ``[0, 2]``.
-
     :param latent: Stochastic latent states ``s``, shape ``(N, Z)``.
     :param partner_latent: Partner latent states ``s'``, shape ``(N, Z)``.
     :param reward: Rewards ``r`` obtained from ``s``, shape ``(N,)``.
@@ -107,7 +88,6 @@ def bisimulation_loss(
     :param partner_next_mean: Mean of the predicted next-state Gaussian from ``s'``, shape ``(N, Z)``.
     :param partner_next_std: Its standard deviation, shape ``(N, Z)``.
     :param gamma: Discount factor γ of the bisimulation metric, in ``[0, 1)``.
-    :param distance: One of :data:`BISIMULATION_DISTANCES`: ``"l1"`` (L1 and W2, eq. 3) or ``"cosine"`` (SimSR).
     :return: The scalar loss.
     """
     _check_ndim("latent", latent, 2, "(N, Z)")
@@ -127,86 +107,15 @@ def bisimulation_loss(
             raise ValueError(f"`{name}` must have {latent.shape[0]} rows like `latent`, got shape {tuple(tensor.shape)}")
     if not 0.0 <= gamma < 1.0:
         raise ValueError(f"`gamma` must be in [0, 1), got {gamma}")
-    if distance not in BISIMULATION_DISTANCES:
-        raise ValueError(f"`distance` must be one of {BISIMULATION_DISTANCES}, got {distance!r}")
 
-    # ‖s − s'‖₁ (or 1 − cos): the latent distance that is regularised (gradients flow here; zero at s = s')
-    if distance == "cosine":
-        latent_distance = cosine_distance(latent, partner_latent)
-    else:
-        latent_distance = th.linalg.vector_norm(latent - partner_latent, ord=1, dim=-1)
+    # ‖s − s'‖₁: the latent distance that is regularised (gradients flow here; zero at s = s')
+    distance = th.linalg.vector_norm(latent - partner_latent, ord=1, dim=-1)
     with th.no_grad():
         # (1 − γ)|r − r'| + γ·W2(next, partner_next): the bisimulation target (eq. 2 with W1 → W2)
         reward_distance = (reward - partner_reward).abs()
-        if distance == "cosine":
-            transition_distance = cosine_distance(next_mean, partner_next_mean)
-        else:
-            transition_distance = w2_diag_gaussian(next_mean, next_std, partner_next_mean, partner_next_std)
+        transition_distance = w2_diag_gaussian(next_mean, next_std, partner_next_mean, partner_next_std)
         target = (1.0 - gamma) * reward_distance + gamma * transition_distance
-    return (latent_distance - target).pow(2).mean()
-
-
-def cosine_distance(a: th.Tensor, b: th.Tensor) -> th.Tensor:
-    """
-    ``1 − cos(a_i, b_i)``, row by row (SimSR's distance, Zang et al. 2022); a zero row has cosine 0 with any row.
-
-    :param a: Shape ``(N, D)``.
-    :param b: Shape ``(N, D)``.
-    :return: The distances, in ``[0, 2]``, shape ``(N,)``.
-    """
-    _check_ndim("a", a, 2, "(N, D)")
-    _check_same_shape("a", a, "b", b)
-    return 1.0 - F.cosine_similarity(a, b, dim=-1)
-
-
-def normalize_latent(x: th.Tensor, kind: str, radius: float | None = None) -> tuple[th.Tensor, th.Tensor]:
-    """
-    The row-wise affine map ``x ↦ (x − m)·c`` into the coordinates a bisimulation metric is computed in:
-
-    - ``"none"``: ``m = 0``, ``c = 1``;
-    - ``"layer_norm"``: LayerNorm without affine parameters (DBC's released encoder ends in one), ``m = mean(x)``,
-      ``c = 1/sqrt(var(x) + ε)`` with the row's biased variance and ``ε =`` :data:`LAYER_NORM_EPS`;
-    - ``"max_norm"``: the projection onto the L2 ball of radius ``R`` (Kemertas & Aumentado-Armstrong 2021),
-      ``m = 0``, ``c = min(1, R/‖x‖₂)``.
-
-    Gradients flow through ``m`` and ``c``.
-
-    :param x: Latents, shape ``(N, D)``.
-    :param kind: One of :data:`LATENT_NORMALIZATIONS`.
-    :param radius: The radius ``R > 0`` of ``"max_norm"`` (unused by the others).
-    :return: ``(normalised, scale)``: the mapped latents, shape ``(N, D)``, and each row's factor ``c``, shape ``(N,)``.
-    """
-    _check_ndim("x", x, 2, "(N, D)")
-    if kind not in LATENT_NORMALIZATIONS:
-        raise ValueError(f"`kind` must be one of {LATENT_NORMALIZATIONS}, got {kind!r}")
-    if kind == "layer_norm":
-        shift = x.mean(dim=-1, keepdim=True)
-        scale = (x.var(dim=-1, unbiased=False) + LAYER_NORM_EPS).rsqrt()
-        return (x - shift) * scale.unsqueeze(-1), scale
-    if kind == "max_norm":
-        if radius is None or not (math.isfinite(radius) and radius > 0):
-            raise ValueError(f'`radius` must be a finite number > 0 with kind="max_norm", got {radius!r}')
-        # R / max(‖x‖, R) = min(1, R/‖x‖), without a division by a zero norm
-        scale = radius / th.linalg.vector_norm(x, dim=-1).clamp(min=radius)
-        return x * scale.unsqueeze(-1), scale
-    return x, x.new_ones(x.shape[0])
-
-
-def normalize_gaussian(mean: th.Tensor, std: th.Tensor, kind: str, radius: float | None = None) -> tuple[th.Tensor, th.Tensor]:
-    """
-    The image of the diagonal Gaussians ``N(μ, σ²)`` under the map :func:`normalize_latent` computes from their
-    means: ``N((μ − m)·c, (σ·c)²)``. With ``"layer_norm"`` the mean becomes ``LN(μ)`` and the standard deviation
-    ``σ/sqrt(var(μ) + ε)``; with ``"max_norm"`` both are scaled by ``min(1, R/‖μ‖₂)``.
-
-    :param mean: Means, shape ``(N, D)``.
-    :param std: Standard deviations, shape ``(N, D)``.
-    :param kind: One of :data:`LATENT_NORMALIZATIONS`.
-    :param radius: The radius ``R > 0`` of ``"max_norm"``.
-    :return: ``(mean, std)`` of the mapped Gaussians, each of shape ``(N, D)``.
-    """
-    _check_same_shape("mean", mean, "std", std)
-    normalised, scale = normalize_latent(mean, kind, radius)
-    return normalised, std if kind == "none" else std * scale.unsqueeze(-1)  # "none": no product by ones per update
+    return (distance - target).pow(2).mean()
 
 
 def kl_loss(
@@ -355,27 +264,6 @@ def self_prediction_loss(predicted_embeddings: th.Tensor, embeddings: th.Tensor,
         return 1.0 - F.cosine_similarity(predicted_embeddings[k - 1], shift_left(target, k), dim=-1)  # [B, T]
 
     return _mean_over_counted_predictions(predicted_embeddings, is_first, step_error)
-
-
-def inverse_dynamics_loss(predicted: th.Tensor, actions: th.Tensor, valid: th.Tensor) -> th.Tensor:
-    """
-    Inverse-dynamics loss (Kemertas & Aumentado-Armstrong 2021): the squared error of the actions predicted from pairs
-    of consecutive states, averaged over action dimensions and over the pairs that count (within one episode).
-
-    :param predicted: Predicted actions, shape ``(..., A)``.
-    :param actions: The actions taken, shape ``(..., A)``.
-    :param valid: Where a pair counts (bool or 0/1), shape ``(...)``.
-    :return: The scalar loss (0 when no pair counts). No gradient reaches ``actions``.
-    """
-    _check_same_shape("predicted", predicted, "actions", actions)
-    if valid.shape != predicted.shape[:-1]:
-        raise ValueError(
-            f"`valid` must have the shape of `predicted` without its last dimension, {tuple(predicted.shape[:-1])}, "
-            f"got {tuple(valid.shape)}"
-        )
-    weight = valid.to(predicted.dtype)
-    error = (predicted - actions.detach()).pow(2).mean(dim=-1)
-    return (error * weight).sum() / weight.sum().clamp(min=1.0)
 
 
 def shift_left(sequence: th.Tensor, steps: int) -> th.Tensor:

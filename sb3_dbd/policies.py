@@ -266,12 +266,7 @@ class DBDPolicy(BasePolicy):
             auxiliary=build_auxiliary_losses(
                 self.auxiliary_losses,
                 lambda name: HeadDims(
-                    feature_dim,
-                    self.features_extractor.features_dim,
-                    action_dim,
-                    sizes[name],
-                    self.activation_fn,
-                    stoch_dim=self.stoch_size,
+                    feature_dim, self.features_extractor.features_dim, action_dim, sizes[name], self.activation_fn
                 ),
             ),
         )

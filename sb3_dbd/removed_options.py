@@ -1,15 +1,16 @@
 """Options that earlier versions of DBD had, and how a model saved with them loads now.
 
-The reasons and figures of each removal are recorded in docs/lab/2026-12-18-lean-api.md. A saved model whose removed
-options are all at their "off" value loads as before; one that used a removed option is refused with a ``ValueError``
-naming it. ``self_prediction_horizon`` / ``self_prediction_coef`` moved into ``auxiliary_losses`` and are migrated,
-head included. A model saved when ``use_continuation`` defaulted to True keeps its continuation head. A model saved before
+The reasons and figures of each removal are listed in docs/lab/README.md ("Options removed from the API"). A saved
+model whose removed options are all at their "off" value loads as before; one that used a removed option, or a removed
+auxiliary loss of :data:`REMOVED_AUXILIARY_LOSSES`, is refused with a ``ValueError`` naming it.
+``self_prediction_horizon`` / ``self_prediction_coef`` moved into ``auxiliary_losses`` and are migrated, head
+included. A model saved when ``use_continuation`` defaulted to True keeps its continuation head. A model saved before
 an option of :data:`ADDED_OPTIONS` existed loads with the value it was trained with.
 """
 
 from typing import Any
 
-__all__ = ["ADDED_OPTIONS", "REMOVED_OPTIONS", "migrate_saved_options", "migrate_saved_parameters"]
+__all__ = ["ADDED_OPTIONS", "REMOVED_AUXILIARY_LOSSES", "REMOVED_OPTIONS", "migrate_saved_options", "migrate_saved_parameters"]
 
 #: Each removed option with the value that left it off (``None``: a weight, used only with its horizon).
 REMOVED_OPTIONS: dict[str, Any] = {
@@ -20,16 +21,19 @@ REMOVED_OPTIONS: dict[str, Any] = {
     "inverse_dynamics_coef": 0.0,
     "image_shift": 0,
     "bisim_latent_distance": "l1",
+    "bisim_target": "sample",
+    "bisim_normalization": "none",
+    "bisim_max_norm": None,
+    "bisim_distance": "l1",
 }
+
+#: Auxiliary losses that were removed: a model saved with one of them in ``auxiliary_losses`` is refused.
+REMOVED_AUXILIARY_LOSSES = ("inverse_dynamics",)
 
 #: Each option added after models were saved, with the value that gives the training such a model had: ``load`` gives a
 #: model saved without it this value, not the constructor's default, which may differ.
 ADDED_OPTIONS: dict[str, Any] = {
     "auxiliary_losses": None,
-    "bisim_target": "sample",
-    "bisim_normalization": "none",
-    "bisim_max_norm": None,
-    "bisim_distance": "l1",
 }
 
 _OLD_HEAD = "world_model.self_prediction_head."
@@ -59,11 +63,13 @@ def migrate_saved_options(attributes: dict[str, Any]) -> None:
         for name, value in removed.items()
         if REMOVED_OPTIONS[name] is not None and value != REMOVED_OPTIONS[name]
     ]
+    auxiliary = attributes.get("auxiliary_losses") or {}
+    used += [f"auxiliary_losses[{name!r}]" for name in REMOVED_AUXILIARY_LOSSES if name in auxiliary]
     if used:
         raise ValueError(
             f"This model was saved with {', '.join(used)}: that option has been removed from DBD (why: "
-            "docs/lab/2026-12-18-lean-api.md), so the model cannot be loaded with its training losses. Retrain it "
-            "without the option, or load it with the sb3-dbd version it was saved with."
+            "docs/lab/README.md, 'Options removed from the API'), so the model cannot be loaded with its training "
+            "losses. Retrain it without the option, or load it with the sb3-dbd version it was saved with."
         )
 
 

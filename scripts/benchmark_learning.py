@@ -28,10 +28,7 @@
   Dreamer v1's 100 updates per 1,000 frames); its summary goes to ``docs/results/cartpole-swingup-ar8/summary.json``.
 
 Algos: ``dbd``, ``reward-only`` (DBD with ``bisim_coef=0``, everything else as DBD's), ``dreamer``, ``sac`` (SB3's
-SAC at its defaults), the policies that do not learn, ``random`` and ``zero`` (evaluated once, at step 0), and the
-sparse-reward variants of the bisimulation term, each one option over DBD's block as the paired-render benchmark
-defines them: ``dbd-ln`` (the metric on the LayerNorm'ed latent), ``dbd-det`` (the W2 target at the posterior mean),
-``dbd-cos`` (SimSR's cosine distance) and ``dbd-id`` (with the inverse-dynamics term).
+SAC at its defaults), and the policies that do not learn, ``random`` and ``zero`` (evaluated once, at step 0).
 
 Each run (an algo and a seed) writes ``curve.csv`` under ``--out/<task>/<algo><tag>/seed<N>/`` and prints a summary
 line. Columns: steps, wall-clock seconds (not counting the evaluation of the sampling policy), mean and std of the
@@ -133,7 +130,6 @@ from sb3_dbd.losses import symexp
 from sb3_dbd.open_loop import open_loop_error, preserved_random_state
 
 # Modules beside this script (scripts/ is on the path when it runs)
-from benchmark_representation import MODELS as REPRESENTATION_MODELS
 from benchmark_timing import cpu_description, git_commit, load_average
 from plot_learning import CURVE_FILE, plot_summary, read_curve
 
@@ -161,9 +157,6 @@ RELATIVE_OPEN_LOOP_COLUMNS = tuple(f"open_loop_reward_error_{k}" for k in RELATI
 VALUE_COLUMNS = ("critic_value", "return_that_followed", "value_return_correlation")
 # Model-based algos: the class, and the keyword arguments that make the algo what it is (set over every other).
 ALGORITHMS = {"dbd": (DBD, {}), "reward-only": (DBD, {"bisim_coef": 0.0}), "dreamer": (Dreamer, {})}
-# The sparse-reward variants of the bisimulation term, each one change over DBD's block: the paired-render benchmark's.
-SPARSE_VARIANTS = ("dbd-ln", "dbd-det", "dbd-cos", "dbd-id")
-ALGORITHMS.update({name: REPRESENTATION_MODELS[name] for name in SPARSE_VARIANTS})
 ALGOS = (*ALGORITHMS, "sac", *BASELINE_POLICIES)
 # The keys of a zoo block that every algo of one command shares.
 SHARED_KEYS = ("n_timesteps", "policy", "frame_stack", "env_kwargs")
@@ -173,8 +166,6 @@ RUN_LOG = "log.txt"
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 DBD_CPU_CONFIG = ROOT / "zoo_configs" / "dbd_cpu.yml"
 DREAMER_CPU_CONFIG = ROOT / "zoo_configs" / "dreamer_cpu.yml"
-# The CPU blocks each model-based algo takes its keyword arguments from: Dreamer's for Dreamer, DBD's for the others.
-CPU_CONFIGS = {algo: DREAMER_CPU_CONFIG if cls is Dreamer else DBD_CPU_CONFIG for algo, (cls, _) in ALGORITHMS.items()}
 
 PENDULUM_KWARGS = dict(
     learning_starts=1000,
@@ -282,7 +273,7 @@ TASKS = {
         policy="MlpPolicy",
         frames=100_000,
         eval_frames=10_000,
-        zoo_configs=CPU_CONFIGS,
+        zoo_configs={"dbd": DBD_CPU_CONFIG, "reward-only": DBD_CPU_CONFIG, "dreamer": DREAMER_CPU_CONFIG},
         summary=ROOT / "docs" / "results" / "cartpole-swingup-state" / "summary.json",
     ),
     **{
@@ -292,7 +283,7 @@ TASKS = {
             policy="MlpPolicy",
             frames=100_000,
             eval_frames=10_000,
-            zoo_configs=CPU_CONFIGS,
+            zoo_configs={"dbd": DBD_CPU_CONFIG, "reward-only": DBD_CPU_CONFIG, "dreamer": DREAMER_CPU_CONFIG},
             summary=ROOT / "docs" / "results" / task / "summary.json",
         )
         for task in ("cartpole-swingup_sparse-state", "cartpole-swingup_sparse-state-noise32")
@@ -306,7 +297,7 @@ TASKS = {
         eval_frames=10_000,
         env_kwargs={"action_repeat": 8},
         schedule=AR8_SCHEDULE,
-        zoo_configs=CPU_CONFIGS,
+        zoo_configs={"dbd": DBD_CPU_CONFIG, "reward-only": DBD_CPU_CONFIG, "dreamer": DREAMER_CPU_CONFIG},
         summary=ROOT / "docs" / "results" / "cartpole-swingup-ar8" / "summary.json",
     ),
 }

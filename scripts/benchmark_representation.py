@@ -93,11 +93,6 @@ MODELS: dict[str, tuple[type[DBD], dict[str, Any]]] = {
     "dbd-mean": (DBD, MEAN_LATENT),
     "dbd-dbc": (DBD, DBC_RELEASED),
     "dbd-v3kl": (DBD, DREAMERV3_KL),
-    # Variants of the term for sparse rewards (the published fixes), each one change over DBD's defaults:
-    "dbd-ln": (DBD, {"bisim_normalization": "layer_norm"}),  # the metric on the LayerNorm of the latent (DBC's encoder)
-    "dbd-det": (DBD, {"bisim_target": "mean"}),  # the W2 target from the prior at the posterior mean's transition
-    "dbd-cos": (DBD, {"bisim_distance": "cosine", "bisim_reward_scale": 12.5}),  # SimSR; (1 − γ)·k·|Δr| ≤ 1 at repeat 8
-    "dbd-id": (DBD, {"auxiliary_losses": {"self_prediction": {"horizon": 5}, "inverse_dynamics": {"coef": 1.0}}}),
 }
 #: Metrics in the README table and the bar figure, with the direction that is better.
 TABLE_METRICS = {

@@ -10,8 +10,6 @@ from sb3_dbd.dbd import DEFAULT_AUXILIARY_LOSSES
 from sb3_dbd.auxiliary import (
     AUXILIARY_LOSSES,
     AuxiliaryLoss,
-    HeadDims,
-    InverseDynamics,
     SelfPrediction,
     check_auxiliary_losses,
     open_loop_features,
@@ -142,10 +140,8 @@ def test_heads_are_optimised_and_saved_with_the_world_model(tmp_path, algo):
         ({"self_prediciton": {"horizon": 2}}, r"Unknown auxiliary loss 'self_prediciton'.*Did you mean 'self_prediction'\?"),
         (
             {"overshooting": {"horizon": 2}},
-            r"Unknown auxiliary loss 'overshooting'; known: \['inverse_dynamics', 'self_prediction'\]",
+            r"Unknown auxiliary loss 'overshooting'; known: \['self_prediction'\]",
         ),
-        ({"inverse_dynamics": {"horizon": 2}}, r"Unknown parameter 'horizon' of auxiliary loss 'inverse_dynamics'"),
-        ({"inverse_dynamics": {"coef": -1.0}}, r"\['coef'\] must be a finite number >= 0, got -1.0"),
         ({"self_prediction": {"horizn": 2}}, r"Unknown parameter 'horizn' of auxiliary loss 'self_prediction'.*'horizon'\?"),
         ({"self_prediction": {}}, r"auxiliary_losses\['self_prediction'\] needs \['horizon'\]"),
         ({"self_prediction": {"horizon": 0}}, r"\['horizon'\] must be an integer >= 1, got 0"),
@@ -165,7 +161,7 @@ def test_bad_auxiliary_losses_raise_at_construction(config, match):
 
 
 def test_registry_and_check_without_a_window():
-    assert AUXILIARY_LOSSES == {"self_prediction": SelfPrediction, "inverse_dynamics": InverseDynamics}
+    assert AUXILIARY_LOSSES == {"self_prediction": SelfPrediction}
     check_auxiliary_losses(None)
     check_auxiliary_losses({"self_prediction": {"horizon": 100}})  # no sequence_length: the horizon is not bounded
     with pytest.raises(ValueError, match="shorter than sequence_length"):
@@ -204,77 +200,3 @@ def test_a_registered_term_is_built_checked_optimised_and_logged(monkeypatch):
     th.testing.assert_close(weighted - model._weighted_world_model_loss(losses), 0.1 * losses["embedding_scale_loss"])
     with pytest.raises(ValueError, match=r"Unknown parameter 'targt' .* \['coef', 'target'\]\. Did you mean 'target'\?"):
         DBD("MlpPolicy", "Pendulum-v1", auxiliary_losses={"embedding_scale": {"targt": 1.0}}, **TINY_ALGO_KWARGS)
-
-
-def inverse_dynamics_term(model: DBD, hidden_sizes=(8,)) -> InverseDynamics:
-    world_model = model.world_model
-    dims = HeadDims(
-        world_model.rssm.feature_dim,
-        world_model.encoder.features_dim,
-        model.action_space.shape[0],
-        list(hidden_sizes),
-        th.nn.ELU,
-        stoch_dim=world_model.rssm.stoch_size,
-    )
-    return InverseDynamics(dims, coef=1.0)
-
-
-def test_inverse_dynamics_predicts_each_action_from_the_posterior_means_of_its_two_steps():
-    model = DBD("MlpPolicy", pendulum(), seed=0, **TINY_ALGO_KWARGS)
-    model.learn(120)
-    term = inverse_dynamics_term(model)
-    head = [m for m in term.head if isinstance(m, th.nn.Linear)]
-    assert (head[0].in_features, head[-1].out_features) == (2 * model.world_model.rssm.stoch_size, 1)
-    batch = model.replay_buffer.sample(4)
-    batch = batch._replace(is_first=batch.is_first.clone())
-    batch.is_first[1, 3] = 1.0  # an episode starts at t = 3 of window 1
-    th.manual_seed(0)
-    _, posterior = model._world_model_losses(batch)
-    embed = model.world_model.embed(model.policy.preprocess(batch.observations))
-    loss = term.loss(batch, posterior, embed, model.world_model)
-    # Written out: pair (t, t + 1) predicts a_t, stored with o_{t+1}, and counts where o_{t+1} starts no episode.
-    errors, counted = [], 0
-    for b in range(4):
-        for t in range(batch.actions.shape[1] - 1):
-            if batch.is_first[b, t + 1] == 0:
-                predicted = term.head(th.cat([posterior.mean[b, t], posterior.mean[b, t + 1]]))
-                errors.append((predicted - batch.actions[b, t + 1]).pow(2).mean())
-                counted += 1
-    th.testing.assert_close(loss, th.stack(errors).sum() / counted)
-    # The pair across the episode start does not count: the action stored there changes nothing.
-    moved = batch._replace(actions=batch.actions.clone())
-    moved.actions[1, 3] = 5.0
-    th.testing.assert_close(term.loss(moved, posterior, embed, model.world_model), loss)
-    # The gradient reaches the head and, through the posterior means, the encoder; not the reward head.
-    model.world_model.zero_grad(set_to_none=True)
-    loss.backward()
-    for name, module in [("encoder", model.world_model.encoder), ("head", term.head)]:
-        assert received_gradient(module), name
-    assert received_gradient(model.world_model.rssm.posterior_out)
-    assert all(p.grad is None for p in model.world_model.reward_head.parameters())
-
-
-def test_inverse_dynamics_needs_the_stochastic_width():
-    dims = HeadDims(20, 16, 1, [8], th.nn.ELU)
-    with pytest.raises(ValueError, match=r"auxiliary_losses\['inverse_dynamics'\] .* HeadDims need stoch_dim"):
-        InverseDynamics(dims)
-
-
-@pytest.mark.parametrize("algo", [DBD, Dreamer])
-def test_inverse_dynamics_learns_with_a_finite_loss_and_is_saved_with_its_head(tmp_path, algo):
-    config = {"inverse_dynamics": {"coef": 2.0}}
-    model = algo("MlpPolicy", pendulum(), seed=0, auxiliary_losses=config, **TINY_ALGO_KWARGS)
-    term = model.world_model.auxiliary["inverse_dynamics"]
-    assert isinstance(term, InverseDynamics) and term.coef == 2.0
-    optimised = {id(p) for group in model.world_model.optimizer.param_groups for p in group["params"]}
-    assert all(id(p) in optimised for p in term.head.parameters())
-    before = [p.detach().clone() for p in term.head.parameters()]
-    model.learn(150)
-    assert np.isfinite(model.logger.name_to_value["train/inverse_dynamics_loss"])
-    assert any(not th.equal(a, b) for a, b in zip(before, term.head.parameters(), strict=True))
-    model.save(tmp_path / "model.zip")
-    loaded = algo.load(tmp_path / "model.zip", device="cpu")
-    assert loaded.auxiliary_losses == config
-    restored = loaded.world_model.auxiliary["inverse_dynamics"].head
-    for saved, copy in zip(term.head.parameters(), restored.parameters(), strict=True):
-        assert th.equal(saved, copy)

@@ -94,52 +94,12 @@ def test_out_of_range_hyperparameters_fail_at_construction_naming_the_argument_a
     [
         ("bisim_pairing", "nearest", r"\('own_action', 'same_action'\)"),
         ("bisim_latent", "mode", r"\('mean', 'sample'\)"),
-        ("bisim_target", "mode", r"\('sample', 'mean'\)"),
-        ("bisim_normalization", "batch_norm", r"\('none', 'layer_norm', 'max_norm'\)"),
-        ("bisim_normalization", None, r"\('none', 'layer_norm', 'max_norm'\)"),
-        ("bisim_distance", "l2", r"\('l1', 'cosine'\)"),
+        ("bisim_latent", None, r"\('mean', 'sample'\)"),
     ],
 )
-def test_an_unknown_bisimulation_variant_fails_at_construction_naming_the_choices(algo, name, value, choices):
+def test_an_unknown_bisimulation_choice_fails_at_construction_naming_the_choices(algo, name, value, choices):
     with pytest.raises(ValueError, match=rf"^{name} must be one of {choices}, got {re.escape(repr(value))}$"):
         make(algo, **{name: value})
-
-
-@pytest.mark.parametrize(
-    ("kwargs", "match"),
-    [
-        (
-            {"bisim_normalization": "max_norm"},
-            r"^bisim_normalization='max_norm' needs bisim_max_norm, the radius R > 0 the latents are capped at: set "
-            r"bisim_max_norm \(",
-        ),
-        (
-            {"bisim_max_norm": 2.0},
-            r"^bisim_max_norm=2.0 is the radius of bisim_normalization='max_norm', but bisim_normalization is 'none': "
-            r"set bisim_normalization='max_norm', or leave bisim_max_norm None$",
-        ),
-        (
-            {"bisim_normalization": "layer_norm", "bisim_max_norm": 2.0},
-            r"but bisim_normalization is 'layer_norm'",
-        ),
-        *(
-            (
-                {"bisim_normalization": "max_norm", "bisim_max_norm": radius},
-                rf"^bisim_max_norm must be a finite number > 0 \(the radius R\), got {re.escape(repr(radius))}$",
-            )
-            for radius in (0.0, -1.0, float("nan"), float("inf"), "1.0", True)
-        ),
-    ],
-)
-def test_bisim_max_norm_is_given_exactly_with_max_norm_and_is_positive(kwargs, match):
-    with pytest.raises(ValueError, match=match):
-        make(**kwargs)
-
-
-def test_the_bisimulation_variants_accept_their_choices():
-    model = make(bisim_target="mean", bisim_normalization="max_norm", bisim_max_norm=np.float32(3.0), bisim_distance="cosine")
-    assert (model.bisim_target, model.bisim_max_norm, model.bisim_distance) == ("mean", 3.0, "cosine")
-    assert make(bisim_normalization="layer_norm").bisim_max_norm is None
 
 
 def test_dreamer_with_gamma_above_one_fails_at_construction():

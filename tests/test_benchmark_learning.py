@@ -197,26 +197,6 @@ def test_reward_only_is_dbd_without_the_bisimulation_term_whatever_the_overrides
     assert learning.algorithm("dbd", {"bisim_coef": 0.5}, {"batch_size": 8})[1] == {"bisim_coef": 0.5, "batch_size": 8}
 
 
-def test_the_sparse_variants_are_dbd_on_its_block_with_the_representation_benchmarks_options(learning):
-    assert learning.CPU_CONFIGS == {
-        "dbd": CPU_CONFIG, "reward-only": CPU_CONFIG, "dreamer": DREAMER_CPU_CONFIG, "dbd-ln": CPU_CONFIG,
-        "dbd-det": CPU_CONFIG, "dbd-cos": CPU_CONFIG, "dbd-id": CPU_CONFIG,
-    }  # fmt: skip
-    algo_class, kwargs = learning.algorithm("dbd-cos", {"bisim_coef": 0.5, "batch_size": 16}, {})
-    assert algo_class is DBD and kwargs == {
-        "bisim_coef": 0.5,
-        "batch_size": 16,
-        "bisim_distance": "cosine",
-        "bisim_reward_scale": 12.5,
-    }
-    assert learning.algorithm("dbd-det", {}, {})[1] == {"bisim_target": "mean"}
-    assert learning.algorithm("dbd-ln", {}, {})[1] == {"bisim_normalization": "layer_norm"}
-    assert learning.algorithm("dbd-id", {}, {})[1]["auxiliary_losses"]["inverse_dynamics"] == {"coef": 1.0}
-    args, _ = learning.parse_args(["cartpole-swingup_sparse-state-noise32", "--algos", "dbd-cos", "reward-only"])
-    plan = learning.plan_runs(args)
-    assert plan.zoo_configs["dbd-cos"] == CPU_CONFIG and plan.algo_kwargs["dbd-cos"] == plan.algo_kwargs["reward-only"]
-
-
 def test_action_repeat_comes_from_the_env_kwargs_the_registration_or_the_factory(learning):
     assert learning.action_repeat(STATE_ID, {"action_repeat": 8}) == 8
     assert learning.action_repeat(STATE_ID, {}) == 2  # make_state_env's default

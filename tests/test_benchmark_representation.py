@@ -64,7 +64,6 @@ def test_quick_run_writes_results_table_and_figures(bench, tmp_path, monkeypatch
 
 def test_model_table(bench, tmp_path):
     expected = ["dreamer", "dbd", "dbd-paper", "hybrid", "reward-only", "dbd-mean", "dbd-dbc", "dbd-v3kl"]
-    expected += ["dbd-ln", "dbd-det", "dbd-cos", "dbd-id"]
     assert list(bench.MODELS) == expected
     args = bench.parse_args(["--quick", "--out", str(tmp_path)])
     env = bench.make_env(ENV, args)
@@ -72,7 +71,7 @@ def test_model_table(bench, tmp_path):
     env.close()
     defaults = {name: p.default for name, p in inspect.signature(DBD.__init__).parameters.items()}
     compared = ("bisim_coef", "bisim_latent", "bisim_reward_scale", "kl_free_nats", "kl_balance", "gamma", "bisim_pairing")
-    for name in (*compared, "bisim_normalization", "bisim_target", "bisim_distance", "auxiliary_losses"):
+    for name in (*compared, "auxiliary_losses"):
         assert getattr(models["dbd"], name) == defaults[name]  # "dbd" is whatever DBD's defaults are
     paper = models["dbd-paper"]
     assert (paper.bisim_latent, paper.gamma, paper.bisim_gamma, paper.bisim_reward_scale) == ("sample", 0.99, None, 1.0)
@@ -90,11 +89,6 @@ def test_model_table(bench, tmp_path):
     assert v3.kl_coef * v3.kl_balance == pytest.approx(0.5) and v3.kl_coef * (1 - v3.kl_balance) == pytest.approx(0.1)
     assert v3.kl_free_nats == 1.0 and v3.bisim_coef == defaults["bisim_coef"]
     assert mean.world_model.decoder is None and dbc.world_model.decoder is None
-    # Each variant is one change over DBD's defaults.
-    assert models["dbd-ln"].bisim_normalization == "layer_norm" and models["dbd-det"].bisim_target == "mean"
-    assert (models["dbd-cos"].bisim_distance, models["dbd-cos"].bisim_reward_scale) == ("cosine", 12.5)
-    assert list(models["dbd-id"].world_model.auxiliary) == ["self_prediction", "inverse_dynamics"]
-    assert models["dbd-ln"].auxiliary_losses == defaults["auxiliary_losses"]
     for model in models.values():
         assert model.batch_size == bench.QUICK["batch_size"] and model.sequence_length == bench.QUICK["sequence_length"]
         assert model.policy.deter_size == bench.QUICK["deter_size"]

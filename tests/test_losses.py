@@ -6,14 +6,9 @@ import torch as th
 from torch.distributions import Normal, TanhTransform, TransformedDistribution
 
 from sb3_dbd.losses import (
-    LAYER_NORM_EPS,
     bisimulation_loss,
-    cosine_distance,
-    inverse_dynamics_loss,
     kl_loss,
     lambda_return,
-    normalize_gaussian,
-    normalize_latent,
     open_loop_masks,
     return_range,
     self_prediction_loss,
@@ -107,131 +102,6 @@ def test_bisimulation_loss_rejects_bad_shapes(position, bad, match):
 def test_bisimulation_loss_rejects_bad_gamma():
     with pytest.raises(ValueError, match=r"\[0, 1\)"):
         bisimulation_loss(*_bisim_case(), gamma=1.0)
-
-
-def _cosine_case():
-    latent = th.tensor([[1.0, 0.0], [0.0, 2.0]])
-    partner = th.tensor([[0.0, 1.0], [0.0, 3.0]])
-    reward, partner_reward = th.tensor([1.0, 0.0]), th.tensor([0.0, 0.0])
-    next_mean = th.tensor([[1.0, 0.0], [1.0, 1.0]])
-    partner_next_mean = th.tensor([[-1.0, 0.0], [2.0, 2.0]])
-    # Different standard deviations: the cosine form does not use them.
-    return latent, partner, reward, partner_reward, next_mean, th.ones(2, 2), partner_next_mean, 3.0 * th.ones(2, 2)
-
-
-def test_cosine_bisimulation_loss_matches_hand_computed_value():
-    loss = bisimulation_loss(*_cosine_case(), gamma=0.5, distance="cosine")
-    # row 0: 1 − cos = 1 (orthogonal); target = 0.5·|1 − 0| + 0.5·(1 − cos) = 0.5 + 0.5·2 = 1.5 → (1 − 1.5)² = 0.25
-    # row 1: 1 − cos = 0 (parallel); target = 0 + 0.5·0 = 0 → 0
-    assert loss.item() == pytest.approx((0.25 + 0.0) / 2)
-    # 45° apart, then opposite
-    distances = cosine_distance(th.tensor([[1.0, 0.0], [1.0, 1.0]]), th.tensor([[1.0, 1.0], [-2.0, -2.0]]))
-    th.testing.assert_close(distances, th.tensor([1.0 - 1.0 / math.sqrt(2.0), 2.0]))
-
-
-def test_cosine_bisimulation_loss_is_invariant_to_positive_rescaling_of_the_latents():
-    generator = th.Generator().manual_seed(0)
-    latent, partner = th.randn(5, 3, generator=generator), th.randn(5, 3, generator=generator)
-    reward, partner_reward = th.rand(5, generator=generator), th.rand(5, generator=generator)
-    next_mean, partner_next_mean = th.randn(5, 3, generator=generator), th.randn(5, 3, generator=generator)
-    std = th.ones(5, 3)
-    scale = th.rand(5, 1, generator=generator) * 10.0 + 0.1
-
-    def loss(latent, partner, next_mean, partner_next_mean):
-        inputs = (latent, partner, reward, partner_reward, next_mean, std, partner_next_mean, std)
-        return bisimulation_loss(*inputs, gamma=0.9, distance="cosine")
-
-    expected = loss(latent, partner, next_mean, partner_next_mean)
-    th.testing.assert_close(loss(scale * latent, 2.0 * partner, 0.5 * next_mean, scale * partner_next_mean), expected)
-
-
-def test_the_l1_distance_is_the_default_and_an_unknown_distance_is_refused():
-    inputs = _bisim_case()
-    assert bisimulation_loss(*inputs, gamma=0.5, distance="l1").item() == bisimulation_loss(*inputs, gamma=0.5).item()
-    with pytest.raises(ValueError, match=r"`distance` must be one of \('l1', 'cosine'\), got 'l2'"):
-        bisimulation_loss(*inputs, gamma=0.5, distance="l2")
-
-
-def test_layer_norm_matches_hand_computed_values():
-    x = th.tensor([[1.0, 2.0, 3.0], [2.0, 2.0, 2.0]])
-    normalised, scale = normalize_latent(x, "layer_norm")
-    # row 0: mean 2, biased variance (1 + 0 + 1)/3 = 2/3; row 1: variance 0, so only ε remains and the row maps to 0.
-    expected_scale = th.tensor([1.0 / math.sqrt(2.0 / 3.0 + LAYER_NORM_EPS), 1.0 / math.sqrt(LAYER_NORM_EPS)])
-    th.testing.assert_close(scale, expected_scale)
-    th.testing.assert_close(normalised, th.tensor([[-1.0, 0.0, 1.0], [0.0, 0.0, 0.0]]) * expected_scale[:, None])
-    th.testing.assert_close(normalised, th.nn.functional.layer_norm(x, (3,)))  # torch's LayerNorm without affine
-    # A Gaussian: the mean maps by LayerNorm, the standard deviation is divided by sqrt(var(μ) + ε).
-    mean, std = normalize_gaussian(x[:1], th.tensor([[0.5, 1.0, 2.0]]), "layer_norm")
-    th.testing.assert_close(mean, normalised[:1])
-    th.testing.assert_close(std, th.tensor([[0.5, 1.0, 2.0]]) / math.sqrt(2.0 / 3.0 + LAYER_NORM_EPS))
-
-
-def test_layer_norm_is_invariant_to_scaling_and_shifting_the_latent():
-    x = th.randn(6, 4, generator=th.Generator().manual_seed(0))
-    normalised, _ = normalize_latent(x, "layer_norm")
-    shifted, _ = normalize_latent(7.0 * x - 3.0, "layer_norm")
-    th.testing.assert_close(shifted, normalised, rtol=1e-4, atol=1e-4)  # ε aside
-    th.testing.assert_close(normalised.mean(-1), th.zeros(6), atol=1e-6, rtol=0)
-    th.testing.assert_close(normalised.var(-1, unbiased=False), th.ones(6), atol=1e-4, rtol=0)
-
-
-def test_max_norm_matches_hand_computed_values():
-    x = th.tensor([[3.0, 4.0, 0.0], [1.0, 0.0, 0.0], [6.0, 8.0, 0.0], [0.0, 0.0, 0.0]])
-    normalised, scale = normalize_latent(x, "max_norm", radius=5.0)
-    # ‖x‖₂ = 5, 1, 10, 0: the first two and the zero row lie in the ball of radius 5, the third is halved onto it.
-    th.testing.assert_close(scale, th.tensor([1.0, 1.0, 0.5, 1.0]))
-    th.testing.assert_close(normalised, th.tensor([[3.0, 4.0, 0.0], [1.0, 0.0, 0.0], [3.0, 4.0, 0.0], [0.0, 0.0, 0.0]]))
-    mean, std = normalize_gaussian(x, th.full((4, 3), 2.0), "max_norm", radius=5.0)
-    th.testing.assert_close(mean, normalised)
-    th.testing.assert_close(std, th.full((4, 3), 2.0) * th.tensor([[1.0], [1.0], [0.5], [1.0]]))
-
-
-def test_max_norm_leaves_short_vectors_unchanged_and_caps_long_ones_at_the_radius():
-    x = th.randn(50, 3, generator=th.Generator().manual_seed(1)) * 3.0
-    norm = th.linalg.vector_norm(x, dim=-1)
-    normalised, _ = normalize_latent(x, "max_norm", radius=2.0)
-    short = norm <= 2.0
-    assert 0 < short.sum() < 50
-    th.testing.assert_close(normalised[short], x[short], rtol=0, atol=0)
-    th.testing.assert_close(th.linalg.vector_norm(normalised[~short], dim=-1), th.full((int((~short).sum()),), 2.0))
-    # the direction is kept
-    th.testing.assert_close(normalised[~short] / 2.0, x[~short] / norm[~short, None])
-
-
-def test_no_normalization_is_the_identity_and_bad_arguments_are_refused():
-    x = th.randn(3, 2)
-    normalised, scale = normalize_latent(x, "none")
-    assert normalised is x and th.equal(scale, th.ones(3))
-    with pytest.raises(ValueError, match=r"`kind` must be one of \('none', 'layer_norm', 'max_norm'\), got 'batch_norm'"):
-        normalize_latent(x, "batch_norm")
-    for radius in (None, 0.0, -1.0, float("inf")):
-        with pytest.raises(ValueError, match=r'`radius` must be a finite number > 0 with kind="max_norm"'):
-            normalize_latent(x, "max_norm", radius)
-    with pytest.raises(ValueError, match="same shape"):
-        normalize_gaussian(x, th.ones(3, 3), "none")
-
-
-def test_inverse_dynamics_loss_matches_hand_computed_value_and_masks_pairs_across_episode_starts():
-    predicted = th.tensor([[[1.0, 0.0], [0.0, 0.0], [2.0, 2.0]]], requires_grad=True)  # [B=1, T-1=3, A=2]
-    actions = th.tensor([[[0.0, 0.0], [0.0, 1.0], [0.0, 0.0]]])
-    valid = th.tensor([[True, False, True]])  # the second pair runs into an episode start
-    loss = inverse_dynamics_loss(predicted, actions, valid)
-    # pair 0: mean(1², 0²) = 0.5; pair 2: mean(2², 2²) = 4; pair 1 (0.5) does not count → (0.5 + 4)/2
-    assert loss.item() == pytest.approx(2.25)
-    loss.backward()
-    assert th.equal(predicted.grad[0, 1], th.zeros(2)) and predicted.grad[0, 0].abs().sum() > 0
-    moved = predicted.detach().clone()
-    moved[0, 1] = 100.0
-    assert inverse_dynamics_loss(moved, actions, valid).item() == pytest.approx(2.25)
-    assert inverse_dynamics_loss(predicted, actions, valid.float()).item() == pytest.approx(2.25)
-    assert inverse_dynamics_loss(predicted, actions, th.zeros(1, 3, dtype=th.bool)).item() == 0.0
-
-
-def test_inverse_dynamics_loss_rejects_bad_shapes():
-    with pytest.raises(ValueError, match="same shape"):
-        inverse_dynamics_loss(th.zeros(2, 3, 1), th.zeros(2, 3, 2), th.ones(2, 3))
-    with pytest.raises(ValueError, match=r"`valid` must have the shape of `predicted` without its last dimension"):
-        inverse_dynamics_loss(th.zeros(2, 3, 1), th.zeros(2, 3, 1), th.ones(2, 4))
 
 
 def test_w2_rejects_mismatched_shapes():

@@ -1,6 +1,8 @@
 """Models saved before the option clean-up (tests/data/, saved with the tiny networks of conftest.py on Pendulum-v1)."""
 
+import json
 import pathlib
+import re
 import zipfile
 
 import numpy as np
@@ -8,6 +10,7 @@ import pytest
 import torch as th
 from stable_baselines3.common.env_util import make_vec_env
 
+from conftest import TINY_ALGO_KWARGS
 from sb3_dbd import DBD
 from sb3_dbd.removed_options import REMOVED_OPTIONS, migrate_saved_options
 
@@ -79,11 +82,40 @@ def test_model_saved_with_a_removed_option_fails_to_load_naming_it():
         ({"inverse_dynamics_coef": 10.0}, "inverse_dynamics_coef=10.0"),
         ({"image_shift": 4}, "image_shift=4"),
         ({"bisim_latent_distance": "l2"}, "bisim_latent_distance='l2'"),
+        ({"bisim_target": "mean"}, "bisim_target='mean'"),
+        ({"bisim_normalization": "max_norm", "bisim_max_norm": 2.0}, "bisim_normalization='max_norm'"),
+        ({"bisim_normalization": "layer_norm", "bisim_max_norm": None}, "bisim_normalization='layer_norm'"),
+        ({"bisim_distance": "cosine"}, "bisim_distance='cosine'"),
+        ({"auxiliary_losses": {"inverse_dynamics": {"coef": 1.0}}}, "auxiliary_losses['inverse_dynamics']"),
     ],
 )
 def test_every_removed_option_that_was_used_is_named(saved, named):
-    with pytest.raises(ValueError, match=f"saved with {named}:"):
+    with pytest.raises(ValueError, match=f"saved with {re.escape(named)}:"):
         migrate_saved_options(dict(saved))
+
+
+def saved_with(tmp_path: pathlib.Path, **attributes) -> pathlib.Path:
+    """A tiny DBD saved now, with ``attributes`` written into its saved data as an earlier version would have."""
+    path = tmp_path / "model.zip"
+    DBD("MlpPolicy", "Pendulum-v1", seed=0, **TINY_ALGO_KWARGS).save(path)
+    with zipfile.ZipFile(path) as archive:
+        members = {name: archive.read(name) for name in archive.namelist()}
+    members["data"] = json.dumps({**json.loads(members["data"]), **attributes}).encode()
+    with zipfile.ZipFile(path, "w") as archive:
+        for name, content in members.items():
+            archive.writestr(name, content)
+    return path
+
+
+def test_a_model_saved_with_the_bisimulation_variants_left_off_loads_and_one_that_used_them_is_refused(tmp_path):
+    left_off = dict(bisim_target="sample", bisim_normalization="none", bisim_max_norm=None, bisim_distance="l1")
+    model = DBD.load(saved_with(tmp_path, **left_off), device="cpu")
+    assert not any(hasattr(model, name) for name in left_off) and model.bisim_latent == "mean"
+    with pytest.raises(ValueError, match=r"saved with bisim_distance='cosine': that option has been removed from DBD"):
+        DBD.load(saved_with(tmp_path, **{**left_off, "bisim_distance": "cosine"}), device="cpu")
+    used = {"self_prediction": {"horizon": 5}, "inverse_dynamics": {"coef": 1.0}}
+    with pytest.raises(ValueError, match=r"saved with auxiliary_losses\['inverse_dynamics'\]: .* Retrain it"):
+        DBD.load(saved_with(tmp_path, auxiliary_losses=used), device="cpu")
 
 
 def test_removed_options_left_off_are_dropped_and_self_prediction_migrated():
