@@ -71,11 +71,13 @@ class OpenLoopError(NamedTuple):
         :param steps: Open-loop steps ``k``, at most the horizon.
         :return: The open-loop reward error over steps ``1 … k`` divided by the reward spread over the same steps:
             1 or more in expectation for a prior that knows nothing of the rewards (no better than the best constant),
-            0 for a perfect one.
+            0 for a perfect one. NaN where every true reward at those steps is the median (a sparse task's windows
+            that never reach a reward): there is nothing beyond a constant to predict, and no scale to read against.
         """
         if not 1 <= steps <= len(self.open_loop_reward):
             raise ValueError(f"steps must be in [1, {len(self.open_loop_reward)}] (the horizon), got {steps}")
-        return float(self.open_loop_reward[:steps].sum() / max(float(self.reward_spread[:steps].sum()), 1e-12))
+        spread = float(self.reward_spread[:steps].sum())
+        return float(self.open_loop_reward[:steps].sum() / spread) if spread > 0 else float("nan")
 
     def summary(self) -> dict[str, float]:
         """

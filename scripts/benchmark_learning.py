@@ -38,20 +38,20 @@ of a linear map from the model state ``[h, s]`` to the true state over the deter
 itself for vector observations; for the pixel tasks the physical state ``[qpos, qvel]`` the env reports in
 ``info["state"]``), with ``probe_r2_per_dim``, the R² of each state dimension (``;``-separated; for the pixel cartpole
 tasks: cart position, pole angle, cart velocity, pole angular velocity).
-For DBD/Dreamer also the world model's open-loop error on 256 replayed windows (``sb3_dbd.open_loop``), averaged
-over the imagination horizon: ``open_loop_reward_error`` (prior rolled forward under the recorded actions),
-``filtered_reward_error`` (posterior), ``reward_spread`` (error of the best constant prediction, the median reward), and
-``open_loop_latent_error`` (distance of the prior from the posterior after the last step, relative to random pairs),
-``latent_signal_to_noise`` (distance between the posterior means of random pairs over the noise of a sample),
+For DBD/Dreamer also the world model's open-loop error on 256 replayed windows (``sb3_dbd.open_loop``), averaged over
+the imagination horizon: ``open_loop_reward_error`` (prior rolled forward under the recorded actions),
+``filtered_reward_error`` (posterior), ``reward_spread`` (error of the best constant prediction, the median reward),
+and ``open_loop_latent_error`` (distance of the prior from the posterior after the last step, relative to random
+pairs), ``latent_signal_to_noise`` (distance between the posterior means of random pairs over the noise of a sample),
 the unweighted world-model losses on 8 fresh batches of the replay buffer (``reward_loss``, ``kl_loss``,
 ``bisim_loss``, ``self_prediction_loss``), and whether the prior trains, as ``DBD.train`` logged them, averaged over
 the ``train()`` calls since the previous evaluation (empty before the first): ``kl_below_floor`` (the fraction of
 updates whose KL sat under ``kl_free_nats``, so that the prior got no gradient) and ``prior_grad_norm`` (the gradient
 norm of the prior network); ``open_loop_reward_error_5`` and ``_15`` (the open-loop reward error over steps 1…k
-divided by the reward spread: 1 or more is chance); and the critic on the deterministic evaluation's real states,
-``critic_value`` against ``return_that_followed`` (the discounted return to the episode's end, over the first half of
-each episode) with their ``value_return_correlation``. The trained DBD/Dreamer model is saved next to the curve
-(``model.zip``).
+divided by the reward spread: 1 or more is chance, NaN where no replayed reward differs from the median); and the
+critic on the deterministic evaluation's real states, ``critic_value`` against ``return_that_followed`` (the
+discounted return to the episode's end, over the first half of each episode) with their ``value_return_correlation``.
+The trained DBD/Dreamer model is saved next to the curve (``model.zip``).
 
 ``--seeds S [S ...]`` runs every algo with each seed (``--seed S`` is the same option). ``--jobs N`` runs N of the
 (algo, seed) runs at a time, each as a process of this script with one torch thread, niced by 10 (``--nice``), its

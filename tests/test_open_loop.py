@@ -18,7 +18,7 @@ from torch import nn
 from conftest import TINY_ALGO_KWARGS
 from sb3_dbd import DBD
 from sb3_dbd.callbacks import OpenLoopErrorCallback
-from sb3_dbd.open_loop import latent_signal_to_noise, open_loop_error
+from sb3_dbd.open_loop import OpenLoopError, latent_signal_to_noise, open_loop_error
 
 CONTEXT, HORIZON = 3, 4
 REPO = Path(__file__).resolve().parents[1]
@@ -273,6 +273,20 @@ def test_relative_reward_error_is_one_for_the_median_and_more_for_any_other_cons
     by_hand = _expected_constant_error(pendulum_model, median + 2.0, 200, seed=5)[:2].sum()
     by_hand /= _expected_constant_error(pendulum_model, median, 200, seed=5)[:2].sum()
     np.testing.assert_allclose(relative[median + 2.0][1], by_hand, rtol=1e-5)
+
+
+def test_relative_reward_error_is_nan_where_no_reward_differs_from_the_median():
+    # Steps 1 and 2 never see a reward other than the median (0): no scale to read the error against.
+    errors = OpenLoopError(
+        open_loop_reward=np.array([0.2, 0.1, 0.3]),
+        filtered_reward=np.array([0.1, 0.1, 0.1]),
+        reward_spread=np.array([0.0, 0.0, 0.5]),
+        latent=np.zeros(3),
+        n_windows=4,
+        latent_signal_to_noise=1.0,
+    )
+    assert np.isnan(errors.relative_reward_error(1)) and np.isnan(errors.relative_reward_error(2))
+    assert errors.relative_reward_error(3) == pytest.approx(0.6 / 0.5)
 
 
 def test_relative_reward_error_rejects_steps_outside_the_horizon(pendulum_model):
