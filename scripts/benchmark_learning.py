@@ -246,6 +246,25 @@ CARTPOLE_PIXELS = dict(policy="CnnPolicy", steps=30_000, kwargs=CARTPOLE_KWARGS)
 #: kept, 5,000 frames of random actions, then 100 updates every 1,000 frames (Dreamer v1's ratio).
 AR8_SCHEDULE = dict(buffer_size=12_500, learning_starts=625, train_freq=125, gradient_steps=100)
 
+
+def frames_task(name: str, train_env: str, eval_env: str, policy: str, **extra) -> dict:
+    """
+    :return: A task of 100k frames evaluated every 10k frames, each model-based algo on its CPU block (DBD's for
+        ``reward-only``), its summary in ``docs/results/<name>/summary.json``; ``extra`` (e.g. ``env_kwargs``,
+        ``schedule``) added.
+    """
+    return dict(
+        train_env=train_env,
+        eval_env=eval_env,
+        policy=policy,
+        frames=100_000,
+        eval_frames=10_000,
+        zoo_configs={"dbd": DBD_CPU_CONFIG, "reward-only": DBD_CPU_CONFIG, "dreamer": DREAMER_CPU_CONFIG},
+        summary=ROOT / "docs" / "results" / name / "summary.json",
+        **extra,
+    )
+
+
 TASKS = {
     "pendulum": dict(
         train_env="Pendulum-v1", eval_env="Pendulum-v1", policy="MlpPolicy", steps=10_000, kwargs=PENDULUM_KWARGS
@@ -267,38 +286,18 @@ TASKS = {
         train_env=STATE_ENV_ID, eval_env=STATE_ENV_ID, policy="MlpPolicy", steps=25_000, kwargs=CARTPOLE_KWARGS
     ),
     # A budget in frames (agent steps at the action repeat of the DBD block's env_kwargs), each algo's own block.
-    "cartpole-swingup-state": dict(
-        train_env="sb3_dbd/cartpole-swingup-state-v0",
-        eval_env="sb3_dbd/cartpole-swingup-state-v0",
-        policy="MlpPolicy",
-        frames=100_000,
-        eval_frames=10_000,
-        zoo_configs={"dbd": DBD_CPU_CONFIG, "reward-only": DBD_CPU_CONFIG, "dreamer": DREAMER_CPU_CONFIG},
-        summary=ROOT / "docs" / "results" / "cartpole-swingup-state" / "summary.json",
-    ),
     **{
-        task: dict(
-            train_env=f"sb3_dbd/{task}-v0",
-            eval_env=f"sb3_dbd/{task}-v0",
-            policy="MlpPolicy",
-            frames=100_000,
-            eval_frames=10_000,
-            zoo_configs={"dbd": DBD_CPU_CONFIG, "reward-only": DBD_CPU_CONFIG, "dreamer": DREAMER_CPU_CONFIG},
-            summary=ROOT / "docs" / "results" / task / "summary.json",
-        )
-        for task in ("cartpole-swingup_sparse-state", "cartpole-swingup_sparse-state-noise32")
+        task: frames_task(task, f"sb3_dbd/{task}-v0", f"sb3_dbd/{task}-v0", "MlpPolicy")
+        for task in ("cartpole-swingup-state", "cartpole-swingup_sparse-state", "cartpole-swingup_sparse-state-noise32")
     },
-    # The paper's task at action repeat 8: a budget in frames, each algo's pixel block on the schedule above.
-    "cartpole-swingup-ar8": dict(
-        train_env="sb3_dbd/cartpole-swingup-video-train-v0",
-        eval_env="sb3_dbd/cartpole-swingup-video-test-v0",
-        policy="CnnPolicy",
-        frames=100_000,
-        eval_frames=10_000,
+    # The paper's task at action repeat 8: each algo's pixel block on the schedule above.
+    "cartpole-swingup-ar8": frames_task(
+        "cartpole-swingup-ar8",
+        "sb3_dbd/cartpole-swingup-video-train-v0",
+        "sb3_dbd/cartpole-swingup-video-test-v0",
+        "CnnPolicy",
         env_kwargs={"action_repeat": 8},
         schedule=AR8_SCHEDULE,
-        zoo_configs={"dbd": DBD_CPU_CONFIG, "reward-only": DBD_CPU_CONFIG, "dreamer": DREAMER_CPU_CONFIG},
-        summary=ROOT / "docs" / "results" / "cartpole-swingup-ar8" / "summary.json",
     ),
 }
 
