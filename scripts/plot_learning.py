@@ -129,7 +129,7 @@ def plot_curves(
         ax.axhline(value, color="0.3", ls=("--", ":", "-.")[i % 3], lw=1.2, label=name)
     ax.set_xlabel(x_label)
     ax.set_ylabel("evaluation return")
-    ax.set_title(title)
+    ax.set_title(title, fontsize="medium")  # a task name and its budget fit the 7-inch width
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="best")
     figure.tight_layout()
