@@ -701,9 +701,12 @@ def run_here(args: argparse.Namespace, plan: Plan, algo: str, seed: int) -> None
     print(f"{args.task} {algo} seed {seed}: {curve_line(folder)}", flush=True)
 
 
-def evaluation_steps(plan: Plan) -> list[int]:
-    """:return: The agent steps at which a run of ``plan`` evaluates: every ``eval_freq`` up to ``steps``."""
-    return list(range(plan.eval_freq, plan.steps + 1, plan.eval_freq))
+def evaluation_steps(plan: Plan, algo: str) -> list[int]:
+    """
+    :return: The agent steps at which a run of ``algo`` in ``plan`` evaluates: every ``eval_freq`` up to ``steps``, or
+        once at step 0 for the policies that do not learn (:data:`BASELINE_POLICIES`).
+    """
+    return [0] if algo in BASELINE_POLICIES else list(range(plan.eval_freq, plan.steps + 1, plan.eval_freq))
 
 
 def runs_to_make(args: argparse.Namespace, plan: Plan, runs: list[tuple[str, int]]) -> list[tuple[str, int]]:
@@ -715,8 +718,9 @@ def runs_to_make(args: argparse.Namespace, plan: Plan, runs: list[tuple[str, int
 
     :raises ValueError: If a curve was evaluated at other steps than ``plan``'s (another ``--steps`` or ``--eval-freq``).
     """
-    expected, left = evaluation_steps(plan), []
+    left = []
     for algo, seed in runs:
+        expected = evaluation_steps(plan, algo)
         path = run_folder(args, algo, seed) / CURVE_FILE
         if not path.is_file():
             left.append((algo, seed))
@@ -724,7 +728,9 @@ def runs_to_make(args: argparse.Namespace, plan: Plan, runs: list[tuple[str, int
         steps = read_curve(path)["steps"].astype(int).tolist()
         if steps != expected[: len(steps)]:
             raise ValueError(
-                f"{path} was evaluated at steps {steps}, not every {plan.eval_freq} up to {plan.steps}: "
+                f"{path} was evaluated at steps {steps}, not "
+                + ("once at step 0" if algo in BASELINE_POLICIES else f"every {plan.eval_freq} up to {plan.steps}")
+                + ": "
                 "it was made with other settings (give it another --out or --tag, or remove it)"
             )
         if len(steps) < len(expected):

@@ -191,6 +191,31 @@ def test_resume_keeps_the_finished_curves_and_remakes_the_rest(learning, tmp_pat
     assert "was evaluated at steps [50, 100], not every 25 up to 100" in capsys.readouterr().err
 
 
+def test_resume_keeps_a_baseline_policy_evaluated_once_at_step_0(learning, tmp_path, monkeypatch, capsys):
+    calls = []
+
+    def fake_run(task, algo, steps, eval_freq, n_eval_episodes, seed, hyperparams, env_kwargs, **kwargs):
+        calls.append((algo, seed))
+        if algo in learning.BASELINE_POLICIES:
+            return [dict(steps=0, seconds=0.0, mean=7.0, std=1.0)]
+        return [dict(steps=s, seconds=1.0, mean=float(seed), std=0.0) for s in range(eval_freq, steps + 1, eval_freq)]
+
+    monkeypatch.setattr(learning, "run", fake_run)
+    tiny = [STATE_TASK, "--steps", "100", "--eval-freq", "50", "--out", str(tmp_path), "--seeds", "0"]
+    learning.main([*tiny, "--algos", "dbd", "random", "--no-summary"])
+    calls.clear()
+    learning.main([*tiny, "--algos", "dbd", "random", "--resume", "--summary", str(tmp_path / "s.json")])
+    assert calls == []
+    assert "[kept]   random seed 0: 7.0 ± 1.0 after 0 steps" in capsys.readouterr().out
+    assert json.loads((tmp_path / "s.json").read_text())["algos"]["random"]["returns"] == [7.0]
+
+    stray = tmp_path / STATE_TASK / "random" / "seed0" / "curve.csv"  # a baseline's curve with a learner's steps
+    learning.write_curve(stray, [dict(steps=50, seconds=1.0, mean=7.0, std=1.0)])
+    with pytest.raises(SystemExit):
+        learning.main([*tiny, "--algos", "random", "--resume", "--no-summary"])
+    assert "was evaluated at steps [50], not once at step 0" in capsys.readouterr().err
+
+
 def test_reward_only_is_dbd_without_the_bisimulation_term_whatever_the_overrides(learning):
     algo_class, kwargs = learning.algorithm("reward-only", {"bisim_coef": 0.5, "batch_size": 16}, {"bisim_coef": 2.0})
     assert algo_class is DBD and kwargs == {"bisim_coef": 0.0, "batch_size": 16}
