@@ -1,4 +1,7 @@
+import importlib.util
 import os
+import pathlib
+import sys
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 # One torch thread in the test process and in the processes it starts (set before torch is imported, which reads it):
@@ -6,6 +9,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 # load"). Set OMP_NUM_THREADS to run them with more.
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
+import pytest
 import torch  # after the environment it reads
 
 torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
@@ -23,3 +27,19 @@ TINY_ALGO_KWARGS = dict(
     imagination_horizon=5,
     policy_kwargs=TINY_POLICY_KWARGS,
 )
+
+
+@pytest.fixture(scope="module")
+def learning():
+    """``scripts/benchmark_learning.py`` as a module (its neighbours ``plot_learning`` etc. then in ``sys.modules``)."""
+    root = pathlib.Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location("benchmark_learning_script", root / "scripts" / "benchmark_learning.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    sys.path.insert(0, str(root / "scripts"))  # its modules beside it: benchmark_timing, plot_learning
+    try:
+        spec.loader.exec_module(module)
+    finally:
+        sys.path.remove(str(root / "scripts"))
+    yield module
+    sys.modules.pop(spec.name, None)

@@ -1,6 +1,5 @@
 """scripts/benchmark_learning.py: the settings it takes from an rl-zoo YAML block, seeds run side by side, the summary."""
 
-import importlib.util
 import json
 import pathlib
 import shlex
@@ -28,20 +27,6 @@ SUMMARY_KEYS = {
 ALGO_KEYS = {"class", "zoo_config", "overrides", "returns", "seconds", "curve"}
 # Tiny networks, a first train() call after 75 steps and a second after 100.
 TINY_SCHEDULE = {**TINY_ALGO_KWARGS, "learning_starts": 50, "train_freq": 25}
-
-
-@pytest.fixture(scope="module")
-def learning():
-    spec = importlib.util.spec_from_file_location("benchmark_learning_script", ROOT / "scripts" / "benchmark_learning.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    sys.path.insert(0, str(ROOT / "scripts"))  # its modules beside it: benchmark_timing, plot_learning
-    try:
-        spec.loader.exec_module(module)
-    finally:
-        sys.path.remove(str(ROOT / "scripts"))
-    yield module
-    sys.modules.pop(spec.name, None)
 
 
 def test_zoo_block_splits_algorithm_and_experiment_keys(learning):
