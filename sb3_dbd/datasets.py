@@ -161,6 +161,8 @@ class PairedDataset:
     :param rewards: ``(N,)`` float32 ``r_{t-1}``, zero where ``is_first``
     :param is_first: ``(N,)`` bool, the first observation of each episode
     :param videos: view name -> ``(N,)`` names of the background video at each entry
+    :param state_observations: ``(N, obs_dim)`` float32, the task's own observation at each entry, as
+        :meth:`~sb3_dbd.envs.dmc.DMCTask.flat_observation` flattens it (``None``: not recorded)
     """
 
     env_id: str
@@ -175,6 +177,7 @@ class PairedDataset:
     rewards: np.ndarray
     is_first: np.ndarray
     videos: dict[str, np.ndarray] = field(default_factory=dict)
+    state_observations: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.is_first)
@@ -212,6 +215,8 @@ class PairedDataset:
             rewards=self.rewards,
             is_first=self.is_first,
         )
+        if self.state_observations is not None:
+            arrays["state_observations"] = self.state_observations
         temporary = path.with_name(f".{path.name}.tmp.npz")
         np.savez_compressed(temporary, meta=np.array(json.dumps(meta)), **arrays)
         temporary.replace(path)
@@ -247,6 +252,7 @@ class PairedDataset:
                     rewards=file["rewards"],
                     is_first=file["is_first"],
                     videos={view: file[f"video_{view}"] for view in meta["video_views"]},
+                    state_observations=file["state_observations"] if "state_observations" in file.files else None,
                 )
         except (OSError, EOFError, KeyError, ValueError, TypeError, zipfile.BadZipFile) as error:
             raise ValueError(
@@ -269,6 +275,8 @@ class PairedDataset:
             "angle_columns": (self.angle_columns, np.bool_, (len(self.state_names),)),
             "actions": (self.actions, np.float32, (n, *self.actions.shape[1:2])),
         }
+        if self.state_observations is not None:
+            expected["state_observations"] = (self.state_observations, np.float32, (n, *self.state_observations.shape[1:2]))
         for view, images in self.observations.items():
             expected[f"observations[{view!r}]"] = (images, np.uint8, (n, *self.agent_masks.shape[1:3], 3))
         for name, (array, dtype, shape) in expected.items():
@@ -315,6 +323,7 @@ def collect_paired(
     size: int = 64,
     camera_id: int = 0,
     include_clean: bool = False,
+    include_state: bool = False,
     video_dir: str | pathlib.Path | None = None,
     grayscale_background: bool = True,
     max_episode_steps: int | None = None,
@@ -337,6 +346,7 @@ def collect_paired(
     :param size: image height and width
     :param camera_id: model camera
     :param include_clean: also store the clean dm_control render as view ``"clean"``
+    :param include_state: also store the task's own observation vector as ``state_observations``
     :param video_dir: Kinetics-style video folder (see :func:`~sb3_dbd.envs.make_video_source`)
     :param grayscale_background: gray backgrounds (the paper) or colour
     :param max_episode_steps: end episodes after this many agent steps (default: the task's 1000 environment steps)
@@ -376,6 +386,7 @@ def collect_paired(
     actions = np.zeros((n_steps, *task.action_shape), dtype=np.float32)
     rewards = np.zeros(n_steps, dtype=np.float32)
     is_first = np.zeros(n_steps, dtype=bool)
+    state_observations = np.empty((n_steps, _observation_size(task)), dtype=np.float32) if include_state else None
     episode_over, episode_steps = True, 0
     try:
         for t in range(n_steps):
@@ -392,6 +403,8 @@ def collect_paired(
                 episode_steps += 1
                 episode_over = result.terminated or result.truncated or episode_steps == max_episode_steps
             states[t] = task.state()
+            if state_observations is not None:
+                state_observations[t] = task.flat_observation()
             rgb, segmentation = renderer.render_with_segmentation(task.data)
             masks[t] = agent_mask(segmentation)
             for view, background in backgrounds.items():
@@ -416,9 +429,14 @@ def collect_paired(
         rewards=rewards,
         is_first=is_first,
         videos={view: np.array(names) for view, names in videos.items()},
+        state_observations=state_observations,
     )
     dataset.check()
     return dataset
+
+
+def _observation_size(task) -> int:
+    return sum(int(np.prod(spec.shape)) for spec in task.observation_spec().values())
 
 
 def _reset_backgrounds(backgrounds: dict, rng: np.random.Generator) -> None:

@@ -18,7 +18,13 @@ N_STEPS, EPISODE_STEPS, SIZE = 60, 25, 64
 @pytest.fixture(scope="module")
 def paired() -> PairedDataset:
     return collect_paired(
-        "cartpole-swingup", N_STEPS, seed=0, action_repeat=8, include_clean=True, max_episode_steps=EPISODE_STEPS
+        "cartpole-swingup",
+        N_STEPS,
+        seed=0,
+        action_repeat=8,
+        include_clean=True,
+        include_state=True,
+        max_episode_steps=EPISODE_STEPS,
     )
 
 
@@ -79,6 +85,19 @@ def test_same_seed_same_data_other_seed_other_data(paired):
     assert not np.array_equal(other.states, again.states)
 
 
+def test_state_observations_are_the_state_ids_vector_of_the_same_physics(paired):
+    vectors = paired.state_observations
+    assert vectors.dtype == np.float32 and vectors.shape == (N_STEPS, 5)  # cart x, cos, sin of the pole, velocities
+    states = paired.states
+    expected = np.stack([states[:, 0], np.cos(states[:, 1]), np.sin(states[:, 1]), states[:, 2], states[:, 3]], axis=1)
+    np.testing.assert_allclose(vectors, expected, atol=1e-6)
+    without = collect_paired("cartpole-swingup", 3, seed=0, action_repeat=8)
+    assert without.state_observations is None
+    broken = PairedDataset(**{**vars(paired), "state_observations": vectors.astype(np.float64)})
+    with pytest.raises(ValueError, match="state_observations must be float32"):
+        broken.check()
+
+
 def test_save_load_round_trip(paired, tmp_path):
     path = paired.save(tmp_path / "paired")
     assert path == tmp_path / "paired.npz" and path.is_file()
@@ -92,7 +111,7 @@ def test_save_load_round_trip(paired, tmp_path):
         assert loaded.observations[view].dtype == np.uint8
     for view in paired.videos:
         np.testing.assert_array_equal(loaded.videos[view], paired.videos[view])
-    for name in ("agent_masks", "states", "angle_columns", "actions", "rewards", "is_first"):
+    for name in ("agent_masks", "states", "angle_columns", "actions", "rewards", "is_first", "state_observations"):
         np.testing.assert_array_equal(getattr(loaded, name), getattr(paired, name))
         assert getattr(loaded, name).dtype == getattr(paired, name).dtype
     assert (loaded.env_id, loaded.action_repeat, loaded.seed) == (paired.env_id, paired.action_repeat, paired.seed)

@@ -192,29 +192,66 @@ def test_gpu_checks_stops_before_any_benchmark_without_cuda(tmp_path):
     assert sorted(p.name for p in (tmp_path / "gpu").iterdir()) == ["device.txt"]
 
 
-def test_study_state_model_scores_each_model_at_each_checkpoint(tmp_path):
+TINY_STUDY_MODEL = {
+    "batch_size": 4,
+    "sequence_length": 8,
+    "policy_kwargs": dict(deter_size=8, stoch_size=4, rssm_hidden_size=8, hidden_size=8, cnn_depth=4),
+}
+
+
+def test_study_world_model_scores_each_model_at_each_checkpoint(tmp_path):
     out = tmp_path / "study.json"
-    tiny = {
-        "batch_size": 4,
-        "sequence_length": 8,
-        "policy_kwargs": dict(deter_size=8, stoch_size=4, rssm_hidden_size=8, hidden_size=8),
-    }
-    variant = "tiny-dbd=dbd:" + json.dumps(tiny)
+    variant = "tiny-dbd=dbd:" + json.dumps(TINY_STUDY_MODEL)
     run_script(
-        "study_state_model.py", "sb3_dbd/cartpole-swingup_sparse-state-noise32-v0",
+        "study_world_model.py", "sb3_dbd/cartpole-swingup_sparse-state-noise32-v0",
         "--models", "tiny-dbd", "--variant", variant, "--updates", "4", "--checkpoints", "2",
         "--train-episodes", "2", "--test-episodes", "1", "--out", str(out),
     )  # fmt: skip
     summary = json.loads(out.read_text())
     rows = summary["models"]["tiny-dbd"]["rows"]
     assert [row["updates"] for row in rows] == [2, 4] and summary["models"]["tiny-dbd"]["base"] == "dbd"
+    assert summary["models"]["tiny-dbd"]["render"] == "state"
     for row in rows:
         assert 0 <= row["open_loop_reward_error_5"] < 10 and row["probe_r2_posterior"] <= 1 and row["prior_kl"] >= 0
         assert row["probe_r2_distractors"] <= 1  # the 32 noise dimensions
+        assert row["seconds_per_update"] > 0
         shares = [value for name, value in row.items() if name.startswith("grad_share_")]
         assert {"grad_share_reward_loss", "grad_share_kl_loss", "grad_share_bisim_loss"} <= set(row)
         assert sum(shares) == pytest.approx(1.0)
     result = run(
-        sys.executable, str(SCRIPTS / "study_state_model.py"), "sb3_dbd/cartpole-swingup-state-v0", "--variant", "bad"
+        sys.executable, str(SCRIPTS / "study_world_model.py"), "sb3_dbd/cartpole-swingup-state-v0", "--variant", "bad"
     )
     assert result.returncode != 0 and "--variant takes NAME=BASE:JSON, got 'bad'" in result.stderr
+    result = run(sys.executable, str(SCRIPTS / "study_world_model.py"), "cartpole", "--updates", "1")
+    assert result.returncode != 0 and "cartpole" in result.stderr
+
+
+def test_study_world_model_fits_the_three_renders_of_one_trajectory(tmp_path):
+    out, cache = tmp_path / "study.json", tmp_path / "data"
+    variant = "tiny=dbd:" + json.dumps(TINY_STUDY_MODEL)
+    arguments = [
+        "study_world_model.py", "cartpole-swingup", "--renders", "video", "clean", "state", "--models", "tiny",
+        "--variant", variant, "--updates", "2", "--train-episodes", "2", "--test-episodes", "1", "--cache", str(cache),
+        "--out", str(out),
+    ]  # fmt: skip
+    run_script(*arguments)
+    summary = json.loads(out.read_text())
+    assert summary["data"]["entries"] == {"train": 2 * 126, "test": 126}  # 125 agent steps at action repeat 8, + o_0
+    assert summary["data"]["replay_max_difference"]["train"] == {"reward": 0.0, "state": 0.0, "state_vector": 0.0}
+    assert not set(summary["data"]["videos"]["train"]) & set(summary["data"]["videos"]["heldout"])
+    models = summary["models"]
+    assert {name: (model["render"], model["scored_on"]) for name, model in models.items()} == {
+        "tiny@video": ("video", ["video-heldout", "clean"]),
+        "tiny@clean": ("clean", ["clean"]),
+        "tiny@state": ("state", ["state"]),
+    }
+    video_row = models["tiny@video"]["rows"][0]
+    assert set(video_row["control_clean"]) >= {"open_loop_reward_error_15", "probe_r2_posterior"}
+    assert "control_clean" not in models["tiny@clean"]["rows"][0]
+    assert sorted(path.name for path in cache.iterdir()) == [
+        "cartpole-swingup-ar8-seed0-252.npz", "cartpole-swingup-ar8-seed1-126.npz"
+    ]  # fmt: skip
+    run_script(*arguments)  # from the cache: the same data, the same first-update figures
+    again = json.loads(out.read_text())["models"]["tiny@state"]["rows"][0]
+    first = models["tiny@state"]["rows"][0]
+    assert again["probe_r2_posterior"] == pytest.approx(first["probe_r2_posterior"])

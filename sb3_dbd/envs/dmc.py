@@ -183,6 +183,16 @@ class DMCTask:
             raise RuntimeError("No observation yet: call reset() first")
         return self._observation
 
+    def flat_observation(self) -> np.ndarray:
+        """
+        :meth:`observation` as one float32 vector: its entries in the order of :meth:`observation_spec`, each
+        flattened in C order (the vector the ``...-state-...`` ids observe).
+
+        :return: float32 array of shape ``(sum of the entries' sizes,)``
+        """
+        observation = self.observation()
+        return np.concatenate([np.asarray(observation[key], dtype=np.float32).ravel() for key in self.observation_spec()])
+
     def state(self) -> np.ndarray:
         """
         Ground-truth physical state ``[qpos, qvel, act]`` (names in :attr:`state_names`).

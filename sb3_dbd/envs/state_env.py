@@ -63,8 +63,7 @@ class DMCStateEnv(DMCEnv):
 
     def _observation(self) -> np.ndarray:
         """:return: float32 vector of shape ``(len(observation_names),)``"""
-        observation = self._task.observation()
-        return np.concatenate([np.asarray(observation[key], dtype=np.float32).ravel() for key in self.observation_keys])
+        return self._task.flat_observation()
 
 
 def make_state_env(
