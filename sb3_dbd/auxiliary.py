@@ -16,7 +16,7 @@ import torch as th
 from torch import nn
 
 from sb3_dbd.checks import is_finite_number, is_integer
-from sb3_dbd.losses import self_prediction_loss, shift_left
+from sb3_dbd.losses import latent_prediction_loss, n_step_returns, self_prediction_loss, shift_left
 from sb3_dbd.torch_layers import build_mlp
 from sb3_dbd.type_aliases import RSSMState, SequenceReplayBufferSamples
 from sb3_dbd.world_model import RSSM, WorldModel
@@ -25,6 +25,8 @@ __all__ = [
     "AUXILIARY_LOSSES",
     "AuxiliaryLoss",
     "HeadDims",
+    "LatentPrediction",
+    "ReturnPrediction",
     "SelfPrediction",
     "build_auxiliary_losses",
     "check_auxiliary_losses",
@@ -113,6 +115,16 @@ def open_loop_features(rssm: RSSM, posterior: RSSMState, actions: th.Tensor, hor
     return rssm.rollout(posterior.deter.flatten(0, 1), posterior.stoch.flatten(0, 1), steps)
 
 
+def _check_horizon(name: str, horizon: Any, sequence_length: int | None, why: str) -> None:
+    if not (is_integer(horizon) and horizon >= 1):
+        raise ValueError(f"auxiliary_losses[{name!r}]['horizon'] must be an integer >= 1, got {horizon!r}")
+    if sequence_length is not None and horizon >= sequence_length:
+        raise ValueError(
+            f"auxiliary_losses[{name!r}]['horizon'] ({horizon}) must be shorter than sequence_length ({sequence_length}): "
+            f"{why}. Use a shorter horizon, a longer sequence_length, or leave the term out"
+        )
+
+
 class SelfPrediction(AuxiliaryLoss):
     """
     Self-prediction of the encoder's embeddings (SimSiam's stop-gradient cosine, Chen & He 2021, as EfficientZero's
@@ -136,15 +148,7 @@ class SelfPrediction(AuxiliaryLoss):
     @classmethod
     def check(cls, params: dict[str, Any], sequence_length: int | None) -> None:
         super().check(params, sequence_length)
-        horizon = params["horizon"]
-        if not (is_integer(horizon) and horizon >= 1):
-            raise ValueError(f"auxiliary_losses['self_prediction']['horizon'] must be an integer >= 1, got {horizon!r}")
-        if sequence_length is not None and horizon >= sequence_length:
-            raise ValueError(
-                f"auxiliary_losses['self_prediction']['horizon'] ({horizon}) must be shorter than sequence_length "
-                f"({sequence_length}): the predicted embeddings are compared with the window's. Use a shorter horizon, "
-                "a longer sequence_length, or auxiliary_losses={} for no auxiliary term"
-            )
+        _check_horizon(cls.name, params["horizon"], sequence_length, "the predicted embeddings are compared with the window's")
 
     def loss(
         self,
@@ -158,8 +162,101 @@ class SelfPrediction(AuxiliaryLoss):
         return self_prediction_loss(predicted, embed, batch.is_first)
 
 
+class LatentPrediction(AuxiliaryLoss):
+    """
+    Self-prediction of the posterior's own projection (SPR, Schwarzer et al. 2021, with SimSiam's stop-gradient target
+    instead of a momentum encoder): from every posterior state the prior is rolled ``horizon`` steps under the recorded
+    actions (:func:`open_loop_features`); a projection ``g`` and a predictor ``q`` map each reached state to
+    ``q(g([s, h]))``, scored by :func:`~sb3_dbd.losses.latent_prediction_loss` against ``sg(g([s, h]))`` of the
+    posterior at that step, with weights ``decay^(k−1)``. Unlike :class:`SelfPrediction` the target is the model's
+    state, not the encoder's embedding, which behind a video is mostly background.
+
+    :param dims: Sizes of the heads (``g``: ``[s, h] → P``, ``q``: ``P → P``, ``P = hidden_sizes[-1]``).
+    :param coef: Weight of the term (1.0).
+    :param horizon: Open-loop steps ``K`` (>= 1, shorter than ``sequence_length``).
+    :param decay: Weight ratio of consecutive steps, in ``(0, 1]`` (0.5).
+    """
+
+    name: ClassVar[str] = "latent_prediction"
+
+    def __init__(self, dims: HeadDims, coef: float = 1.0, *, horizon: int, decay: float = 0.5):
+        super().__init__(dims, coef)
+        self.horizon = int(horizon)
+        self.decay = float(decay)
+        width = dims.hidden_sizes[-1] if dims.hidden_sizes else dims.feature_dim
+        self.projection = build_mlp(dims.feature_dim, dims.hidden_sizes[:-1], width, dims.activation_fn)
+        self.predictor = build_mlp(width, [width], width, dims.activation_fn)
+
+    @classmethod
+    def check(cls, params: dict[str, Any], sequence_length: int | None) -> None:
+        super().check(params, sequence_length)
+        _check_horizon(cls.name, params["horizon"], sequence_length, "the predicted states are compared with the window's")
+        decay = params.get("decay", 0.5)
+        if not (is_finite_number(decay) and 0 < decay <= 1):
+            raise ValueError(f"auxiliary_losses['latent_prediction']['decay'] must be a number in (0, 1], got {decay!r}")
+
+    def loss(
+        self,
+        batch: SequenceReplayBufferSamples,
+        posterior: RSSMState,
+        embed: th.Tensor,
+        world_model: WorldModel,
+    ) -> th.Tensor:
+        features = open_loop_features(world_model.rssm, posterior, batch.actions, self.horizon)  # [K, B*T, F]
+        predicted = self.predictor(self.projection(features)).float()
+        predicted = predicted.view(self.horizon, *batch.is_first.shape, -1)  # [K, B, T, P]
+        with th.no_grad():
+            targets = self.projection(WorldModel.features(posterior)).float()  # [B, T, P]
+        return latent_prediction_loss(predicted, targets, batch.is_first, self.decay)
+
+
+class ReturnPrediction(AuxiliaryLoss):
+    """
+    A multi-step task signal for the encoder (after MuDreamer, Burchi & Timofte 2024, which predicts values instead
+    of pixels): a head on the posterior state ``[s, h]`` at ``t`` regresses the discounted mean of the ``horizon``
+    rewards that followed in the data (:func:`~sb3_dbd.losses.n_step_returns` divided by ``Σ_j γ^j``, so that its scale
+    is the reward's), by squared error where the window holds them. The gradient reaches the head, the filter and the
+    encoder.
+
+    :param dims: Sizes of the head (``[s, h] → 1``).
+    :param coef: Weight of the term (1.0).
+    :param horizon: Rewards summed ``H`` (>= 1, shorter than ``sequence_length``).
+    :param gamma: Their discount, in ``[0, 1]`` (0.99).
+    """
+
+    name: ClassVar[str] = "return_prediction"
+
+    def __init__(self, dims: HeadDims, coef: float = 1.0, *, horizon: int, gamma: float = 0.99):
+        super().__init__(dims, coef)
+        self.horizon = int(horizon)
+        self.gamma = float(gamma)
+        self.head = build_mlp(dims.feature_dim, dims.hidden_sizes, 1, dims.activation_fn)
+
+    @classmethod
+    def check(cls, params: dict[str, Any], sequence_length: int | None) -> None:
+        super().check(params, sequence_length)
+        _check_horizon(cls.name, params["horizon"], sequence_length, "the rewards summed must lie in the window")
+        gamma = params.get("gamma", 0.99)
+        if not (is_finite_number(gamma) and 0 <= gamma <= 1):
+            raise ValueError(f"auxiliary_losses['return_prediction']['gamma'] must be a number in [0, 1], got {gamma!r}")
+
+    def loss(
+        self,
+        batch: SequenceReplayBufferSamples,
+        posterior: RSSMState,
+        embed: th.Tensor,
+        world_model: WorldModel,
+    ) -> th.Tensor:
+        returns, known = n_step_returns(batch.rewards, batch.is_first, self.horizon, self.gamma)
+        returns = returns / sum(self.gamma**j for j in range(self.horizon))
+        predicted = self.head(WorldModel.features(posterior)).squeeze(-1).float()  # [B, T]
+        return (0.5 * (predicted - returns).pow(2) * known).sum() / known.sum().clamp(min=1.0)
+
+
 #: The auxiliary terms by name.
-AUXILIARY_LOSSES: dict[str, type[AuxiliaryLoss]] = {SelfPrediction.name: SelfPrediction}
+AUXILIARY_LOSSES: dict[str, type[AuxiliaryLoss]] = {
+    term.name: term for term in (SelfPrediction, LatentPrediction, ReturnPrediction)
+}
 
 
 def _did_you_mean(name: str, choices: list[str]) -> str:

@@ -21,6 +21,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from sb3_dbd import memory
+from sb3_dbd.augmentation import random_shift
 from sb3_dbd.auxiliary import check_auxiliary_losses
 from sb3_dbd.bisimulation import bisimulation_term
 from sb3_dbd.buffers import SequenceReplayBuffer, terminations
@@ -30,6 +31,7 @@ from sb3_dbd.checks import (
     check_policy_kwargs,
     check_ranges,
     check_update_memory,
+    is_integer,
     undone_unless_finite,
 )
 from sb3_dbd.losses import kl_loss, lambda_return, return_range, symexp, symlog
@@ -122,9 +124,13 @@ class DBD(CheckedKeywords, CrashSafeSaving, OffPolicyAlgorithm):
         ``|Δr| + c_T·W2``; the paper's eq. 3 is ``k = 1``).
     :param bisim_latent: Latent the bisimulation loss regularises: ``"mean"`` (default, the posterior mean) or
         ``"sample"`` (the paper's reparameterised posterior sample).
+    :param bisim_form: ``"norm"`` (default: the L1 norm of the latent difference against the W2 of the whole next-state
+        Gaussians, eq. 3) or ``"per_dimension"`` (DBC's released code: both sides compared per latent dimension).
     :param auxiliary_losses: Auxiliary world-model losses beside the paper's, ``{name: {parameter: value}}``
         (:mod:`sb3_dbd.auxiliary`; ``{}`` or None: none). The default is :data:`DEFAULT_AUXILIARY_LOSSES`, a 5-step
         self-prediction of the encoder's embeddings. Each is logged as ``train/<name>_loss``.
+    :param image_shift: Random shifts of the world model's training images by up to this many pixels, one offset per
+        window (:func:`~sb3_dbd.augmentation.random_shift`, DrQ's pad 4; 0: none). Image observations only.
     :param actor_entropy_coef: Weight ``η`` of an entropy bonus on the actor (0: Dreamer v1; DreamerV3 uses 3e-4).
     :param normalize_returns: Divide the actor's objective by ``max(1, S)``, ``S`` a running average of the 5th–95th
         percentile range of the λ-returns (False; DreamerV3).
@@ -196,7 +202,9 @@ class DBD(CheckedKeywords, CrashSafeSaving, OffPolicyAlgorithm):
         bisim_gamma: float | None = None,
         bisim_reward_scale: float = 100.0,
         bisim_latent: str = "mean",
+        bisim_form: str = "norm",
         auxiliary_losses: dict[str, dict[str, Any]] | None = DEFAULT_AUXILIARY_LOSSES,
+        image_shift: int = 0,
         actor_entropy_coef: float = 0.0,
         normalize_returns: bool = False,
         return_scale_decay: float = 0.99,
@@ -263,7 +271,9 @@ class DBD(CheckedKeywords, CrashSafeSaving, OffPolicyAlgorithm):
         self.bisim_gamma = bisim_gamma
         self.bisim_reward_scale = bisim_reward_scale
         self.bisim_latent = bisim_latent
+        self.bisim_form = bisim_form
         self.auxiliary_losses = copy.deepcopy(auxiliary_losses)
+        self.image_shift = image_shift
         self.actor_entropy_coef = actor_entropy_coef
         self.normalize_returns = normalize_returns
         self.return_scale_decay = return_scale_decay
@@ -305,6 +315,14 @@ class DBD(CheckedKeywords, CrashSafeSaving, OffPolicyAlgorithm):
                 f"{type(self).__name__} does not support Dict observations yet: wrap the env in gymnasium's "
                 "FlattenObservation and use MlpPolicy, or keep a single image observation and use CnnPolicy"
             )
+        shift = self.image_shift
+        if not (is_integer(shift) and shift >= 0):
+            raise ValueError(f"image_shift must be an integer >= 0 (pixels), got {shift!r}")
+        shape = getattr(self.observation_space, "shape", None) or ()
+        if shift and len(shape) != 3:
+            raise ValueError(f"image_shift={shift} shifts images, but the observations have shape {shape}: use image_shift=0")
+        if shift and 2 * shift >= min(shape[1:]):
+            raise ValueError(f"image_shift={shift} must be less than half the image size {shape[1:]}")
 
     def _check_speed_options(self) -> None:
         if self.precision not in PRECISIONS:
@@ -390,6 +408,8 @@ class DBD(CheckedKeywords, CrashSafeSaving, OffPolicyAlgorithm):
         :return: ``(losses, posterior)``: unweighted scalar losses by name and the posterior states ``(B, T, ·)``.
         """
         observations = self.policy.preprocess(batch.observations)  # [B, T, *obs_shape]
+        if self.image_shift:
+            observations = random_shift(observations, self.image_shift)
         embed = self.world_model.embed(observations)  # [B, T, embed_dim]
         posterior, prior_mean, prior_std = self.world_model.rssm.observe(embed, batch.actions, batch.is_first)
         features = WorldModel.features(posterior)  # [B, T, feature_dim]
@@ -408,7 +428,7 @@ class DBD(CheckedKeywords, CrashSafeSaving, OffPolicyAlgorithm):
             losses["bisim_loss"] = bisimulation_term(
                 self.world_model.rssm, posterior, prior_mean, prior_std, batch, gamma,
                 pairing=self.bisim_pairing, latent=self.bisim_latent, reward_scale=self.bisim_reward_scale,
-                reward_head=self.world_model.reward,
+                reward_head=self.world_model.reward, per_dimension=self.bisim_form == "per_dimension",
             )  # fmt: skip
         if self.world_model.decoder is not None:
             losses["reconstruction_loss"] = self.world_model.reconstruction_loss(features, observations)

@@ -19,7 +19,6 @@ REMOVED_OPTIONS: dict[str, Any] = {
     "latent_overshooting_horizon": 0,
     "latent_overshooting_coef": None,
     "inverse_dynamics_coef": 0.0,
-    "image_shift": 0,
     "bisim_latent_distance": "l1",
     "bisim_target": "sample",
     "bisim_normalization": "none",
@@ -34,6 +33,8 @@ REMOVED_AUXILIARY_LOSSES = ("inverse_dynamics",)
 #: model saved without it this value, not the constructor's default, which may differ.
 ADDED_OPTIONS: dict[str, Any] = {
     "auxiliary_losses": None,
+    "bisim_form": "norm",
+    "image_shift": 0,
 }
 
 _OLD_HEAD = "world_model.self_prediction_head."

@@ -10,6 +10,8 @@ from sb3_dbd.dbd import DEFAULT_AUXILIARY_LOSSES
 from sb3_dbd.auxiliary import (
     AUXILIARY_LOSSES,
     AuxiliaryLoss,
+    LatentPrediction,
+    ReturnPrediction,
     SelfPrediction,
     check_auxiliary_losses,
     open_loop_features,
@@ -140,7 +142,7 @@ def test_heads_are_optimised_and_saved_with_the_world_model(tmp_path, algo):
         ({"self_prediciton": {"horizon": 2}}, r"Unknown auxiliary loss 'self_prediciton'.*Did you mean 'self_prediction'\?"),
         (
             {"overshooting": {"horizon": 2}},
-            r"Unknown auxiliary loss 'overshooting'; known: \['self_prediction'\]",
+            r"Unknown auxiliary loss 'overshooting'; known: \['latent_prediction', 'return_prediction', 'self_prediction'\]",
         ),
         ({"self_prediction": {"horizn": 2}}, r"Unknown parameter 'horizn' of auxiliary loss 'self_prediction'.*'horizon'\?"),
         ({"self_prediction": {}}, r"auxiliary_losses\['self_prediction'\] needs \['horizon'\]"),
@@ -161,7 +163,11 @@ def test_bad_auxiliary_losses_raise_at_construction(config, match):
 
 
 def test_registry_and_check_without_a_window():
-    assert AUXILIARY_LOSSES == {"self_prediction": SelfPrediction}
+    assert AUXILIARY_LOSSES == {
+        "self_prediction": SelfPrediction,
+        "latent_prediction": LatentPrediction,
+        "return_prediction": ReturnPrediction,
+    }
     check_auxiliary_losses(None)
     check_auxiliary_losses({"self_prediction": {"horizon": 100}})  # no sequence_length: the horizon is not bounded
     with pytest.raises(ValueError, match="shorter than sequence_length"):

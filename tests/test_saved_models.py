@@ -80,7 +80,6 @@ def test_model_saved_with_a_removed_option_fails_to_load_naming_it():
         ({"overshooting_horizon": 5, "overshooting_coef": 1.0}, "overshooting_horizon=5"),
         ({"latent_overshooting_horizon": 3}, "latent_overshooting_horizon=3"),
         ({"inverse_dynamics_coef": 10.0}, "inverse_dynamics_coef=10.0"),
-        ({"image_shift": 4}, "image_shift=4"),
         ({"bisim_latent_distance": "l2"}, "bisim_latent_distance='l2'"),
         ({"bisim_target": "mean"}, "bisim_target='mean'"),
         ({"bisim_normalization": "max_norm", "bisim_max_norm": 2.0}, "bisim_normalization='max_norm'"),
