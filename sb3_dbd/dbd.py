@@ -617,6 +617,8 @@ class DBD(CheckedKeywords, CrashSafeSaving, OffPolicyAlgorithm):
         self._check_kl_floor(history["kl_below_floor"])
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("train/learning_rate", learning_rate)
+        self.logger.record("train/actor_learning_rate", self.actor.optimizer.param_groups[0]["lr"])
+        self.logger.record("train/critic_learning_rate", self.critic.optimizer.param_groups[0]["lr"])
         for name, values in history.items():
             self.logger.record(f"train/{name}", th.stack(values).float().mean().item())
 
@@ -659,6 +661,15 @@ class DBD(CheckedKeywords, CrashSafeSaving, OffPolicyAlgorithm):
                 f"sequence_length={self.sequence_length} entries (step {self.num_timesteps})."
             )
         return False
+
+    def _update_current_progress_remaining(self, num_timesteps: int, total_timesteps: int) -> None:
+        """
+        SB3's progress, clipped at 0: collection ends at the first multiple of ``train_freq`` × ``n_envs`` past
+        ``total_timesteps``, and a schedule asked beyond its end (a linear one goes negative) would give the last round
+        of updates a rate the schedule never meant.
+        """
+        super()._update_current_progress_remaining(num_timesteps, total_timesteps)
+        self._current_progress_remaining = max(0.0, self._current_progress_remaining)
 
     # ------------------------------------------------------------------ acting with a recurrent latent
     def _setup_learn(

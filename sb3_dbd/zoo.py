@@ -306,6 +306,16 @@ def _with_base_policy_kwargs(sampler: Callable[..., dict[str, Any]], base: dict[
     return sample
 
 
+class _FirstTrial(int):
+    """Trial id 0 that counts as given where rl_zoo3 tests ``if self.trial_id`` (see ``read_hyperparameters``)."""
+
+    def __new__(cls) -> _FirstTrial:
+        return super().__new__(cls, 0)
+
+    def __bool__(self) -> bool:
+        return True
+
+
 class ExperimentManager(zoo_exp_manager.ExperimentManager):
     """
     rl_zoo3's ``ExperimentManager`` with the additions listed in the module docstring (hyperparameter check,
@@ -315,6 +325,12 @@ class ExperimentManager(zoo_exp_manager.ExperimentManager):
     _trial_policy_kwargs: dict[str, Any] | None = None
     _save_path_claimed = False
     _interrupted = False  # by Ctrl-C
+
+    def read_hyperparameters(self) -> tuple[dict[str, Any], dict[str, Any]]:
+        if self.trial_id == 0:
+            # rl_zoo3 loads a trial only when its id is truthy: trial 0, Optuna's first, would train the YAML's values.
+            self.trial_id = _FirstTrial()
+        return super().read_hyperparameters()
 
     def load_trial(self, storage: str, study_name: str, trial_id: int | None = None, convert: bool = True) -> dict[str, Any]:
         if not storage.endswith(".log"):

@@ -25,6 +25,9 @@ MAIN_RUN = MAIN_ENV.replace("/", "-")
 # The main job cut to 200 agent steps with one update of the config's networks.
 TINY_TRAIN = ["-n", "200", "--num-threads", "1", "-params", "learning_starts:100", "train_freq:100", "gradient_steps:1"]
 
+#: The README's test command, which .ci/run runs as written: the suite on every core.
+TEST_COMMAND = "python -m pytest -q -n auto"
+
 
 def readme_commands() -> list[list[str]]:
     """Each command of the README's bash blocks as words (``&&`` kept as a word), comments dropped."""
@@ -141,19 +144,20 @@ def test_every_readme_command_runs(main_job, workdir, monkeypatch, capsys):
             if command not in ran:  # the test command is in two places
                 run_readme_command(command, workdir, main_job, lambda words: run_here(words, workdir, monkeypatch, capsys))
                 ran.append(command)
-    assert ["python", "-m", "pytest", "-q"] in ran
+    assert TEST_COMMAND.split() in ran
 
 
 def run_readme_command(words: list[str], workdir: Path, main_job: Path, python: Callable[[list[str]], str]) -> None:
     """One README command: as written, or ``--help`` and a cut version where it runs long."""
     head = " ".join(words[:4])
     if head == "python -m pytest -q":  # the suite itself, which CI runs as written: here only pytest's --help
+        assert " ".join(words) == TEST_COMMAND, "the suite runs on every core (pytest-xdist)"
         assert "usage:" in run([*words, "--help"], REPO).stdout
     elif words[0] == "ruff":
         run(words, REPO)
     elif words[:2] == ["bash", ".ci/run"]:  # installs from scratch: check it parses and runs the README's test command
         run(["bash", "-n", ".ci/run"], REPO)
-        assert "python -m pytest -q" in (REPO / ".ci" / "run").read_text()
+        assert f"\n{TEST_COMMAND}\n" in (REPO / ".ci" / "run").read_text()
     elif words[0] == "tensorboard":  # a server that runs until stopped
         assert words == ["tensorboard", "--logdir", "logs/tensorboard"]
         run(["tensorboard", "--help"], workdir)

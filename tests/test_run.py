@@ -488,3 +488,23 @@ def test_train_waits_until_a_stream_holds_one_window():
     assert model._n_updates == 0
     model.learn(6, reset_num_timesteps=False)  # streams of 10
     assert model.replay_buffer.stream_sizes().tolist() == [10, 10] and model._n_updates == 2
+
+
+def test_a_linear_schedule_never_gives_an_update_a_negative_rate():
+    # train_freq 25: learn(110) collects to 125 steps, past the total, where a linear schedule of SB3's raw progress
+    # (1 − 125/110 < 0) would be negative: the last round of updates runs at the schedule's end instead.
+    kwargs = {**TINY_ALGO_KWARGS, "learning_starts": 50, "train_freq": 25}
+    rates = []
+
+    def linear(progress_remaining: float) -> float:
+        rates.append(progress_remaining * 1e-3)
+        return rates[-1]
+
+    env = make_vec_env("Pendulum-v1", n_envs=1, seed=0)
+    model = DBD("MlpPolicy", env, seed=0, learning_rate=linear, actor_learning_rate=3e-4, **kwargs)
+    model.learn(110)
+    assert model.num_timesteps == 125 and model._current_progress_remaining == 0.0
+    assert min(rates) == 0.0 and model.world_model.optimizer.param_groups[0]["lr"] == 0.0
+    logged = model.logger.name_to_value
+    assert logged["train/learning_rate"] == 0.0 and logged["train/actor_learning_rate"] == 3e-4
+    assert logged["train/critic_learning_rate"] == model.critic_learning_rate

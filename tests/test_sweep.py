@@ -90,10 +90,12 @@ def test_samplers_are_registered():
         assert zoo_hyperparams_opt.HYPERPARAMS_CONVERTER[algo] is convert_dbd_params
 
 
-def test_trial_id_merges_model_size_into_yaml_policy_kwargs(tmp_path):
+@pytest.mark.parametrize("trial_id", [0, 1])
+def test_trial_id_merges_model_size_into_yaml_policy_kwargs(tmp_path, trial_id):
     storage = str(tmp_path / "study.log")
     journal = optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(storage))
-    study = optuna.create_study(storage=journal, study_name="merge", direction="maximize")
+    sampler = optuna.samplers.RandomSampler(seed=0)
+    study = optuna.create_study(storage=journal, study_name="merge", direction="maximize", sampler=sampler)
     for _ in range(2):
         trial = study.ask()
         sample_dbd_params(trial, 1, 1, {})
@@ -106,16 +108,29 @@ def test_trial_id_merges_model_size_into_yaml_policy_kwargs(tmp_path):
         str(tmp_path / "logs"),
         storage=storage,
         study_name="merge",
-        trial_id=1,
+        trial_id=trial_id,
         config=str(write_config(tmp_path / "tiny.yml")),
     )
     hyperparams, _ = manager.read_hyperparameters()
     hyperparams = manager._preprocess_hyperparams(hyperparams)[0]
-    params = study.trials[1].params
+    params = study.trials[trial_id].params  # trial 0 is Optuna's first, and loads like any other
+    assert params["sequence_length"] != TINY_BLOCK["sequence_length"]  # the trial's values, not the YAML's
     assert hyperparams["sequence_length"] == params["sequence_length"]
     assert hyperparams["bisim_coef"] == params["bisim_coef"]
     # Sizes of the trial, other policy options of the YAML.
     assert hyperparams["policy_kwargs"] == {**MODEL_SIZES[params["model_size"]], "activation_fn": nn.Tanh}
+    # The model is built with them.
+    model, _ = ExperimentManager(
+        argparse.Namespace(),
+        "dbd",
+        "Pendulum-v1",
+        str(tmp_path / "built"),
+        storage=storage,
+        study_name="merge",
+        trial_id=trial_id,
+        config=str(tmp_path / "tiny.yml"),
+    ).setup_experiment()
+    assert (model.sequence_length, model.bisim_coef) == (params["sequence_length"], params["bisim_coef"])
 
 
 def test_sampled_model_size_keeps_other_yaml_policy_kwargs():
