@@ -11,7 +11,7 @@ import pickle
 import re
 import zipfile
 from collections.abc import Iterator, Sequence
-from typing import BinaryIO, ClassVar
+from typing import Any, BinaryIO, ClassVar
 
 from stable_baselines3.common.utils import get_device
 
@@ -193,7 +193,7 @@ def check_policy_module(path: str | pathlib.Path | io.BufferedIOBase, package: s
 
 def check_model_members(
     path: str | pathlib.Path | io.BufferedIOBase, state_dicts: Sequence[str], algo_name: str
-) -> set[str] | None:
+) -> dict[str, Any] | None:
     """
     Raise if the model zip at ``path`` lacks a member its algorithm saves, or its ``data`` member (the saved
     attributes, JSON) does not parse; a file that is not a zip is left to SB3's ``load``, whose error is caught.
@@ -201,7 +201,7 @@ def check_model_members(
     :param path: The zip (a path, with or without ``.zip``, or an open binary file, rewound afterwards).
     :param state_dicts: The state dicts the algorithm saves, one ``<name>.pth`` member each (``"actor.optimizer"``).
     :param algo_name: Name of the class loading it, for the message.
-    :return: The names of the saved attributes (None for a file that is not a zip).
+    :return: The saved attributes by name, as SB3 wrote them (None for a file that is not a zip).
     :raises ValueError: Naming the file and the missing or unreadable member.
     """
     path = _model_file(path)
@@ -224,7 +224,31 @@ def check_model_members(
         attributes = json.loads(data)
     except (UnicodeDecodeError, json.JSONDecodeError) as error:
         raise ValueError(f"{cause}: its data member (the saved attributes, JSON) is truncated or corrupt ({error})") from error
-    return set(attributes) if isinstance(attributes, dict) else set()
+    return attributes if isinstance(attributes, dict) else {}
+
+
+def _check_decoder_kept(path: Any, saved: dict[str, Any], kwargs: dict[str, Any]) -> None:
+    """
+    :raises ValueError: If ``load``'s ``reconstruction_coef`` adds a decoder the file does not hold, or drops one it
+        holds, before SB3's load fails on the missing or unexpected weights.
+    """
+    if "reconstruction_coef" not in kwargs or not isinstance(saved.get("reconstruction_coef"), int | float):
+        return
+    had, wants = saved["reconstruction_coef"] > 0, kwargs["reconstruction_coef"] > 0
+    if had == wants:
+        return
+    if wants:
+        raise ValueError(
+            f"{path} holds a model without an observation decoder (saved with reconstruction_coef=0), so it cannot be "
+            f"loaded with reconstruction_coef={kwargs['reconstruction_coef']!r}. Load it as saved; to add a decoder, "
+            "build a new model with reconstruction_coef > 0 and copy these weights into it: "
+            "new.policy.load_state_dict(DBD.load(path).policy.state_dict(), strict=False)"
+        )
+    raise ValueError(
+        f"{path} holds a model with an observation decoder (saved with reconstruction_coef="
+        f"{saved['reconstruction_coef']!r}), and reconstruction_coef=0 would leave its weights unused: load it as saved "
+        "and set model.reconstruction_coef = 0.0 to train without the reconstruction term"
+    )
 
 
 def check_device(device: object) -> None:
@@ -313,6 +337,7 @@ class CrashSafeSaving:
         saved = check_model_members(path, cls.saved_state_dicts, cls.__name__)
         if saved is not None:
             kwargs = {**{name: value for name, value in ADDED_OPTIONS.items() if name not in saved}, **kwargs}
+            _check_decoder_kept(path, saved, kwargs)
         try:
             return super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
         except (zipfile.BadZipFile, EOFError, KeyError, pickle.UnpicklingError, RuntimeError, AssertionError) as error:

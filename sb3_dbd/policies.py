@@ -394,16 +394,43 @@ class DBDPolicy(BasePolicy):
             self.set_training_mode(False)
         obs_tensor, vectorized = self.obs_to_tensor(observation)
         n_envs = obs_tensor.shape[0]  # type: ignore[union-attr]
+        _check_finite_observation(obs_tensor)  # type: ignore[arg-type]
         if state is None:
             state = self.initial_state(n_envs)
         self._check_state(state, n_envs)
-        episode_start = np.zeros(n_envs, dtype=bool) if episode_start is None else np.asarray(episode_start).reshape(n_envs)
+        episode_start = _episode_starts(episode_start, n_envs)
         with th.no_grad():
             actions, state = self.step_latent(obs_tensor, state, episode_start, deterministic)  # type: ignore[arg-type]
         actions_np = self.unscale_action(actions.cpu().numpy().reshape((-1, *self.action_space.shape)))
         if not vectorized:
             actions_np = actions_np.squeeze(axis=0)
         return actions_np, state
+
+
+def _check_finite_observation(observation: th.Tensor) -> None:
+    """:raises ValueError: If a float observation holds NaN or infinite values, naming the envs and entries."""
+    if not observation.is_floating_point():
+        return
+    bad = ~th.isfinite(observation)
+    if bool(bad.any()):
+        envs = th.nonzero(bad.flatten(1).any(1)).flatten().tolist()
+        raise ValueError(
+            f"predict got an observation with {int(bad.sum())} NaN or infinite entries (env {envs}, observation shape "
+            f"{tuple(observation.shape[1:])}): the policy's latent would become NaN. Check the env's observations, "
+            "e.g. with stable_baselines3.common.env_checker.check_env or VecCheckNan"
+        )
+
+
+def _episode_starts(episode_start: np.ndarray | None, n_envs: int) -> np.ndarray:
+    """``episode_start`` as a bool array of shape ``(n_envs,)`` (None: no start); a ``ValueError`` for another size."""
+    if episode_start is None:
+        return np.zeros(n_envs, dtype=bool)
+    starts = np.asarray(episode_start)
+    if starts.size != n_envs:
+        raise ValueError(
+            f"episode_start must hold one flag per env, {n_envs} for this observation batch; got shape {starts.shape}"
+        )
+    return starts.reshape(n_envs)
 
 
 #: What each size of :class:`DBDPolicy` is, for the messages.

@@ -116,3 +116,14 @@ def test_sb3_predict(env_id):
     assert all(env.action_space.contains(a.astype(env.action_space.dtype)) for a in actions)
     deterministic = [model.predict(vec_env_obs, deterministic=True)[0] for _ in range(2)]
     np.testing.assert_array_equal(*deterministic)
+
+
+def test_a_nan_observation_and_a_wrong_number_of_episode_starts_are_named(model):
+    observations = np.zeros((2, 3), dtype=np.float32)
+    observations[1, 2] = np.nan
+    with pytest.raises(ValueError, match=r"1 NaN or infinite entries \(env \[1\], observation shape \(3,\)\)"):
+        model.predict(observations)
+    with pytest.raises(ValueError, match=r"one flag per env, 2 for this observation batch; got shape \(3,\)"):
+        model.predict(np.zeros((2, 3), dtype=np.float32), episode_start=np.array([True, False, True]))
+    actions, _ = model.predict(np.zeros((2, 3), dtype=np.float32), episode_start=[True, False])
+    assert actions.shape == (2, 1)

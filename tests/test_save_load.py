@@ -478,3 +478,19 @@ def test_failed_buffer_save_leaves_the_previous_file_and_no_temporary(tmp_path, 
         model.save_replay_buffer(tmp_path / "buffer.pkl")
     assert (tmp_path / "buffer.pkl").read_bytes() == original
     assert os.listdir(tmp_path) == ["buffer.pkl"]
+
+
+def test_load_that_would_add_or_drop_a_decoder_says_so_and_the_weights_can_be_copied(tmp_path):
+    dbd = DBD("MlpPolicy", "Pendulum-v1", seed=0, **TINY_ALGO_KWARGS)
+    dbd.save(tmp_path / "dbd.zip")
+    with pytest.raises(ValueError, match=r"without an observation decoder \(saved with reconstruction_coef=0\)"):
+        DBD.load(tmp_path / "dbd.zip", reconstruction_coef=1.0)
+    # The recipe the message gives: a new model with a decoder, the saved weights copied into it.
+    hybrid = DBD("MlpPolicy", "Pendulum-v1", seed=1, reconstruction_coef=1.0, **TINY_ALGO_KWARGS)
+    hybrid.policy.load_state_dict(DBD.load(tmp_path / "dbd.zip").policy.state_dict(), strict=False)
+    th.testing.assert_close(hybrid.world_model.encoder.state_dict(), dbd.world_model.encoder.state_dict())
+    assert hybrid.world_model.decoder is not None
+    Dreamer("MlpPolicy", "Pendulum-v1", seed=0, **TINY_ALGO_KWARGS).save(tmp_path / "dreamer.zip")
+    with pytest.raises(ValueError, match=r"with an observation decoder \(saved with reconstruction_coef=1.0\)"):
+        Dreamer.load(tmp_path / "dreamer.zip", reconstruction_coef=0.0)
+    assert DBD.load(tmp_path / "dbd.zip", reconstruction_coef=0.0).world_model.decoder is None  # as saved: fine
