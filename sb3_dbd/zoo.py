@@ -47,11 +47,13 @@ import json
 import os
 import random
 import runpy
+import shutil
 import signal
 import sys
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
 import gymnasium as gym
@@ -306,6 +308,24 @@ def _with_base_policy_kwargs(sampler: Callable[..., dict[str, Any]], base: dict[
     return sample
 
 
+@dataclass
+class _RunFolders:
+    """The run folders the managers of one command claimed, and whether its training started."""
+
+    claimed: list[str] = field(default_factory=list)
+    learning: bool = False
+
+    def remove_unused(self) -> list[str]:
+        """Remove the claimed folders of a command that failed before training: they hold only its settings."""
+        removed = [path for path in self.claimed if not self.learning and os.path.isdir(path)]
+        for path in removed:
+            shutil.rmtree(path, ignore_errors=True)
+        return removed
+
+
+_RUNS = _RunFolders()
+
+
 class _FirstTrial(int):
     """Trial id 0 that counts as given where rl_zoo3 tests ``if self.trial_id`` (see ``read_hyperparameters``)."""
 
@@ -385,6 +405,7 @@ class ExperimentManager(zoo_exp_manager.ExperimentManager):
         self.save_path = f"{head}_{number}"
         self.params_path = f"{self.save_path}/{self.env_name}"
         self._save_path_claimed = True
+        _RUNS.claimed.append(self.save_path)
 
     def _where(self) -> str:
         return f"{self.config} (block '{self.env_name.gym_id}' or 'default', plus -params)"
@@ -424,6 +445,7 @@ class ExperimentManager(zoo_exp_manager.ExperimentManager):
         - the progress bars close after a Ctrl-C too (rl_zoo3 ends only its first callback, which is the bar only
           when the YAML lists no callback).
         """
+        _RUNS.learning = True
         kwargs: dict[str, Any] = {"reset_num_timesteps": not self.continue_training}
         if self.log_interval > -1:
             kwargs["log_interval"] = self.log_interval
@@ -480,15 +502,19 @@ class ExperimentManager(zoo_exp_manager.ExperimentManager):
     def _load_pretrained_agent(self, hyperparams: dict[str, Any], env: VecEnv) -> BaseAlgorithm:
         # A save killed in that run (e.g. with the run itself) left its temporary file there.
         _remove_stale_temporaries(os.path.dirname(self.trained_agent) or ".")
-        # rl_zoo3 loads <folder>/replay_buffer.pkl, saved at the end of a run; a checkpoint has its own.
-        model = super()._load_pretrained_agent(hyperparams, env)
-        buffer_path = checkpoint_buffer_path(self.trained_agent)
-        if buffer_path is not None and buffer_path.exists():
-            print(f"Loading the checkpoint's replay buffer {buffer_path}")
-            model.load_replay_buffer(buffer_path)  # type: ignore[attr-defined]
+        try:
+            # rl_zoo3 loads <folder>/replay_buffer.pkl, saved at the end of a run; a checkpoint has its own.
+            model = super()._load_pretrained_agent(hyperparams, env)
+            buffer_path = checkpoint_buffer_path(self.trained_agent)
+            if buffer_path is not None and buffer_path.exists():
+                print(f"Loading the checkpoint's replay buffer {buffer_path}")
+                model.load_replay_buffer(buffer_path)  # type: ignore[attr-defined]
+        except ValueError as error:  # our load's and the buffer's checks: one line, not a traceback
+            raise ZooConfigError(f"-i {self.trained_agent}: {error}") from error
         return model
 
     def hyperparameters_optimization(self) -> None:
+        _RUNS.learning = True  # trials train: what the folder holds from here on is kept
         if self.storage is not None and not self.storage.endswith(".log"):
             self.storage = storage_with_timeout(self.storage)  # also for rl_zoo3's own connections
             init_rdb_storage(self.storage)
@@ -655,21 +681,47 @@ def _check_train_args(args: list[str], prog: str) -> None:
         _fail(prog, f"--conf-file {known.conf_file!r} does not exist (working directory: {os.getcwd()})")
 
 
+def _check_enjoy_args(args: list[str], prog: str) -> None:
+    """Fail early (exit status 2) on a ``-f`` folder without runs of ``--algo``, which rl_zoo3 reports by a traceback."""
+    if "-h" in args or "--help" in args:
+        return
+    parser = argparse.ArgumentParser(add_help=False)
+    parser.add_argument("-f", "--folder", default=None)
+    parser.add_argument("--algo", default="ppo")
+    known, _ = parser.parse_known_args(args)
+    if known.folder is not None and not os.path.isdir(os.path.join(known.folder, known.algo)):
+        where = "does not exist" if not os.path.isdir(known.folder) else f"has no {known.algo}/ folder of runs"
+        _fail(
+            prog,
+            f"-f {known.folder!r} {where} (working directory: {os.getcwd()}): give the -f folder that "
+            f"`python -m sb3_dbd.zoo train --algo {known.algo} ... -f <folder>` trained into (default: logs)",
+        )
+
+
 def _run(module: str, args: Sequence[str] | None, prog: str) -> None:
     args = list(sys.argv[1:] if args is None else args)
     if module == "rl_zoo3.train":
         _check_train_args(args, prog)
+    else:
+        _check_enjoy_args(args, prog)
     register()
+    _RUNS.claimed.clear()
+    _RUNS.learning = False
     with _patched_zoo([prog, *args]):
         try:
             # sys.argv[0] stays ``prog``, so that rl_zoo3's usage and errors name the command that was typed.
             runpy.run_module(module, {"print": _print_once("Loading ")}, run_name="__main__", alter_sys=False)
         except (ZooConfigError, ActionRepeatMismatch) as error:
+            _RUNS.remove_unused()
             _fail(prog, str(error))
         except ValueError as error:
+            _RUNS.remove_unused()
             if "not found in gym registry" not in str(error):
                 raise
             _fail(prog, f"--env {error}")  # rl_zoo3's hint on an env id typo
+        except BaseException:
+            _RUNS.remove_unused()  # a run that failed before training leaves no empty numbered folder
+            raise
 
 
 def train(args: Sequence[str] | None = None) -> None:

@@ -129,10 +129,31 @@ def summary(values: np.ndarray) -> dict[str, float]:
     return {"mean": float(np.mean(values)), "std": float(np.std(values))}
 
 
+def resolve_model(path: Path) -> Path:
+    """
+    The model file ``path`` names: the file itself, ``path.zip``, or in a run folder ``<env>_<N>`` the run's final
+    model ``<env>.zip``.
+
+    :raises SystemExit: Saying what was looked for, and for a folder the models it holds.
+    """
+    if path.is_file():
+        return path
+    if path.is_dir():
+        final = path / f"{path.name.rpartition('_')[0] or path.name}.zip"
+        if final.is_file():
+            return final
+        models = sorted(model.name for model in path.glob("*.zip"))
+        held = f"its models: {', '.join(models)} (pass one of them)" if models else "it holds no .zip model"
+        raise SystemExit(f"evaluate.py: error: {path} is a folder without the run's final model {final.name}; {held}")
+    with_suffix = path.with_name(path.name + ".zip")
+    if with_suffix.is_file():
+        return with_suffix
+    raise SystemExit(f"evaluate.py: error: no model file {path} (looked for {path} and {with_suffix})")
+
+
 def main(argv: list[str] | None = None) -> dict:
     args = parse_args(argv)
-    if not args.model.is_file():
-        raise SystemExit(f"evaluate.py: error: no model file {args.model}")
+    args.model = resolve_model(args.model)
     trained = read_trained_env(args.model)
     env_id = args.env
     if env_id is None:

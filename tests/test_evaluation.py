@@ -282,3 +282,27 @@ def test_evaluate_script_stacks_frames_and_passes_env_kwargs(tmp_path, monkeypat
     assert report["ep_length"]["mean"] == 10
     # At most 1 per physics step: above 2 per agent step the action repeat was 8, not the default 2.
     assert 20 < min(report["returns"]) <= 80 + 1e-6
+
+
+def test_evaluate_script_finds_a_run_folders_final_model_and_says_what_it_looked_for(tmp_path):
+    sys.path.insert(0, str(REPO / "scripts"))
+    try:
+        import evaluate as evaluate_script
+    finally:
+        sys.path.pop(0)
+    run = tmp_path / "sb3_dbd-cartpole-balance-video-train-v0_1"
+    run.mkdir()
+    with pytest.raises(
+        SystemExit, match=r"folder without the run's final model sb3_dbd-cartpole-balance-video-train-v0\.zip; it holds no"
+    ):
+        evaluate_script.resolve_model(run)
+    (run / "rl_model_100_steps.zip").write_bytes(b"")
+    (run / "best_model.zip").write_bytes(b"")
+    with pytest.raises(SystemExit, match=r"its models: best_model\.zip, rl_model_100_steps\.zip \(pass one of them\)"):
+        evaluate_script.resolve_model(run)
+    final = run / "sb3_dbd-cartpole-balance-video-train-v0.zip"
+    final.write_bytes(b"")
+    assert evaluate_script.resolve_model(run) == final
+    assert evaluate_script.resolve_model(run / "best_model") == run / "best_model.zip"  # SB3's paths without .zip
+    with pytest.raises(SystemExit, match=r"no model file .*nothing \(looked for .*nothing and .*nothing\.zip\)"):
+        evaluate_script.resolve_model(run / "nothing")

@@ -115,6 +115,45 @@ def test_run_json_names_the_model_a_resumed_run_continues_from(tmp_path):
     assert resumed["trained_agent"] == trained_agent and resumed["n_timesteps"] == 50
 
 
+def test_a_resume_whose_buffer_does_not_fit_fails_in_one_line_and_leaves_no_run_folder(tmp_path, capsys):
+    config = pendulum_config(tmp_path / "tiny.yml", n_timesteps=60, learning_starts=1000)  # no update: quick runs
+    train(config, tmp_path / "logs", "--save-replay-buffer")
+    first = tmp_path / "logs" / "dbd" / "Pendulum-v1_1"
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_info:
+        train(config, tmp_path / "logs", "-i", str(first / "Pendulum-v1.zip"), "-n", "50", "-params", "n_envs:2")
+    assert exit_info.value.code == 2
+    error = capsys.readouterr().err.strip().splitlines()
+    assert len(error) == 1 and error[0].startswith(f"dbd-train: error: -i {first / 'Pendulum-v1.zip'}: "), error
+    assert sorted(path.name for path in (tmp_path / "logs" / "dbd").iterdir()) == ["Pendulum-v1_1"]
+
+
+def test_a_run_that_fails_before_training_leaves_no_empty_numbered_folder(tmp_path, monkeypatch):
+    config = pendulum_config(tmp_path / "tiny.yml", n_timesteps=60, learning_starts=1000)
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("the env could not be made")
+
+    monkeypatch.setattr(zoo.ExperimentManager, "create_envs", broken)
+    with pytest.raises(RuntimeError, match="the env could not be made"):
+        train(config, tmp_path / "logs")
+    assert list((tmp_path / "logs" / "dbd").iterdir()) == []
+
+
+def test_enjoy_from_a_folder_without_runs_fails_in_one_line(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "logs").mkdir()
+    for folder, why in (("no_such_folder", "does not exist"), ("logs", "has no dbd/ folder of runs")):
+        with pytest.raises(SystemExit) as exit_info:
+            main(["enjoy", "--algo", "dbd", "--env", "Pendulum-v1", "-f", folder, "--no-render", "-n", "10"])
+        assert exit_info.value.code == 2
+        error = capsys.readouterr().err.strip().splitlines()
+        assert error == [
+            f"dbd-enjoy: error: -f {folder!r} {why} (working directory: {tmp_path}): give the -f folder that "
+            "`python -m sb3_dbd.zoo train --algo dbd ... -f <folder>` trained into (default: logs)"
+        ]
+
+
 def test_checkpoint_callback_removes_dead_saves_temporaries_when_it_starts(tmp_path, live_pid):
     dead = dead_pid()
     stale = [tmp_path / f".rl_model_425_steps.zip.{dead}.tmp", tmp_path / f".rl_model_replay_buffer_425_steps.pkl.{dead}.tmp"]
