@@ -42,11 +42,13 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import inspect
 import json
 import os
 import random
 import runpy
+import select
 import shutil
 import signal
 import sys
@@ -123,6 +125,9 @@ class StorageError(ZooConfigError):
 #: Seconds to wait for the database server of ``--storage`` to answer a new connection, unless the URL sets
 #: ``connect_timeout`` itself (PostgreSQL and MySQL; without it a server that accepts and never answers hangs the run).
 STORAGE_CONNECT_TIMEOUT = 10
+#: Seconds each round trip to a PostgreSQL storage waits for the server's answer once connected (Optuna's queries take
+#: milliseconds): a server that logs in and then stalls fails the run instead of hanging it.
+STORAGE_ANSWER_TIMEOUT = 60
 
 
 def register() -> None:
@@ -240,6 +245,90 @@ def storage_with_timeout(url: str, timeout: int | None = None) -> str:
     return parsed.update_query_dict({"connect_timeout": str(timeout)}).render_as_string(hide_password=False)
 
 
+@functools.cache
+def storage_no_answer() -> type[Exception]:
+    """The error of a PostgreSQL round trip that got no answer in time: a psycopg2 ``OperationalError``, so that
+    SQLAlchemy and Optuna handle it as a lost connection."""
+    import psycopg2
+
+    return type("StorageNoAnswer", (psycopg2.OperationalError,), {"__doc__": storage_no_answer.__doc__})
+
+
+def bound_storage_round_trips(url: str) -> None:
+    """
+    Bound every round trip of this process to a PostgreSQL storage (psycopg2's wait callback, which runs libpq
+    asynchronously): each step of connecting waits at most the URL's ``connect_timeout``, each query at most
+    :data:`STORAGE_ANSWER_TIMEOUT` for the server's answer. libpq alone bounds only the connect. Other storages are
+    left as they are.
+
+    :param url: An Optuna ``--storage``.
+    """
+    from sqlalchemy.engine import make_url
+    from sqlalchemy.exc import ArgumentError
+
+    try:
+        parsed = make_url(url)
+    except ArgumentError:
+        return
+    if parsed.get_backend_name() != "postgresql" or parsed.get_driver_name() != "psycopg2":
+        return
+    import psycopg2.extensions
+
+    waits = functools.partial(
+        _wait_for_server,
+        connect_timeout=float(parsed.query.get("connect_timeout", STORAGE_CONNECT_TIMEOUT)),
+        answer_timeout=float(STORAGE_ANSWER_TIMEOUT),
+        server=parsed.render_as_string(hide_password=True),
+    )
+    psycopg2.extensions.set_wait_callback(waits)
+
+
+def _wait_for_server(connection: Any, *, connect_timeout: float, answer_timeout: float, server: str) -> None:
+    """psycopg2's wait callback: poll ``connection`` until its round trip is done, each wait bounded."""
+    import psycopg2
+    import psycopg2.extensions as extensions
+
+    connecting = connection.status == extensions.STATUS_SETUP
+    timeout = connect_timeout if connecting else answer_timeout
+    while True:
+        state = connection.poll()
+        if state == extensions.POLL_OK:
+            return
+        descriptor = connection.fileno()
+        if state == extensions.POLL_READ:
+            ready = select.select([descriptor], [], [], timeout)[0]
+        else:
+            ready = select.select([], [descriptor], [], timeout)[1]
+        if ready:
+            continue
+        if connecting:
+            raise psycopg2.OperationalError("timeout expired")  # libpq's words for a connect that takes too long
+        raise storage_no_answer()(
+            f"the database server at {server} accepted the connection but did not answer within {timeout:g} s: check "
+            "that it runs normally (not stalled, overloaded or waiting on a lock); the wait is "
+            "sb3_dbd.zoo.STORAGE_ANSWER_TIMEOUT"
+        )
+
+
+def no_storage_answer_in(error: BaseException) -> Exception | None:
+    """The :func:`storage_no_answer` error that caused ``error`` (through SQLAlchemy's and Optuna's), if any."""
+    try:
+        expected = storage_no_answer()
+    except ImportError:
+        return None
+    seen: set[int] = set()
+    stack: list[BaseException | None] = [error]
+    while stack:
+        current = stack.pop()
+        if current is None or id(current) in seen:
+            continue
+        seen.add(id(current))
+        if isinstance(current, expected):
+            return current
+        stack += [current.__cause__, current.__context__, getattr(current, "orig", None)]
+    return None
+
+
 def check_storage_connection(url: str) -> None:
     """
     Open one connection to the database of an Optuna storage URL, and close it.
@@ -262,6 +351,9 @@ def check_storage_connection(url: str) -> None:
         with engine.connect():
             pass
     except SQLAlchemyError as error:
+        no_answer = no_storage_answer_in(error)
+        if no_answer is not None:
+            raise StorageError(f"--storage {parsed.render_as_string(hide_password=True)}: {no_answer}") from error
         reason = str(getattr(error, "orig", None) or error).strip().splitlines()[0]
         timeout = parsed.query.get("connect_timeout")
         waited = f" (waiting at most connect_timeout={timeout} s)" if timeout is not None else ""
@@ -355,6 +447,7 @@ class ExperimentManager(zoo_exp_manager.ExperimentManager):
     def load_trial(self, storage: str, study_name: str, trial_id: int | None = None, convert: bool = True) -> dict[str, Any]:
         if not storage.endswith(".log"):
             storage = storage_with_timeout(storage)
+            bound_storage_round_trips(storage)
             check_storage_connection(storage)
         params = super().load_trial(storage, study_name, trial_id, convert)
         if convert and isinstance(params.get("policy_kwargs"), dict):
@@ -517,6 +610,7 @@ class ExperimentManager(zoo_exp_manager.ExperimentManager):
         _RUNS.learning = True  # trials train: what the folder holds from here on is kept
         if self.storage is not None and not self.storage.endswith(".log"):
             self.storage = storage_with_timeout(self.storage)  # also for rl_zoo3's own connections
+            bound_storage_round_trips(self.storage)
             init_rdb_storage(self.storage)
         sampler = zoo_hyperparams_opt.HYPERPARAMS_SAMPLER[self.algo]
         base = self._hyperparams.get("policy_kwargs")
@@ -719,8 +813,11 @@ def _run(module: str, args: Sequence[str] | None, prog: str) -> None:
             if "not found in gym registry" not in str(error):
                 raise
             _fail(prog, f"--env {error}")  # rl_zoo3's hint on an env id typo
-        except BaseException:
+        except BaseException as error:
             _RUNS.remove_unused()  # a run that failed before training leaves no empty numbered folder
+            no_answer = no_storage_answer_in(error)
+            if no_answer is not None:  # a storage that stalled mid-run, through Optuna's and SQLAlchemy's errors
+                _fail(prog, f"--storage: {no_answer}")
             raise
 
 

@@ -5,6 +5,7 @@ import io
 import json
 import re
 import socket
+import struct
 import subprocess
 import sys
 import threading
@@ -215,6 +216,89 @@ def test_a_storage_server_that_never_answers_fails_in_time_naming_the_url(tmp_pa
         "?connect_timeout=2: could not connect to the database (waiting at most connect_timeout=2 s): "
     )
     assert "timeout expired" in message and "hunter2" not in message
+
+
+def _pg_message(kind: bytes, body: bytes) -> bytes:
+    return kind + struct.pack("!i", len(body) + 4) + body
+
+
+@pytest.fixture
+def stalling_server():
+    """
+    A PostgreSQL stand-in on 127.0.0.1 that completes every login (no TLS, any password: AuthenticationOk, the
+    parameters libpq expects, ReadyForQuery) and then never answers a query (for ``SILENT_FOR`` s); yields its port.
+    """
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen()
+    server.settimeout(0.1)
+    stop, deadline, connections = threading.Event(), time.monotonic() + SILENT_FOR, []
+
+    def log_in(connection: socket.socket) -> None:
+        while True:
+            length, code = struct.unpack("!ii", connection.recv(8))
+            if code in (80877103, 80877104):  # SSLRequest, GSSENCRequest: refused, go on in plain text
+                connection.sendall(b"N")
+                continue
+            connection.recv(length - 8)  # the rest of the StartupMessage
+            break
+        answer = _pg_message(b"R", struct.pack("!i", 0))
+        for key, value in [("server_version", "15.0"), ("client_encoding", "UTF8"), ("DateStyle", "ISO, MDY"),
+                           ("integer_datetimes", "on"), ("standard_conforming_strings", "on")]:  # fmt: skip
+            answer += _pg_message(b"S", f"{key}\0{value}\0".encode())
+        connection.sendall(answer + _pg_message(b"K", struct.pack("!ii", 1, 2)) + _pg_message(b"Z", b"I"))
+
+    def accept() -> None:
+        while not stop.is_set() and time.monotonic() < deadline:
+            try:
+                connection = server.accept()[0]
+            except TimeoutError:
+                continue
+            connections.append(connection)
+            log_in(connection)
+        for connection in connections:
+            connection.close()
+        server.close()
+
+    thread = threading.Thread(target=accept, daemon=True)
+    thread.start()
+    yield server.getsockname()[1]
+    stop.set()
+    thread.join()
+    import psycopg2.extensions
+
+    psycopg2.extensions.set_wait_callback(None)  # the runs installed theirs in this process
+
+
+def test_every_round_trip_to_a_storage_that_stalls_after_login_is_bounded(stalling_server, monkeypatch):
+    import psycopg2
+
+    monkeypatch.setattr(zoo, "STORAGE_ANSWER_TIMEOUT", 1)
+    zoo.bound_storage_round_trips(f"postgresql+psycopg2://optuna:hunter2@127.0.0.1:{stalling_server}/optuna")
+    connection = psycopg2.connect(host="127.0.0.1", port=stalling_server, user="optuna", password="hunter2", dbname="optuna")
+    start = time.monotonic()
+    with pytest.raises(zoo.storage_no_answer(), match=r"accepted the connection but did not answer within 1 s") as error:
+        connection.cursor().execute("SELECT 1")  # logged in: the query waits for an answer that never comes
+    assert time.monotonic() - start < 5
+    assert f"postgresql+psycopg2://optuna:***@127.0.0.1:{stalling_server}/optuna" in str(error.value)
+    assert "hunter2" not in str(error.value)
+
+
+@pytest.mark.parametrize("mode", [["-optimize", "--n-trials", "1"], ["--trial-id", "1"]])
+def test_a_storage_that_logs_in_and_stalls_fails_the_run_in_time_naming_the_server(
+    tmp_path, capsys, monkeypatch, stalling_server, mode
+):
+    monkeypatch.setattr(zoo, "STORAGE_ANSWER_TIMEOUT", 2)
+    url = f"postgresql+psycopg2://optuna:hunter2@127.0.0.1:{stalling_server}/optuna"
+    start = time.monotonic()
+    with pytest.raises(SystemExit) as error:
+        train(pendulum_config(tmp_path / "tiny.yml"), tmp_path / "logs", *mode, "--storage", url, "--study-name", "s")
+    assert time.monotonic() - start < SILENT_FOR and error.value.code == 2
+    message = capsys.readouterr().err
+    server = f"postgresql+psycopg2://optuna:***@127.0.0.1:{stalling_server}/optuna?connect_timeout=10"
+    assert message.startswith(f"dbd-train: error: --storage {server}: the database server at {server} accepted the")
+    assert "did not answer within 2 s" in message and "hunter2" not in message
+    assert list((tmp_path / "logs").rglob("run.json")) == []
 
 
 def test_storage_urls_get_a_connect_timeout_unless_they_set_one():
