@@ -472,7 +472,83 @@ def parse_variant(text: str) -> tuple[str, tuple[str, dict]]:
         raise argparse.ArgumentTypeError(f"--variant takes NAME=BASE:JSON, got {text!r} ({error})") from error
 
 
+#: The figures of the summary, per model and seed, with the rule's bounds (docs/results/pixel-world-model).
+SUMMARY_METRICS = ("open_loop_reward_error_15", "probe_r2_posterior", "open_loop_reward_error_5", "probe_r2_prior_15")
+RULE = {"open_loop_reward_error_15": 0.45, "probe_r2_posterior": 0.8}
+
+
+def summarise(runs: list[dict], chosen: str | None) -> dict:
+    """
+    One summary of several study outputs of the same data (``runs``): per model, its render, settings, the last
+    checkpoint's figures per seed and the mean seconds per update; ``chosen`` names the pixel default.
+
+    :raises ValueError: if the runs disagree on their updates or data, or ``chosen`` is none of their models
+    """
+    facts = {json.dumps(run["data"]["entries"]) + str(run["data_seed"]) for run in runs}
+    updates = {row["updates"] for run in runs for model in run["models"].values() for row in model["rows"][-1:]}
+    if len(facts) != 1 or len(updates) != 1:
+        raise ValueError(f"the runs must share their data and last checkpoint; got data {facts}, updates {updates}")
+    models: dict[str, dict] = {}
+    for run in runs:
+        for name, model in run["models"].items():
+            lasts = {seed: rows[-1] for seed, rows in model["seeds"].items()}
+            models[name] = {
+                "render": "video-heldout" if model["render"] == "video" else model["render"],
+                "settings": {"base": model["base"], **model["overrides"]},
+                **{metric: [lasts[seed][metric] for seed in sorted(lasts, key=int)] for metric in SUMMARY_METRICS},
+                "seconds_per_update": float(np.mean([row["seconds_per_update"] for row in lasts.values()])),
+            }
+            models[name]["seeds"] = sorted(map(int, lasts))
+    if chosen is not None and chosen not in models:
+        raise ValueError(f"--chosen {chosen!r} is none of the models: {sorted(models)}")
+    seeds = sorted({seed for model in models.values() for seed in model["seeds"]})
+    return {"updates": updates.pop(), "seeds": seeds, "models": models, "chosen": chosen, "rule": RULE}
+
+
+def summary_table(summary: dict) -> str:
+    """The summary as a Markdown table: per model, each figure's seeds and the rule's verdict."""
+    lines = [
+        "| model | render | OL15 per seed | P per seed | OL5 per seed | prior probe 15 per seed | s / update | meets the rule"
+        " |",
+        "| --- | --- | --- | --- | --- | --- | ---: | --- |",
+    ]
+    for name, model in summary["models"].items():
+        cells = [" / ".join(f"{value:.2f}" for value in model[metric]) for metric in SUMMARY_METRICS]
+        meets = sum(
+            error <= RULE["open_loop_reward_error_15"] and probe >= RULE["probe_r2_posterior"]
+            for error, probe in zip(model["open_loop_reward_error_15"], model["probe_r2_posterior"], strict=True)
+        )
+        lines.append(
+            f"| {name}{' (chosen)' if name == summary['chosen'] else ''} | {model['render']} | {' | '.join(cells)} | "
+            f"{model['seconds_per_update']:.3f} | {meets} of {len(model['seeds'])} seeds |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def summary_main(argv: list[str]) -> None:
+    parser = argparse.ArgumentParser(prog="study_world_model.py summary", description=summarise.__doc__.split("\n\n")[0])
+    parser.add_argument("out", type=pathlib.Path, help="summary.json to write (its table is printed)")
+    parser.add_argument("runs", type=pathlib.Path, nargs="+", help="study outputs (--out) of the same data")
+    parser.add_argument("--chosen", help="the model chosen as the pixel default")
+    args = parser.parse_args(argv)
+    runs = [json.loads(path.read_text()) for path in args.runs]
+    summary = summarise(runs, args.chosen)
+    summary.update(
+        command=" ".join(["python", "scripts/study_world_model.py", "summary", *argv]),
+        run_commands=[run["command"] for run in runs],
+        commit=sorted({run["commit"] for run in runs}),
+        machine=sorted({run["machine"] for run in runs}),
+    )
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(summary, indent=1) + "\n")
+    print(summary_table(summary), end="")
+
+
 def main(argv: list[str] | None = None) -> None:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["summary"]:
+        summary_main(argv[1:])
+        return
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("env_id", help="a state id with a block in zoo_configs/dbd_cpu.yml, or a pixel task")
     parser.add_argument("--models", nargs="+", default=["dbd", "reward-only", "dreamer"])
@@ -515,7 +591,7 @@ def main(argv: list[str] | None = None) -> None:
         "seeds": args.seeds,
         "data": facts,
         "models": results,
-        "command": " ".join(["python", "scripts/study_world_model.py", *(argv if argv is not None else sys.argv[1:])]),
+        "command": " ".join(["python", "scripts/study_world_model.py", *argv]),
         "commit": commit,
         "machine": f"{cpu_description()}, {th.get_num_threads()} torch threads, {load_average()}",
         "started": started,

@@ -255,3 +255,18 @@ def test_study_world_model_fits_the_three_renders_of_one_trajectory(tmp_path):
     again = json.loads(out.read_text())["models"]["tiny@state"]["rows"][0]
     first = models["tiny@state"]["rows"][0]
     assert again["probe_r2_posterior"] == pytest.approx(first["probe_r2_posterior"])
+    # The summary of the format, with its table.
+    summary_path = tmp_path / "summary" / "summary.json"
+    table = run_script("study_world_model.py", "summary", str(summary_path), str(out), "--chosen", "tiny@video")
+    summary = json.loads(summary_path.read_text())
+    assert summary["updates"] == 2 and summary["seeds"] == [0] and summary["chosen"] == "tiny@video"
+    video = summary["models"]["tiny@video"]
+    assert video["render"] == "video-heldout" and video["settings"]["base"] == "dbd"
+    assert video["open_loop_reward_error_15"] == [models["tiny@video"]["rows"][-1]["open_loop_reward_error_15"]]
+    assert len(video["probe_r2_posterior"]) == 1 and video["seconds_per_update"] > 0
+    assert {"command", "commit", "machine"} <= set(summary)
+    assert "| tiny@video (chosen) | video-heldout |" in table and "0 of 1 seeds" in table
+    result = run(
+        sys.executable, str(SCRIPTS / "study_world_model.py"), "summary", str(summary_path), str(out), "--chosen", "x"
+    )
+    assert result.returncode != 0 and "--chosen 'x' is none of the models" in result.stderr
