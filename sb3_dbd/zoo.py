@@ -72,6 +72,7 @@ from sb3_dbd.callbacks import CheckpointWithBufferCallback, HeldOutEvalCallback,
 from sb3_dbd.checks import keyword_parameters, unknown_key
 from sb3_dbd.dbd import DBD
 from sb3_dbd.dreamer import Dreamer
+from sb3_dbd.packaged_configs import resolve_conf_file
 from sb3_dbd.persistence import remove_stale_temporaries_in
 from sb3_dbd.progress import ProgressBarCallback
 from sb3_dbd.trained_env import (
@@ -756,23 +757,37 @@ def _fail(prog: str, message: str) -> None:
     raise SystemExit(2)
 
 
-def _check_train_args(args: list[str], prog: str) -> None:
-    """Fail early (exit status 2) on what rl_zoo3 would turn into a confusing error."""
+def _check_train_args(args: list[str], prog: str) -> list[str]:
+    """
+    Fail early (exit status 2) on what rl_zoo3 would turn into a confusing error.
+
+    :return: ``args`` with a packaged config's name (``--conf-file dbd_cpu``) replaced by its path.
+    """
     if "-h" in args or "--help" in args:
-        return
+        return args
     parser = argparse.ArgumentParser(add_help=False)
     parser.add_argument("-conf", "--conf-file", default=None)
     parser.add_argument("--algo", default="ppo")
     known, _ = parser.parse_known_args(args)
     if known.conf_file is None:
-        example = f"zoo_configs/{known.algo}.yml" if known.algo in ALGOS else "<file>.yml"
+        example = f"{known.algo}_cpu" if known.algo in ALGOS else "<file>.yml"
         _fail(
             prog,
-            f"--conf-file is required (e.g. --conf-file {example}); without it rl_zoo3 looks for "
-            f"hyperparams/{known.algo}.yml inside its own package",
+            f"--conf-file is required (e.g. --conf-file {example}, a packaged config, or a path); without it rl_zoo3 "
+            f"looks for hyperparams/{known.algo}.yml inside its own package",
         )
-    elif known.conf_file.endswith((".yml", ".yaml", ".py")) and not os.path.isfile(known.conf_file):
+    if known.conf_file.endswith(".py") and not os.path.isfile(known.conf_file):
         _fail(prog, f"--conf-file {known.conf_file!r} does not exist (working directory: {os.getcwd()})")
+    if known.conf_file.endswith(".py"):
+        return args
+    try:
+        path = resolve_conf_file(known.conf_file)
+    except ValueError as error:
+        _fail(prog, f"{error} (working directory: {os.getcwd()})")
+    index = next(i for i, arg in enumerate(args) if arg in ("-conf", "--conf-file") or arg.startswith("--conf-file="))
+    if args[index].startswith("--conf-file="):
+        return [*args[:index], f"--conf-file={path}", *args[index + 1 :]]
+    return [*args[: index + 1], path, *args[index + 2 :]]
 
 
 def _check_enjoy_args(args: list[str], prog: str) -> None:
@@ -795,7 +810,7 @@ def _check_enjoy_args(args: list[str], prog: str) -> None:
 def _run(module: str, args: Sequence[str] | None, prog: str) -> None:
     args = list(sys.argv[1:] if args is None else args)
     if module == "rl_zoo3.train":
-        _check_train_args(args, prog)
+        args = _check_train_args(args, prog)
     else:
         _check_enjoy_args(args, prog)
     register()
@@ -840,7 +855,8 @@ COMMANDS: dict[str, Callable[[Sequence[str] | None], None]] = {"train": train, "
 
 USAGE = """usage: python -m sb3_dbd.zoo {train,enjoy,record} [rl_zoo3 arguments]
 
-  train   rl_zoo3 train (and -optimize); --conf-file is required, e.g. zoo_configs/dbd.yml
+  train   rl_zoo3 train (and -optimize); --conf-file is required: a packaged config (dbd, dbd_cpu, dreamer,
+          dreamer_cpu, hybrid, hybrid_cpu) or a path
   enjoy   rl_zoo3 enjoy
   record  rl_zoo3 record_video
 

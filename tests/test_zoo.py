@@ -18,6 +18,7 @@ from sb3_dbd import DBD
 from sb3_dbd.callbacks import HeldOutEvalCallback
 from sb3_dbd.evaluation import heldout_env_id
 from sb3_dbd.envs import ENV_IDS, STATE_ENV_IDS
+from sb3_dbd.packaged_configs import packaged_configs, resolve_conf_file
 from sb3_dbd.zoo import ExperimentManager, ZooConfigError, check_hyperparameters, main, register
 
 REPO = Path(__file__).resolve().parents[1]
@@ -137,11 +138,28 @@ def test_train_requires_an_existing_conf_file(tmp_path, capsys):
     with pytest.raises(SystemExit) as error:
         main(["train", "--algo", "dbd", "--env", PIXEL_ID])
     assert error.value.code == 2
-    assert "--conf-file is required (e.g. --conf-file zoo_configs/dbd.yml)" in capsys.readouterr().err
+    assert "--conf-file is required (e.g. --conf-file dbd_cpu, a packaged config, or a path)" in capsys.readouterr().err
     with pytest.raises(SystemExit) as error:
         main(["train", "--algo", "dreamer", "--env", PIXEL_ID, "--conf-file", str(tmp_path / "missing.yml")])
     assert error.value.code == 2
-    assert "missing.yml' does not exist" in capsys.readouterr().err
+    assert "missing.yml' is neither a file nor the name of a packaged config" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as error:
+        main(["train", "--algo", "dreamer", "--env", PIXEL_ID, "--conf-file", "dreamer_cpuu"])
+    message = capsys.readouterr().err
+    assert "Did you mean 'dreamer_cpu'? Packaged: dbd, dbd_cpu, dreamer, dreamer_cpu, hybrid, hybrid_cpu." in message
+
+
+def test_a_conf_file_name_finds_the_packaged_config_and_a_path_wins(tmp_path, monkeypatch):
+    configs = packaged_configs()
+    assert list(configs) == ["dbd", "dbd_cpu", "dreamer", "dreamer_cpu", "hybrid", "hybrid_cpu"]
+    assert configs["dbd_cpu"].read_text() == (REPO / "zoo_configs" / "dbd_cpu.yml").read_text()
+    assert resolve_conf_file("dbd_cpu") == resolve_conf_file("dbd_cpu.yml") == str(configs["dbd_cpu"])
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "dbd_cpu.yml").write_text("Pendulum-v1: {}\n")
+    assert resolve_conf_file("dbd_cpu.yml") == "dbd_cpu.yml"  # a file of that name here wins
+    assert resolve_conf_file("dbd_cpu") == str(configs["dbd_cpu"])
+    with pytest.raises(ValueError, match=r"'dbd-cpu' is neither a file .* Did you mean 'dbd_cpu'\?"):
+        resolve_conf_file("dbd-cpu")
 
 
 def test_train_rejects_unknown_hyperparameters(tmp_path, capsys):
