@@ -30,7 +30,8 @@ Two kinds of data:
   task's state vector (render ``state``), the clean scene (``clean``) and two training-split videos (``video``, two
   streams of the same trajectory, as ``-video-train-v0`` renders it). Models of ``--renders`` fit each render; the
   held-out episodes are scored clean, on the state vector, and, for ``video``, under a **held-out** video
-  (``-video-test-v0``'s split) with the clean render as a control (``control_clean``). Before any fit, the recorded
+  (``-video-test-v0``'s split) with two controls: the clean render (``control_clean``) and a training-split video
+  (``control_video-train-split``). Before any fit, the recorded
   actions are replayed on a fresh task: the physics and rewards of every render must be those of the replay.
 
 The behaviour: on cartpole tasks the scripted swing-up controller of :mod:`sb3_dbd.datasets` in segments with uniform
@@ -227,9 +228,15 @@ def check_same_physics(dataset: PairedDataset) -> dict[str, float]:
 def render_episodes(dataset: PairedDataset, render: str) -> Episodes:
     """
     The dataset as one render: ``"state"`` (the state vector), ``"clean"``, ``"video"`` (the two training videos, two
-    streams) or ``"video-heldout"`` (the held-out video).
+    streams), ``"video-heldout"`` (the held-out video) or ``"video-train-split"`` (the first training video).
     """
-    streams = {"state": None, "clean": ("clean",), "video": TRAINING_VIEWS, "video-heldout": (HELDOUT_VIEW,)}[render]
+    streams = {
+        "state": None,
+        "clean": ("clean",),
+        "video": TRAINING_VIEWS,
+        "video-heldout": (HELDOUT_VIEW,),
+        "video-train-split": TRAINING_VIEWS[:1],
+    }[render]
     if streams is None:
         observations = dataset.state_observations[:, None]
     else:
@@ -244,8 +251,10 @@ def render_episodes(dataset: PairedDataset, render: str) -> Episodes:
     )
 
 
-#: What a model fitted on each render is scored on: the primary held-out render first, then the controls.
-SCORED_ON = {"state": ("state",), "clean": ("clean",), "video": ("video-heldout", "clean")}
+#: What a model fitted on each render is scored on: the primary held-out render first, then the controls (for the
+#: video render: the held-out episodes clean, and under videos of the training split, which tells a model that does not
+#: see the state from one that does not carry it to videos it never saw).
+SCORED_ON = {"state": ("state",), "clean": ("clean",), "video": ("video-heldout", "clean", "video-train-split")}
 
 
 def in_model_layout(model: DBD, data: Episodes) -> Episodes:

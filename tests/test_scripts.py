@@ -241,12 +241,13 @@ def test_study_world_model_fits_the_three_renders_of_one_trajectory(tmp_path):
     assert not set(summary["data"]["videos"]["train"]) & set(summary["data"]["videos"]["heldout"])
     models = summary["models"]
     assert {name: (model["render"], model["scored_on"]) for name, model in models.items()} == {
-        "tiny@video": ("video", ["video-heldout", "clean"]),
+        "tiny@video": ("video", ["video-heldout", "clean", "video-train-split"]),
         "tiny@clean": ("clean", ["clean"]),
         "tiny@state": ("state", ["state"]),
     }
     video_row = models["tiny@video"]["rows"][0]
     assert set(video_row["control_clean"]) >= {"open_loop_reward_error_15", "probe_r2_posterior"}
+    assert set(video_row["control_video-train-split"]) == set(video_row["control_clean"])
     assert "control_clean" not in models["tiny@clean"]["rows"][0]
     assert sorted(path.name for path in cache.iterdir()) == [
         "cartpole-swingup-ar8-seed0-252.npz", "cartpole-swingup-ar8-seed1-126.npz"
