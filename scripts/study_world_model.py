@@ -19,7 +19,9 @@ Every model of a command is fitted on the same replayed data, a fixed behaviour 
   ``posterior_std`` (mean σ), ``latent_signal_to_noise``;
 - ``grad_share_<loss>``: the norm of each weighted world-model loss's gradient over the world model's parameters, as a
   share of their sum, on 4 training batches;
-- ``seconds_per_update``: wall-clock seconds of one update, on the study's torch threads (``--threads``, default 1).
+- ``seconds_per_update``: wall-clock seconds of one update, on the study's torch threads (``--threads``, default 1);
+- ``prior_grad_norm`` and ``kl_below_floor``: the prior network's gradient norm and the fraction of updates whose KL
+  sat at ``kl_free_nats``, averaged over the updates since the last checkpoint (whether the prior trained).
 
 Two kinds of data:
 
@@ -404,12 +406,15 @@ def fit_and_score(model: DBD, train: Episodes, scored: dict[str, Episodes], chec
     rows, fitting, done = [], 0.0, 0
     for checkpoint in checkpoints:
         model.policy.set_training_mode(True)
-        start = time.perf_counter()
+        start, trained = time.perf_counter(), []
         for _ in range(checkpoint - done):
-            model._world_model_step(train_buffer.sample(model.batch_size))
+            step, _ = model._world_model_step(train_buffer.sample(model.batch_size))
+            trained.append(th.stack([step["prior_grad_norm"], step["kl_below_floor"]]))
         fitting += time.perf_counter() - start
         done = checkpoint
         row: dict = {"updates": checkpoint, "seconds": fitting, "seconds_per_update": fitting / checkpoint}
+        # Whether the prior trained since the last checkpoint: its gradient norm, and how often the KL sat at its floor.
+        row["prior_grad_norm"], row["kl_below_floor"] = (float(value) for value in th.stack(trained).mean(0))
         for index, (render, data) in enumerate(scored.items()):
             result = metrics(model, train, data, test_buffers[render])
             row.update(result) if index == 0 else row.update({f"control_{render}": result})

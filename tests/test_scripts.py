@@ -214,7 +214,7 @@ def test_study_world_model_scores_each_model_at_each_checkpoint(tmp_path):
     for row in rows:
         assert 0 <= row["open_loop_reward_error_5"] < 10 and row["probe_r2_posterior"] <= 1 and row["prior_kl"] >= 0
         assert row["probe_r2_distractors"] <= 1  # the 32 noise dimensions
-        assert row["seconds_per_update"] > 0
+        assert row["seconds_per_update"] > 0 and row["prior_grad_norm"] > 0 and row["kl_below_floor"] == 0.0
         shares = [value for name, value in row.items() if name.startswith("grad_share_")]
         assert {"grad_share_reward_loss", "grad_share_kl_loss", "grad_share_bisim_loss"} <= set(row)
         assert sum(shares) == pytest.approx(1.0)
