@@ -16,7 +16,7 @@ import torch as th
 from torch import nn
 
 from sb3_dbd.checks import is_finite_number, is_integer
-from sb3_dbd.losses import latent_prediction_loss, n_step_returns, self_prediction_loss, shift_left
+from sb3_dbd.losses import n_step_returns, self_prediction_loss, shift_left
 from sb3_dbd.torch_layers import build_mlp
 from sb3_dbd.type_aliases import RSSMState, SequenceReplayBufferSamples
 from sb3_dbd.world_model import RSSM, WorldModel
@@ -25,7 +25,6 @@ __all__ = [
     "AUXILIARY_LOSSES",
     "AuxiliaryLoss",
     "HeadDims",
-    "LatentPrediction",
     "ReturnPrediction",
     "SelfPrediction",
     "build_auxiliary_losses",
@@ -162,54 +161,6 @@ class SelfPrediction(AuxiliaryLoss):
         return self_prediction_loss(predicted, embed, batch.is_first)
 
 
-class LatentPrediction(AuxiliaryLoss):
-    """
-    Self-prediction of the posterior's own projection (SPR, Schwarzer et al. 2021, with SimSiam's stop-gradient target
-    instead of a momentum encoder): from every posterior state the prior is rolled ``horizon`` steps under the recorded
-    actions (:func:`open_loop_features`); a projection ``g`` and a predictor ``q`` map each reached state to
-    ``q(g([s, h]))``, scored by :func:`~sb3_dbd.losses.latent_prediction_loss` against ``sg(g([s, h]))`` of the
-    posterior at that step, with weights ``decay^(k−1)``. Unlike :class:`SelfPrediction` the target is the model's
-    state, not the encoder's embedding, which behind a video is mostly background.
-
-    :param dims: Sizes of the heads (``g``: ``[s, h] → P``, ``q``: ``P → P``, ``P = hidden_sizes[-1]``).
-    :param coef: Weight of the term (1.0).
-    :param horizon: Open-loop steps ``K`` (>= 1, shorter than ``sequence_length``).
-    :param decay: Weight ratio of consecutive steps, in ``(0, 1]`` (0.5).
-    """
-
-    name: ClassVar[str] = "latent_prediction"
-
-    def __init__(self, dims: HeadDims, coef: float = 1.0, *, horizon: int, decay: float = 0.5):
-        super().__init__(dims, coef)
-        self.horizon = int(horizon)
-        self.decay = float(decay)
-        width = dims.hidden_sizes[-1] if dims.hidden_sizes else dims.feature_dim
-        self.projection = build_mlp(dims.feature_dim, dims.hidden_sizes[:-1], width, dims.activation_fn)
-        self.predictor = build_mlp(width, [width], width, dims.activation_fn)
-
-    @classmethod
-    def check(cls, params: dict[str, Any], sequence_length: int | None) -> None:
-        super().check(params, sequence_length)
-        _check_horizon(cls.name, params["horizon"], sequence_length, "the predicted states are compared with the window's")
-        decay = params.get("decay", 0.5)
-        if not (is_finite_number(decay) and 0 < decay <= 1):
-            raise ValueError(f"auxiliary_losses['latent_prediction']['decay'] must be a number in (0, 1], got {decay!r}")
-
-    def loss(
-        self,
-        batch: SequenceReplayBufferSamples,
-        posterior: RSSMState,
-        embed: th.Tensor,
-        world_model: WorldModel,
-    ) -> th.Tensor:
-        features = open_loop_features(world_model.rssm, posterior, batch.actions, self.horizon)  # [K, B*T, F]
-        predicted = self.predictor(self.projection(features)).float()
-        predicted = predicted.view(self.horizon, *batch.is_first.shape, -1)  # [K, B, T, P]
-        with th.no_grad():
-            targets = self.projection(WorldModel.features(posterior)).float()  # [B, T, P]
-        return latent_prediction_loss(predicted, targets, batch.is_first, self.decay)
-
-
 class ReturnPrediction(AuxiliaryLoss):
     """
     A multi-step task signal for the encoder (after MuDreamer, Burchi & Timofte 2024, which predicts values instead
@@ -254,9 +205,7 @@ class ReturnPrediction(AuxiliaryLoss):
 
 
 #: The auxiliary terms by name.
-AUXILIARY_LOSSES: dict[str, type[AuxiliaryLoss]] = {
-    term.name: term for term in (SelfPrediction, LatentPrediction, ReturnPrediction)
-}
+AUXILIARY_LOSSES: dict[str, type[AuxiliaryLoss]] = {term.name: term for term in (SelfPrediction, ReturnPrediction)}
 
 
 def _did_you_mean(name: str, choices: list[str]) -> str:

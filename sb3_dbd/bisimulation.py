@@ -11,14 +11,11 @@ from sb3_dbd.world_model import RSSM
 #: The reward head: features ``[s, h]`` of shape ``(N, F)`` to predicted rewards ``(N,)``.
 RewardHead = Callable[[th.Tensor], th.Tensor]
 
-__all__ = ["BISIM_FORMS", "BISIM_LATENTS", "BISIM_PAIRINGS", "bisimulation_term"]
+__all__ = ["BISIM_LATENTS", "BISIM_PAIRINGS", "bisimulation_term"]
 
 #: How a partner's next state is predicted: under its own stored action (DBC's released code, the default) or under the
 #: row's action (the paper).
 BISIM_PAIRINGS = ("own_action", "same_action")
-#: How the two sides of the term are compared: the L1 norm against the W2 of the whole Gaussians (eq. 3), or per latent
-#: dimension (DBC's released code).
-BISIM_FORMS = ("norm", "per_dimension")
 #: Latent the bisimulation loss regularises: the posterior mean (the default) or the posterior sample (the paper).
 BISIM_LATENTS = ("mean", "sample")
 
@@ -34,7 +31,6 @@ def bisimulation_term(
     latent: str = "mean",
     reward_scale: float = 100.0,
     reward_head: RewardHead | None = None,
-    per_dimension: bool = False,
 ) -> th.Tensor:
     """
     Eq. (3) over pairs formed by a random permutation of all ``(b, t)`` states that have a successor in the same
@@ -57,8 +53,6 @@ def bisimulation_term(
     :param reward_scale: Factor ``k`` on the rewards in the metric.
     :param reward_head: The world model's reward head, to predict a partner's reward under the row's action; needed
         with ``pairing="same_action"``.
-    :param per_dimension: Compare both sides per latent dimension (DBC's released form, see
-        :func:`~sb3_dbd.losses.bisimulation_loss`).
     :return: The scalar loss.
     """
     has_next = batch.is_first[:, 1:] == 0  # [B, T-1]
@@ -91,5 +85,4 @@ def bisimulation_term(
         partner_next_mean,
         partner_next_std,
         gamma,
-        per_dimension=per_dimension,
     )

@@ -17,7 +17,7 @@ import torch as th
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from torch import nn
 
-from sb3_dbd.bisimulation import BISIM_FORMS, BISIM_LATENTS, BISIM_PAIRINGS
+from sb3_dbd.bisimulation import BISIM_LATENTS, BISIM_PAIRINGS
 from sb3_dbd.buffers import available_memory
 from sb3_dbd.type_aliases import SequenceReplayBufferSamples
 
@@ -214,8 +214,8 @@ def check_ranges(algo: OffPolicyAlgorithm) -> None:
 
 
 def _check_bisimulation_choices(algo: OffPolicyAlgorithm) -> None:
-    """The bisimulation term's settings among their choices (``bisim_pairing``, ``bisim_latent``, ``bisim_form``)."""
-    for name, choices in (("bisim_pairing", BISIM_PAIRINGS), ("bisim_latent", BISIM_LATENTS), ("bisim_form", BISIM_FORMS)):
+    """The bisimulation term's settings among their choices (``bisim_pairing``, ``bisim_latent``)."""
+    for name, choices in (("bisim_pairing", BISIM_PAIRINGS), ("bisim_latent", BISIM_LATENTS)):
         value = getattr(algo, name)
         require(isinstance(value, str) and value in choices, name, value, f"one of {choices}")
 

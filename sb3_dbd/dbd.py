@@ -124,8 +124,6 @@ class DBD(CheckedKeywords, CrashSafeSaving, OffPolicyAlgorithm):
         ``|Δr| + c_T·W2``; the paper's eq. 3 is ``k = 1``).
     :param bisim_latent: Latent the bisimulation loss regularises: ``"mean"`` (default, the posterior mean) or
         ``"sample"`` (the paper's reparameterised posterior sample).
-    :param bisim_form: ``"norm"`` (default: the L1 norm of the latent difference against the W2 of the whole next-state
-        Gaussians, eq. 3) or ``"per_dimension"`` (DBC's released code: both sides compared per latent dimension).
     :param auxiliary_losses: Auxiliary world-model losses beside the paper's, ``{name: {parameter: value}}``
         (:mod:`sb3_dbd.auxiliary`; ``{}`` or None: none). The default is :data:`DEFAULT_AUXILIARY_LOSSES`, a 5-step
         self-prediction of the encoder's embeddings. Each is logged as ``train/<name>_loss``.
@@ -202,7 +200,6 @@ class DBD(CheckedKeywords, CrashSafeSaving, OffPolicyAlgorithm):
         bisim_gamma: float | None = None,
         bisim_reward_scale: float = 100.0,
         bisim_latent: str = "mean",
-        bisim_form: str = "norm",
         auxiliary_losses: dict[str, dict[str, Any]] | None = DEFAULT_AUXILIARY_LOSSES,
         image_shift: int = 0,
         actor_entropy_coef: float = 0.0,
@@ -271,7 +268,6 @@ class DBD(CheckedKeywords, CrashSafeSaving, OffPolicyAlgorithm):
         self.bisim_gamma = bisim_gamma
         self.bisim_reward_scale = bisim_reward_scale
         self.bisim_latent = bisim_latent
-        self.bisim_form = bisim_form
         self.auxiliary_losses = copy.deepcopy(auxiliary_losses)
         self.image_shift = image_shift
         self.actor_entropy_coef = actor_entropy_coef
@@ -428,7 +424,7 @@ class DBD(CheckedKeywords, CrashSafeSaving, OffPolicyAlgorithm):
             losses["bisim_loss"] = bisimulation_term(
                 self.world_model.rssm, posterior, prior_mean, prior_std, batch, gamma,
                 pairing=self.bisim_pairing, latent=self.bisim_latent, reward_scale=self.bisim_reward_scale,
-                reward_head=self.world_model.reward, per_dimension=self.bisim_form == "per_dimension",
+                reward_head=self.world_model.reward,
             )  # fmt: skip
         if self.world_model.decoder is not None:
             losses["reconstruction_loss"] = self.world_model.reconstruction_loss(features, observations)

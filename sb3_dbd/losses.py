@@ -15,7 +15,6 @@ __all__ = [
     "bisimulation_loss",
     "kl_loss",
     "lambda_return",
-    "latent_prediction_loss",
     "n_step_returns",
     "open_loop_masks",
     "return_range",
@@ -70,7 +69,6 @@ def bisimulation_loss(
     partner_next_mean: th.Tensor,
     partner_next_std: th.Tensor,
     gamma: float,
-    per_dimension: bool = False,
 ) -> th.Tensor:
     """
     Bisimulation regulariser of DBD, eq. (3):
@@ -91,9 +89,6 @@ def bisimulation_loss(
     :param partner_next_mean: Mean of the predicted next-state Gaussian from ``s'``, shape ``(N, Z)``.
     :param partner_next_std: Its standard deviation, shape ``(N, Z)``.
     :param gamma: Discount factor γ of the bisimulation metric, in ``[0, 1)``.
-    :param per_dimension: Compare both sides per latent dimension, as DBC's released code does:
-        ``mean_{i,d} ( |s_id − s'_id| − (1 − γ)|r_i − r'_i| − γ·sqrt((μ_id − μ'_id)² + (σ_id − σ'_id)²) )²``, instead of
-        the L1 norm of the latent difference against the W2 of the whole Gaussians.
     :return: The scalar loss.
     """
     _check_ndim("latent", latent, 2, "(N, Z)")
@@ -114,13 +109,6 @@ def bisimulation_loss(
     if not 0.0 <= gamma < 1.0:
         raise ValueError(f"`gamma` must be in [0, 1), got {gamma}")
 
-    if per_dimension:
-        distance = (latent - partner_latent).abs()  # [N, Z]
-        with th.no_grad():
-            reward_distance = (reward - partner_reward).abs()[:, None]
-            transition_distance = ((next_mean - partner_next_mean).pow(2) + (next_std - partner_next_std).pow(2)).sqrt()
-            target = (1.0 - gamma) * reward_distance + gamma * transition_distance
-        return (distance - target).pow(2).mean()
     # ‖s − s'‖₁: the latent distance that is regularised (gradients flow here; zero at s = s')
     distance = th.linalg.vector_norm(latent - partner_latent, ord=1, dim=-1)
     with th.no_grad():
@@ -277,39 +265,6 @@ def self_prediction_loss(predicted_embeddings: th.Tensor, embeddings: th.Tensor,
         return 1.0 - F.cosine_similarity(predicted_embeddings[k - 1], shift_left(target, k), dim=-1)  # [B, T]
 
     return _mean_over_counted_predictions(predicted_embeddings, is_first, step_error)
-
-
-def latent_prediction_loss(predicted: th.Tensor, targets: th.Tensor, is_first: th.Tensor, decay: float = 0.5) -> th.Tensor:
-    """
-    Latent self-prediction (SPR, Schwarzer et al. 2021; SimSiam's stop-gradient, Chen & He 2021): ``1 − cos(q̂, sg(z))``
-    between the projection of ``t + k``'s posterior predicted ``k`` steps open-loop from ``t`` and the projection of
-    that posterior itself, each step ``k`` weighted ``decay^(k−1)``. Row ``k − 1`` of ``predicted`` holds, at ``t``, the
-    prediction for ``t + k``; it counts where :func:`open_loop_masks` says so. No gradient reaches ``targets``.
-
-    :param predicted: Predicted projections, shape ``(K, B, T, P)``.
-    :param targets: Projections of the window's posterior states, shape ``(B, T, P)``.
-    :param is_first: 1.0 where a new episode starts, shape ``(B, T)``.
-    :param decay: Weight ratio of step ``k + 1`` to step ``k``, in ``(0, 1]``.
-    :return: The weighted mean of ``1 − cos`` over the counted predictions, in ``[0, 2]`` (0 when none counts).
-    """
-    _check_ndim("predicted", predicted, 4, "(K, B, T, P)")
-    _check_ndim("targets", targets, 3, "(B, T, P)")
-    _check_ndim("is_first", is_first, 2, "(B, T)")
-    if predicted.shape[1:] != targets.shape or targets.shape[:2] != is_first.shape:
-        raise ValueError(
-            f"`predicted` (K, B, T, P), `targets` (B, T, P) and `is_first` (B, T) must agree, got "
-            f"{tuple(predicted.shape)}, {tuple(targets.shape)} and {tuple(is_first.shape)}"
-        )
-    if not 0.0 < decay <= 1.0:
-        raise ValueError(f"`decay` must be in (0, 1], got {decay}")
-    target = targets.detach()
-    total = predicted.new_zeros(())
-    weight = predicted.new_zeros(())
-    for k, valid in enumerate(open_loop_masks(is_first, predicted.shape[0]), start=1):
-        error = 1.0 - F.cosine_similarity(predicted[k - 1], shift_left(target, k), dim=-1)  # [B, T]
-        total = total + decay ** (k - 1) * (error * valid).sum()
-        weight = weight + decay ** (k - 1) * valid.sum()
-    return total / weight.clamp(min=1e-12)
 
 
 def n_step_returns(rewards: th.Tensor, is_first: th.Tensor, horizon: int, gamma: float) -> tuple[th.Tensor, th.Tensor]:

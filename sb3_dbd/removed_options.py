@@ -33,7 +33,6 @@ REMOVED_AUXILIARY_LOSSES = ("inverse_dynamics",)
 #: model saved without it this value, not the constructor's default, which may differ.
 ADDED_OPTIONS: dict[str, Any] = {
     "auxiliary_losses": None,
-    "bisim_form": "norm",
     "image_shift": 0,
 }
 

@@ -10,13 +10,12 @@ from sb3_dbd.dbd import DEFAULT_AUXILIARY_LOSSES
 from sb3_dbd.auxiliary import (
     AUXILIARY_LOSSES,
     AuxiliaryLoss,
-    LatentPrediction,
     ReturnPrediction,
     SelfPrediction,
     check_auxiliary_losses,
     open_loop_features,
 )
-from sb3_dbd.losses import latent_prediction_loss, n_step_returns, self_prediction_loss
+from sb3_dbd.losses import n_step_returns, self_prediction_loss
 
 
 def self_prediction(horizon, **params):
@@ -142,7 +141,7 @@ def test_heads_are_optimised_and_saved_with_the_world_model(tmp_path, algo):
         ({"self_prediciton": {"horizon": 2}}, r"Unknown auxiliary loss 'self_prediciton'.*Did you mean 'self_prediction'\?"),
         (
             {"overshooting": {"horizon": 2}},
-            r"Unknown auxiliary loss 'overshooting'; known: \['latent_prediction', 'return_prediction', 'self_prediction'\]",
+            r"Unknown auxiliary loss 'overshooting'; known: \['return_prediction', 'self_prediction'\]",
         ),
         ({"self_prediction": {"horizn": 2}}, r"Unknown parameter 'horizn' of auxiliary loss 'self_prediction'.*'horizon'\?"),
         ({"self_prediction": {}}, r"auxiliary_losses\['self_prediction'\] needs \['horizon'\]"),
@@ -163,11 +162,7 @@ def test_bad_auxiliary_losses_raise_at_construction(config, match):
 
 
 def test_registry_and_check_without_a_window():
-    assert AUXILIARY_LOSSES == {
-        "self_prediction": SelfPrediction,
-        "latent_prediction": LatentPrediction,
-        "return_prediction": ReturnPrediction,
-    }
+    assert AUXILIARY_LOSSES == {"self_prediction": SelfPrediction, "return_prediction": ReturnPrediction}
     check_auxiliary_losses(None)
     check_auxiliary_losses({"self_prediction": {"horizon": 100}})  # no sequence_length: the horizon is not bounded
     with pytest.raises(ValueError, match="shorter than sequence_length"):
@@ -208,35 +203,6 @@ def test_a_registered_term_is_built_checked_optimised_and_logged(monkeypatch):
         DBD("MlpPolicy", "Pendulum-v1", auxiliary_losses={"embedding_scale": {"targt": 1.0}}, **TINY_ALGO_KWARGS)
 
 
-def test_latent_prediction_predicts_the_posterior_projection_reached_open_loop_and_trains_the_dynamics_and_encoder():
-    env = FakeImageEnv(screen_height=64, screen_width=64, n_channels=3, discrete=False)
-    config = {"latent_prediction": {"horizon": 2, "coef": 2.0, "decay": 0.5}}
-    model = DBD("CnnPolicy", env, seed=0, auxiliary_losses=config, **TINY_ALGO_KWARGS)
-    model.learn(120)
-    assert np.isfinite(model.logger.name_to_value["train/latent_prediction_loss"])
-    term = model.world_model.auxiliary["latent_prediction"]
-    assert isinstance(term, LatentPrediction) and (term.horizon, term.coef, term.decay) == (2, 2.0, 0.5)
-    batch = model.replay_buffer.sample(4)
-    losses, posterior = model._world_model_losses(batch)
-    th.manual_seed(5)
-    features = open_loop_features(model.world_model.rssm, posterior, batch.actions, 2)
-    predicted = term.predictor(term.projection(features)).view(2, *batch.is_first.shape, -1)
-    targets = term.projection(th.cat([posterior.stoch, posterior.deter], -1))
-    expected = latent_prediction_loss(predicted, targets, batch.is_first, 0.5)
-    th.manual_seed(5)
-    th.testing.assert_close(term.loss(batch, posterior, None, model.world_model), expected)
-    model.world_model.zero_grad(set_to_none=True)
-    losses["latent_prediction_loss"].backward()
-    for name, module in [
-        ("encoder", model.world_model.encoder),
-        ("projection", term.projection),
-        ("predictor", term.predictor),
-        ("rssm", model.world_model.rssm),
-    ]:
-        assert received_gradient(module), name
-    assert all(p.grad is None for p in model.world_model.reward_head.parameters())
-
-
 def test_return_prediction_regresses_the_discounted_mean_of_the_rewards_that_followed():
     config = {"return_prediction": {"horizon": 3, "gamma": 0.9}}
     model = DBD("MlpPolicy", pendulum(), seed=0, bisim_coef=0.0, auxiliary_losses=config, **TINY_ALGO_KWARGS)
@@ -261,9 +227,8 @@ def test_return_prediction_regresses_the_discounted_mean_of_the_rewards_that_fol
 @pytest.mark.parametrize(
     "config, match",
     [
-        ({"latent_prediction": {"horizon": 8}}, r"\['horizon'\] \(8\) must be shorter than sequence_length \(8\)"),
-        ({"latent_prediction": {"horizon": 2, "decay": 0.0}}, r"\['decay'\] must be a number in \(0, 1\], got 0.0"),
-        ({"latent_prediction": {}}, r"needs \['horizon'\]"),
+        ({"return_prediction": {"horizon": 8}}, r"\['horizon'\] \(8\) must be shorter than sequence_length \(8\)"),
+        ({"return_prediction": {}}, r"needs \['horizon'\]"),
         ({"return_prediction": {"horizon": 0}}, r"\['horizon'\] must be an integer >= 1, got 0"),
         ({"return_prediction": {"horizon": 2, "gamma": 1.5}}, r"\['gamma'\] must be a number in \[0, 1\], got 1.5"),
         ({"return_prediction": {"horizon": 2, "gama": 0.9}}, "Did you mean 'gamma'"),

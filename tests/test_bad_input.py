@@ -95,7 +95,6 @@ def test_out_of_range_hyperparameters_fail_at_construction_naming_the_argument_a
         ("bisim_pairing", "nearest", r"\('own_action', 'same_action'\)"),
         ("bisim_latent", "mode", r"\('mean', 'sample'\)"),
         ("bisim_latent", None, r"\('mean', 'sample'\)"),
-        ("bisim_form", "per_dim", r"\('norm', 'per_dimension'\)"),
     ],
 )
 def test_an_unknown_bisimulation_choice_fails_at_construction_naming_the_choices(algo, name, value, choices):

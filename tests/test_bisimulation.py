@@ -113,7 +113,7 @@ def test_a_model_saved_before_the_auxiliary_losses_loads_without_them():
     # Whatever the constructor's defaults are: the values such a model was trained with, unless load is told otherwise.
     model = DBD.load(path, device="cpu")
     assert {name: getattr(model, name) for name in ADDED_OPTIONS} == ADDED_OPTIONS
-    assert ADDED_OPTIONS == {"auxiliary_losses": None, "bisim_form": "norm", "image_shift": 0}
+    assert ADDED_OPTIONS == {"auxiliary_losses": None, "image_shift": 0}
     assert len(model.world_model.auxiliary) == 0
     told = DBD.load(path, device="cpu", auxiliary_losses={})
     assert told.auxiliary_losses == {}

@@ -9,7 +9,6 @@ from sb3_dbd.losses import (
     bisimulation_loss,
     kl_loss,
     lambda_return,
-    latent_prediction_loss,
     n_step_returns,
     open_loop_masks,
     return_range,
@@ -57,20 +56,6 @@ def test_bisimulation_loss_matches_hand_computed_value():
     # row 0: ‖Δs‖₁ = 1, target = 0.5·|1 − 0| + 0.5·W2 = 0.5 + 0.5·5 = 3 → (1 − 3)² = 4
     # row 1: ‖Δs‖₁ = 1, target = 0.5·|0 − 1| + 0.5·0 = 0.5 → (1 − 0.5)² = 0.25
     assert loss.item() == pytest.approx((4.0 + 0.25) / 2)
-
-
-def test_bisimulation_loss_per_dimension_matches_hand_computed_value():
-    inputs = _bisim_case()
-    loss = bisimulation_loss(*inputs, gamma=0.5, per_dimension=True)
-    # row 0: |Δs| = (1, 0); target = 0.5·|Δr| + 0.5·sqrt(Δμ² + Δσ²) = 0.5 + 0.5·(3, 4) = (2, 2.5) → (1, 6.25)
-    # row 1: |Δs| = (1, 0); target = 0.5·1 + 0 = (0.5, 0.5) → (0.25, 0.25); the mean over rows and dimensions:
-    assert loss.item() == pytest.approx((1.0 + 6.25 + 0.25 + 0.25) / 4)
-    loss.backward()
-    latent, partner, *targets = inputs
-    # d/ds[0,0] = 2·(1 − 2)·1 / 4 = −0.5 ; d/ds[1,0] = 2·(1 − 0.5)·(−1) / 4 = −0.25 (s − s' < 0 there)
-    assert th.allclose(latent.grad, th.tensor([[-0.5, 0.0], [-0.25, 0.0]]))
-    assert th.allclose(partner.grad, -latent.grad)
-    assert all(target.grad is None for target in targets)
 
 
 def test_bisimulation_loss_gradients_reach_only_the_latents():
@@ -291,36 +276,6 @@ def test_self_prediction_loss_is_zero_when_nothing_counts_and_rejects_bad_shapes
         self_prediction_loss(th.ones(1, 1, 2, 4), th.zeros(1, 2, 3), th.zeros(1, 2))
     with pytest.raises(ValueError, match="must agree"):
         self_prediction_loss(th.ones(1, 1, 2, 3), th.zeros(1, 2, 3), th.zeros(1, 3))
-
-
-def test_latent_prediction_loss_matches_hand_computed_value():
-    targets = th.tensor([[[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]]])  # [B=1, T=3, P=2]
-    predicted = th.tensor(
-        [
-            [[[0.0, 1.0], [1.0, 0.0], [5.0, 5.0]]],  # k = 1: for t = 1 (cos 1), for t = 2 (cos 1/√2), past the window
-            [[[-1.0, -1.0], [5.0, 5.0], [5.0, 5.0]]],  # k = 2: for t = 2 (cos −1), then past the window
-        ]
-    )  # [K=2, B=1, T=3, P=2]
-    # Weights 1 for k = 1 (two counted) and 0.5 for k = 2 (one counted):
-    expected = (0.0 + (1.0 - 1.0 / math.sqrt(2.0)) + 0.5 * 2.0) / (2 + 0.5)
-    assert latent_prediction_loss(predicted, targets, th.zeros(1, 3)).item() == pytest.approx(expected)
-    # decay 1: plain mean over the three counted predictions.
-    flat = (0.0 + (1.0 - 1.0 / math.sqrt(2.0)) + 2.0) / 3
-    assert latent_prediction_loss(predicted, targets, th.zeros(1, 3), decay=1.0).item() == pytest.approx(flat)
-    # An episode starting at t = 2 leaves only the prediction made at t = 0 for t = 1.
-    assert latent_prediction_loss(predicted, targets, th.tensor([[0.0, 0.0, 1.0]])).item() == pytest.approx(0.0, abs=1e-7)
-
-
-def test_latent_prediction_loss_gives_no_gradient_to_its_targets_and_rejects_bad_arguments():
-    targets = th.randn(2, 4, 3, requires_grad=True)
-    predicted = th.randn(2, 2, 4, 3, requires_grad=True)
-    latent_prediction_loss(predicted, targets, th.zeros(2, 4)).backward()
-    assert targets.grad is None and predicted.grad[:, :, :2].abs().sum() > 0
-    assert latent_prediction_loss(th.ones(1, 1, 2, 3), th.randn(1, 2, 3), th.ones(1, 2)).item() == 0.0
-    with pytest.raises(ValueError, match="must agree"):
-        latent_prediction_loss(th.ones(1, 1, 2, 4), th.zeros(1, 2, 3), th.zeros(1, 2))
-    with pytest.raises(ValueError, match=r"`decay` must be in \(0, 1\]"):
-        latent_prediction_loss(th.ones(1, 1, 2, 3), th.zeros(1, 2, 3), th.zeros(1, 2), decay=0.0)
 
 
 def test_n_step_returns_sum_the_rewards_that_followed_where_the_window_holds_them():
