@@ -38,11 +38,12 @@ def test_zoo_block_splits_algorithm_and_experiment_keys(learning):
 
 def test_zoo_block_resolves_merged_anchors_and_evaluates_policy_kwargs(learning):
     kwargs, experiment = learning.zoo_block(CPU_CONFIG, "sb3_dbd/cartpole-balance-video-train-v0")
-    assert experiment["frame_stack"] == 3 and experiment["policy"] == "CnnPolicy"
-    assert kwargs["train_freq"] == 100 and kwargs["gradient_steps"] == 25  # from the shared anchor
-    assert kwargs["auxiliary_losses"] == {"self_prediction": {"horizon": 5}}  # the block's own
-    assert kwargs["bisim_coef"] == pytest.approx(2e-5)
-    assert kwargs["policy_kwargs"]["activation_fn"] is nn.ELU and kwargs["policy_kwargs"]["deter_size"] == 128
+    assert experiment["env_kwargs"] == {"action_repeat": 8} and experiment["policy"] == "CnnPolicy"
+    assert "frame_stack" not in experiment
+    assert kwargs["train_freq"] == 125 and kwargs["gradient_steps"] == 100  # from the shared anchor
+    assert kwargs["auxiliary_losses"] == {"self_prediction": {"horizon": 5, "coef": 10.0}, "return_prediction": {"horizon": 8}}
+    assert kwargs["bisim_coef"] == 0.5 and kwargs["image_shift"] == 4
+    assert kwargs["policy_kwargs"]["activation_fn"] is nn.ELU and kwargs["policy_kwargs"]["deter_size"] == 64
     assert not set(kwargs) & set(learning.ZOO_KEYS)
 
 
@@ -69,9 +70,9 @@ def test_main_runs_the_block_with_command_line_overrides(learning, tmp_path, mon
     monkeypatch.setattr(sys, "argv", [*argv, "--zoo-config", str(CPU_CONFIG), "--hyperparams", "{'batch_size': 8}"])
     learning.main()
     (call,) = calls
-    assert call["steps"] == 25_000 and call["frame_stack"] == 3  # the block's n_timesteps and frame_stack
+    assert call["steps"] == 12_500 and call["frame_stack"] == 1  # the block's n_timesteps, no frame_stack
     assert call["env_kwargs"] == {"action_repeat": 8}  # and its env_kwargs
-    assert call["task"]["kwargs"]["auxiliary_losses"] == {"self_prediction": {"horizon": 5}}
+    assert call["task"]["kwargs"]["image_shift"] == 4
     assert call["hyperparams"] == {"batch_size": 8}
     monkeypatch.setattr(
         sys, "argv", [*argv, "--zoo-config", str(CPU_CONFIG), "--steps", "500", "--eval-freq", "250", "--frame-stack", "1"]
@@ -363,7 +364,7 @@ def test_the_pixel_task_at_action_repeat_8_runs_the_pixel_blocks_on_the_state_bl
         assert (call["steps"], call["eval_freq"], call["env_kwargs"]) == (12_500, 1250, {"action_repeat": 8})
         assert call["task"]["policy"] == "CnnPolicy" and call["task"]["eval_env"] == "sb3_dbd/cartpole-swingup-video-test-v0"
         block = learning.zoo_block(config, pixel_id)[0]
-        assert block["train_freq"] == 100 and block["gradient_steps"] == 20  # the block's own, at action repeat 2
+        assert {key: block[key] for key in learning.AR8_SCHEDULE} == learning.AR8_SCHEDULE  # the block's own now
         assert call["task"]["kwargs"] == {**block, **learning.AR8_SCHEDULE}
     # 100 updates per 125 agent steps of 8 frames: Dreamer v1's 100 per 1,000 frames, as in the state blocks
     state_block = learning.zoo_block(CPU_CONFIG, STATE_ID)[0]

@@ -130,7 +130,7 @@ def test_main_job_trains_and_logs(main_job, workdir):
     info = json.loads((main_job / "run.json").read_text())
     assert info["action_repeat"] == 8 and info["n_timesteps"] == 200 and info["scale"] == "cpu"
     model = DBD.load(main_job / f"{MAIN_RUN}.zip")
-    assert model.num_timesteps == 200 and model._n_updates == 1 and model.policy.deter_size == 128
+    assert model.num_timesteps == 200 and model._n_updates == 1 and model.policy.deter_size == 64
     assert any((workdir / "logs" / "tensorboard").rglob("events.out.tfevents.*"))
     with np.load(main_job / "heldout_evaluations.npz") as data:  # the block's held-out evaluation, at its action repeat
         assert data["timesteps"].tolist() == [200] and np.all(data["ep_lengths"] == 125)

@@ -285,7 +285,7 @@ def test_config_has_a_valid_block_per_pixel_env(name, tmp_path):
     algo = name.removesuffix("_cpu")
     for env_id in ENV_IDS:
         manager, (hyperparams, _, callbacks, _) = zoo_hyperparameters(path, algo, env_id, tmp_path)
-        assert manager.n_timesteps == (5e5 if algo == name else 2.5e4)
+        assert manager.n_timesteps == (5e5 if algo == name else 1.25e4)
         assert isinstance(hyperparams["policy_kwargs"], dict) and hyperparams["policy"] == "CnnPolicy"
         assert [type(c) for c in callbacks] == [HeldOutEvalCallback]
         assert callbacks[0].log_path == manager.save_path
@@ -324,25 +324,24 @@ def test_cpu_config_has_a_pendulum_block(algo, tmp_path):
         assert model.bisim_coef == 0.05
 
 
-def test_cpu_cartpole_balance_block_is_the_measured_pixel_setting(tmp_path):
+def test_cpu_cartpole_balance_block_is_the_pixel_setting_at_action_repeat_8(tmp_path):
     import rl_zoo3
-    from stable_baselines3.common.vec_env import DummyVecEnv, VecFrameStack
 
     path = REPO / "zoo_configs" / "dbd_cpu.yml"
     for env_id in ("sb3_dbd/cartpole-balance-video-train-v0", "sb3_dbd/cartpole-balance-v0"):
         manager, (hyperparams, _, callbacks, _) = zoo_hyperparameters(path, "dbd", env_id, tmp_path)
-        assert manager.frame_stack == 3 and manager.n_timesteps == 2.5e4 and len(callbacks) == 1
+        assert manager.frame_stack is None and manager.n_timesteps == 1.25e4 and len(callbacks) == 1
         assert manager.env_kwargs == manager.eval_env_kwargs == {"action_repeat": 8}  # rl_zoo3's evaluation too
-    expected = dict(kl_free_nats=0.0, kl_balance=0.8, bisim_coef=2e-5, bisim_reward_scale=50.0, bisim_latent="mean")
-    expected.update(auxiliary_losses={"self_prediction": {"horizon": 5}}, channels_last=True, keep_freed_memory=True)
-    expected.update(train_freq=100, gradient_steps=25)
-    expected.update(batch_size=16)
+    expected = dict(kl_free_nats=0.0, kl_balance=0.8, image_shift=4, keep_freed_memory=True, train_freq=125)
+    expected.update(auxiliary_losses={"self_prediction": {"horizon": 5, "coef": 10.0}, "return_prediction": {"horizon": 8}})
+    expected.update(gradient_steps=100, batch_size=16, sequence_length=16, learning_starts=625, buffer_size=12500)
     assert {key: hyperparams[key] for key in expected} == expected
-    env = VecFrameStack(DummyVecEnv([lambda: gym.make(PIXEL_ID)]), 3)  # as rl_zoo3 wraps it for frame_stack: 3
+    env = gym.make(PIXEL_ID)
     model = rl_zoo3.ALGOS["dbd"](env=env, **hyperparams)
-    assert model.observation_space.shape == (9, 64, 64)
-    assert (model.policy.deter_size, model.policy.stoch_size, model.policy.hidden_size) == (128, 24, 128)
-    assert model.world_model.auxiliary["self_prediction"].horizon == 5
+    assert model.observation_space.shape == (3, 64, 64) and model.image_shift == 4
+    assert (model.policy.deter_size, model.policy.stoch_size, model.policy.hidden_size) == (64, 16, 64)
+    assert sorted(model.world_model.auxiliary) == ["return_prediction", "self_prediction"]
+    assert model.world_model.auxiliary["self_prediction"].coef == 10.0
     env.close()
 
 

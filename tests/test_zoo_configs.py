@@ -9,6 +9,7 @@ import yaml
 
 import sb3_dbd  # noqa: F401  (registers the sb3_dbd/... env ids)
 from sb3_dbd import DBD
+from sb3_dbd.envs import ENV_IDS
 from sb3_dbd.trained_env import env_action_repeat
 
 CONFIGS = sorted((pathlib.Path(__file__).parent.parent / "zoo_configs").glob("*.yml"))
@@ -64,19 +65,33 @@ def test_every_block_does_dreamers_updates_per_frame_or_says_why_not(path):
         )
 
 
-def test_only_the_main_jobs_blocks_do_fewer_updates_per_frame():
+def test_every_block_does_dreamers_updates_per_frame():
     fewer = {
         (path.name, env_id)
         for path in CONFIGS
         for env_id, block in env_blocks(path).items()
         if updates_per_1000_frames(env_id, block) != pytest.approx(DREAMER_UPDATES_PER_1000_FRAMES)
     }
-    balance = (
-        "sb3_dbd/cartpole-balance-video-train-v0",
-        "sb3_dbd/cartpole-balance-video-test-v0",
-        "sb3_dbd/cartpole-balance-v0",
-    )
-    assert fewer == {("dbd_cpu.yml", env_id) for env_id in balance}
+    assert fewer == set()
+
+
+def test_every_cpu_pixel_block_is_the_pixel_world_model_studys_setting():
+    """Every pixel id of the CPU configs, swing-up and balance alike, on the setting the study chose."""
+    chosen = {"image_shift": 4, "batch_size": 16, "sequence_length": 16, "kl_free_nats": 0.0, "kl_balance": 0.8}
+    auxiliary = {"self_prediction": {"horizon": 5, "coef": 10.0}, "return_prediction": {"horizon": 8}}
+    for name, decoder, bisim in (("dbd_cpu.yml", 0.0, 0.5), ("dreamer_cpu.yml", 1.0, 0.0), ("hybrid_cpu.yml", 1.0, 0.5)):
+        blocks = {
+            env_id: block for env_id, block in env_blocks(CONFIGS[0].parent / name).items() if block["policy"] == "CnnPolicy"
+        }
+        assert set(ENV_IDS) <= set(blocks), name
+        for env_id, block in blocks.items():
+            assert {key: block[key] for key in chosen} == chosen, (name, env_id)
+            assert block["env_kwargs"] == {"action_repeat": 8} and block["n_timesteps"] == 12_500, (name, env_id)
+            assert block["reconstruction_coef"] == decoder and block["bisim_coef"] == bisim, (name, env_id)
+            assert block.get("auxiliary_losses") == (None if name == "dreamer_cpu.yml" else auxiliary), (name, env_id)
+            assert "cnn_depth=8" in block["policy_kwargs"] and "deter_size=64" in block["policy_kwargs"], (name, env_id)
+            # The actor and critic at DBD's defaults (Dreamer v1's), as the state blocks have them.
+            assert not {"actor_learning_rate", "critic_learning_rate", "symlog_values", "tau"} & set(block), (name, env_id)
 
 
 def test_block_text_finds_a_merged_blocks_comment(tmp_path):

@@ -1,43 +1,36 @@
 # Small CPU configuration of the hybrid (Dreamer + bisimulation; see zoo_configs/dbd_cpu.yml for the rationale).
 #
-#   python -m sb3_dbd.zoo train --algo hybrid --env sb3_dbd/cartpole-balance-video-train-v0 --conf-file zoo_configs/hybrid_cpu.yml
+#   python -m sb3_dbd.zoo train --algo hybrid --env sb3_dbd/cartpole-balance-video-train-v0 --conf-file hybrid_cpu
+#
+# The pixel blocks are DBD's (docs/results/pixel-world-model) with the observation decoder added.
 
-# Shared block (YAML anchor): every env id below merges it with `<<: *hybrid-dmc-cpu`.
+# Shared block (YAML anchor): every pixel env id below merges it with `<<: *hybrid-dmc-cpu`.
 sb3_dbd/cartpole-swingup-video-train-v0: &hybrid-dmc-cpu
-  n_timesteps: !!float 2.5e4           # 5e4 frames (50 episodes of 500 agent steps)
+  env_kwargs:
+    action_repeat: 8                   # also for rl_zoo3's evaluation, the held-out callback and enjoy (an
+                                       # --env-kwargs on the command line replaces it: repeat action_repeat:8 there)
+  n_timesteps: !!float 1.25e4          # 1e5 frames (100 episodes of 125 agent steps)
   policy: CnnPolicy
-  buffer_size: 25000                   # every transition of the run
-  learning_starts: 1000                # 2000 frames of uniform random actions (2 episodes)
-  train_freq: 100                      # every 200 frames (action repeat 2)
-  gradient_steps: 20                   # Dreamer v1's 100 updates per 1,000 frames (docs/algorithm.md)
+  buffer_size: 12500                   # every transition of the run
+  learning_starts: 625                 # 5,000 frames of uniform random actions
+  train_freq: 125                      # every 1,000 frames
+  gradient_steps: 100                  # Dreamer v1's 100 updates per 1,000 frames
   batch_size: 16
-  sequence_length: 16                  # 16 x 16 states per update: 0.16 s on one CPU core (16 x 32: 0.42 s)
-  imagination_horizon: 15
-  gamma: 0.99
-  td_lambda: 0.95
-  learning_rate: !!float 6e-4
-  actor_learning_rate: !!float 2e-4    # Dreamer v1: 8e-5, too slow for 2.5e4 steps
-  critic_learning_rate: !!float 5e-4   # Dreamer v1: 8e-5
-  normalize_returns: true              # actor objective / max(1, return range), as DreamerV3
-  actor_entropy_coef: !!float 3e-3     # keeps the actor off a saturated constant action (docs/benchmarks.md)
-  symlog_values: true                  # critic regresses symlog(returns) (DreamerV3)
-  tau: 0.02                            # slow target critic bootstraps the returns (needed with symlog_values)
-  kl_free_nats: 0.0                    # as DBD: no free nats and DreamerV2's KL balancing, so the prior trains
-  kl_balance: 0.8                      # whatever the KL (docs/algorithm.md)
-  kl_coef: 1.0
-  reward_coef: 1.0
+  sequence_length: 16                  # 16 x 16 states per update (the study's batch shape; 64 x 8 and 32 x 16 did
+                                       # not pay)
+  kl_free_nats: 0.0                    # no free nats and DreamerV2's KL balancing: the prior trains whatever the KL
+  kl_balance: 0.8
+  image_shift: 4                       # random shifts, one per window (the study: probe 0.38 against 0.31)
   reconstruction_coef: 1.0
-  bisim_coef: 0.5
-  bisim_latent: mean                   # DBD's default form (docs/algorithm.md): the metric on the posterior mean,
-  bisim_reward_scale: 100.0            # DBC's released |dr| + gamma*W2 (reward scale 1/(1 - gamma)),
-  bisim_pairing: own_action            # each state with its own stored action (DBC's code)
-  exploration_noise: 0.3
-  max_grad_norm: 100.0
-  keep_freed_memory: true             # malloc reuses freed pages: same values; 1.3x faster at the Dreamer block (docs/benchmarks.md)
+  bisim_coef: 0.5                      # DBD's term at its defaults
+  auxiliary_losses:
+    self_prediction: {horizon: 5, coef: 10.0}
+    return_prediction: {horizon: 8}
+  keep_freed_memory: true             # malloc reuses freed pages: faster updates, same values (docs/benchmarks.md)
   policy_kwargs: "dict(deter_size=64, stoch_size=16, rssm_hidden_size=64, hidden_size=64, cnn_depth=8, activation_fn=nn.ELU, use_continuation=False)"
   callback:
     - sb3_dbd.callbacks.HeldOutEvalCallback:
-        eval_freq: 2500                # agent steps
+        eval_freq: 1250                # agent steps (1e4 frames)
         n_eval_episodes: 2
         representation_metrics: true
         max_metric_samples: 500
