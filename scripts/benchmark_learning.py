@@ -103,6 +103,7 @@ import json
 import os
 import pathlib
 import shlex
+import shutil
 import subprocess
 import sys
 import time
@@ -163,6 +164,8 @@ SHARED_KEYS = ("n_timesteps", "policy", "frame_stack", "env_kwargs")
 DEFAULT_EVAL_FREQ = 2000  # agent steps, for the tasks that set no evaluation frequency in frames
 RUN_NICENESS = 10  # added to the niceness of each run of --jobs N > 1, unless --nice says otherwise
 RUN_LOG = "log.txt"
+CHECKPOINT_FOLDER = "checkpoint"
+DEFAULT_CHECKPOINT_EVERY = 2  # evaluations between a run's checkpoints
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 DBD_CPU_CONFIG = ROOT / "zoo_configs" / "dbd_cpu.yml"
 DREAMER_CPU_CONFIG = ROOT / "zoo_configs" / "dreamer_cpu.yml"
@@ -352,6 +355,66 @@ def probe_scores(latents: list[np.ndarray], states: list[np.ndarray]) -> tuple[f
     return linear_probe_r2(latent_array, state_array), per_dim
 
 
+class RunCheckpoint:
+    """
+    A run's checkpoint in ``folder``: the model, its replay buffer, the curve so far and the seconds so far, saved every
+    ``every`` evaluations, so that a stopped run goes on from its last checkpoint instead of starting over.
+
+    The files of a checkpoint carry its step in their names and ``checkpoint.json``, written last and atomically, names
+    the step of the last complete one: a run killed while saving leaves the previous checkpoint whole.
+    """
+
+    MARKER = "checkpoint.json"
+
+    def __init__(self, folder: pathlib.Path, every: int):
+        self.folder, self.every = folder, every
+        self.saved_rows = len(self.read()["rows"]) if self.exists() else 0
+
+    def exists(self) -> bool:
+        return (self.folder / self.MARKER).is_file()
+
+    def due(self, n_rows: int) -> bool:
+        """Whether ``every`` evaluations were made since the last save."""
+        return n_rows - self.saved_rows >= self.every
+
+    def paths(self, steps: int) -> dict[str, pathlib.Path]:
+        return {
+            name: self.folder / f"{name}_{steps}{suffix}" for name, suffix in (("model", ".zip"), ("replay_buffer", ".pkl"))
+        }
+
+    def save(self, model, rows: list[dict], seconds: float) -> None:
+        """Save ``model`` with its buffer, ``rows`` and ``seconds`` as the checkpoint at ``model.num_timesteps``."""
+        self.folder.mkdir(parents=True, exist_ok=True)
+        steps = model.num_timesteps
+        paths = self.paths(steps)
+        model.save(paths["model"])
+        model.save_replay_buffer(paths["replay_buffer"])
+        marker = {"steps": steps, "seconds": seconds, "n_updates": getattr(model, "_n_updates", None), "rows": rows}
+        temporary = self.folder / f".{self.MARKER}.{os.getpid()}.tmp"
+        temporary.write_text(json.dumps(marker, indent=1, default=float) + "\n")
+        os.replace(temporary, self.folder / self.MARKER)
+        for old in self.folder.glob("*_*.*"):
+            if old not in paths.values() and old.name.split("_")[-1].split(".")[0].isdigit():
+                old.unlink()  # the previous checkpoint's files
+        self.saved_rows = len(rows)
+
+    def read(self) -> dict:
+        """:return: ``steps``, ``seconds``, ``n_updates`` and ``rows`` of the last complete checkpoint."""
+        return json.loads((self.folder / self.MARKER).read_text())
+
+    def load(self, model_class, env, **kwargs):
+        """:return: The checkpoint's model, with ``env`` and its replay buffer, and the checkpoint's :meth:`read`."""
+        state = self.read()
+        paths = self.paths(state["steps"])
+        model = model_class.load(paths["model"], env=env, **kwargs)
+        model.load_replay_buffer(paths["replay_buffer"])
+        return model, state
+
+    def remove(self) -> None:
+        """Remove the checkpoint (the run finished)."""
+        shutil.rmtree(self.folder, ignore_errors=True)
+
+
 class CurveCallback(BaseCallback):
     """
     Evaluate every ``eval_freq`` steps and append a row to ``rows``, with the fraction of evaluation actions at the
@@ -359,10 +422,19 @@ class CurveCallback(BaseCallback):
     DBD/Dreamer the means of :data:`TRAIN_COLUMNS` over the ``train()`` calls since the previous evaluation.
     """
 
-    def __init__(self, eval_env, eval_freq: int, n_eval_episodes: int, rows: list[dict]):
+    def __init__(
+        self,
+        eval_env,
+        eval_freq: int,
+        n_eval_episodes: int,
+        rows: list[dict],
+        checkpoint: RunCheckpoint | None = None,
+        seconds: float = 0.0,
+    ):
         super().__init__()
         self.eval_env, self.eval_freq, self.n_eval_episodes, self.rows = eval_env, eval_freq, n_eval_episodes, rows
-        self.start = time.perf_counter()
+        self.checkpoint = checkpoint
+        self.start = time.perf_counter() - seconds  # a resumed run's clock goes on from its checkpoint's
         self.probe_latents = False
         self.probe_observations = False
         self.train_values: dict[str, list[float]] = defaultdict(list)
@@ -376,6 +448,11 @@ class CurveCallback(BaseCallback):
         self.seen_updates = getattr(self.model, "_n_updates", 0)
 
     def _on_rollout_start(self) -> None:
+        # After the train() that follows an evaluation's rollout: a checkpoint here resumes with the same updates.
+        if self.checkpoint is not None and self.checkpoint.due(len(self.rows)):
+            now = time.perf_counter()
+            self.checkpoint.save(self.model, self.rows, now - self.start)
+            self.start += time.perf_counter() - now  # saving is kept out of the wall-clock, as evaluating is
         # A rollout starts right after train(): its means are still in the logger (it dumps during rollouts).
         if not self.probe_latents or self.model._n_updates == self.seen_updates:
             return
@@ -554,8 +631,13 @@ def run(
     env_kwargs: dict,
     save_path: pathlib.Path | None = None,
     frame_stack: int = 1,
+    checkpoint: RunCheckpoint | None = None,
 ) -> list[dict]:
-    """Train ``algo`` on ``task`` (its ``kwargs`` are the algo's) for ``steps`` agent steps; :return: the curve's rows."""
+    """
+    Train ``algo`` on ``task`` (its ``kwargs`` are the algo's) for ``steps`` agent steps; :return: the curve's rows.
+    With ``checkpoint``, a run goes on from the checkpoint there (its steps, updates, buffer, curve and seconds), saves
+    one every ``checkpoint.every`` evaluations, and removes it once finished.
+    """
     rows: list[dict] = []
     if algo in BASELINE_POLICIES:
         return baseline_policy_rows(gym.make(task["eval_env"], **env_kwargs), n_eval_episodes, algo, seed)
@@ -565,15 +647,21 @@ def run(
         eval_env = VecFrameStack(eval_env, frame_stack)
         monitored = Monitor(train_env)
         train_env = VecFrameStack(DummyVecEnv([lambda: monitored]), frame_stack)
-    callback = CurveCallback(eval_env, eval_freq, n_eval_episodes, rows)
-    if algo == "sac":
-        model = SAC(task["policy"], train_env, seed=seed)
+    algo_class, kwargs = (SAC, {}) if algo == "sac" else algorithm(algo, task["kwargs"], hyperparams)
+    seconds = 0.0
+    if checkpoint is not None and checkpoint.exists():
+        model, state = checkpoint.load(algo_class, train_env)
+        rows.extend(state["rows"])
+        seconds = state["seconds"]
+        print(f"  resumed at {model.num_timesteps} steps from {checkpoint.folder} ({seconds:.0f} s so far)", flush=True)
     else:
-        algo_class, kwargs = algorithm(algo, task["kwargs"], hyperparams)
         model = algo_class(task["policy"], train_env, seed=seed, **kwargs)
-    model.learn(steps, callback=callback)
+    callback = CurveCallback(eval_env, eval_freq, n_eval_episodes, rows, checkpoint, seconds)
+    model.learn(steps - model.num_timesteps, callback=callback, reset_num_timesteps=model.num_timesteps == 0)
     if save_path is not None and algo != "sac":
         model.save(save_path)
+    if checkpoint is not None:
+        checkpoint.remove()
     return rows
 
 
@@ -696,6 +784,7 @@ def run_here(args: argparse.Namespace, plan: Plan, algo: str, seed: int) -> None
         plan.env_kwargs,
         save_path=folder / "model.zip",
         frame_stack=plan.frame_stack,
+        checkpoint=RunCheckpoint(folder / CHECKPOINT_FOLDER, args.checkpoint_every) if args.checkpoint_every else None,
     )
     write_curve(folder / CURVE_FILE, rows)
     print(f"{args.task} {algo} seed {seed}: {curve_line(folder)}", flush=True)
@@ -713,8 +802,8 @@ def runs_to_make(args: argparse.Namespace, plan: Plan, runs: list[tuple[str, int
     """
     The ``runs`` that ``--resume`` still has to make: those without a finished curve in their :func:`run_folder`.
 
-    A finished curve is kept (and printed as ``[kept]``) when it evaluated at exactly the steps of ``plan``; a run whose
-    curve stopped part-way is made again from the start.
+    A finished curve is kept (and printed as ``[kept]``) when it evaluated at exactly the steps of ``plan``; a run
+    without one is made again, from its last checkpoint where it has one (:class:`RunCheckpoint`).
 
     :raises ValueError: If a curve was evaluated at other steps than ``plan``'s (another ``--steps`` or ``--eval-freq``).
     """
@@ -747,7 +836,8 @@ def run_command(args: argparse.Namespace, plan: Plan, algo: str, seed: int) -> l
     command += ["--jobs=1", "--threads=1", f"--nice={niceness}", "--no-summary", f"--out={args.out}"]
     command += [f"--steps={plan.steps}", f"--eval-freq={plan.eval_freq}", f"--eval-episodes={args.eval_episodes}"]
     command += [f"--hyperparams={args.hyperparams!r}", f"--env-kwargs={plan.env_kwargs!r}", f"--tag={args.tag}"]
-    command += [f"--frame-stack={plan.frame_stack}"] + ([f"--zoo-config={args.zoo_config}"] if args.zoo_config else [])
+    command += [f"--frame-stack={plan.frame_stack}", f"--checkpoint-every={args.checkpoint_every}"]
+    command += [f"--zoo-config={args.zoo_config}"] if args.zoo_config else []
     return command
 
 
@@ -962,7 +1052,17 @@ def parse_args(argv: list[str] | None = None) -> tuple[argparse.Namespace, argpa
         "(a grid finished over several sessions; the summary covers them all)",
     )
     summary.add_argument("--no-summary", action="store_true", help="write no summary (the runs of --jobs do not)")
+    parser.add_argument(
+        "--checkpoint-every",
+        type=int,
+        default=DEFAULT_CHECKPOINT_EVERY,
+        help=f"save each run's model, replay buffer, curve and seconds every N evaluations (default "
+        f"{DEFAULT_CHECKPOINT_EVERY}; 0: never) in <run>/{CHECKPOINT_FOLDER}/; a stopped run goes on from there, "
+        "with --resume or not, and the checkpoint is removed when the run finishes",
+    )
     args = parser.parse_args(argv)
+    if args.checkpoint_every < 0:
+        parser.error(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
     if len(set(args.seeds)) < len(args.seeds):
         parser.error(f"--seeds {' '.join(map(str, args.seeds))}: each seed once")
     if len(set(args.algos)) < len(args.algos):

@@ -1,9 +1,12 @@
 """scripts/benchmark_learning.py: the settings it takes from an rl-zoo YAML block, seeds run side by side, the summary."""
 
 import json
+import os
 import pathlib
 import shlex
+import subprocess
 import sys
+import time
 
 import gymnasium as gym
 import numpy as np
@@ -378,3 +381,49 @@ def test_the_pixel_task_at_action_repeat_8_runs_the_pixel_blocks_on_the_state_bl
         learning.TASKS["cartpole-swingup-ar8"]["summary"]
         == ROOT / "docs" / "results" / "cartpole-swingup-ar8" / "summary.json"
     )
+
+
+TINY_PENDULUM_HYPERPARAMS = (
+    "{'learning_starts': 50, 'train_freq': 50, 'gradient_steps': 2, 'batch_size': 4, 'sequence_length': 8, "
+    "'buffer_size': 1000, 'policy_kwargs': {'deter_size': 8, 'stoch_size': 4, 'rssm_hidden_size': 8, 'hidden_size': 8}}"
+)
+
+
+def test_a_killed_run_goes_on_from_its_checkpoint_with_every_evaluation_once_and_the_same_updates(tmp_path):
+    script = ROOT / "scripts" / "benchmark_learning.py"
+    command = [sys.executable, str(script), "pendulum", "--algos", "dbd", "--seeds", "0", "--steps", "400"]
+    command += ["--eval-freq", "100", "--eval-episodes", "1", "--checkpoint-every", "1", "--no-summary"]
+    command += ["--threads", "1", "--hyperparams", TINY_PENDULUM_HYPERPARAMS]
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+    whole = subprocess.run([*command, "--out", str(tmp_path / "whole")], env=env, capture_output=True, text=True, timeout=600)
+    assert whole.returncode == 0, whole.stderr[-2000:]
+    folder = tmp_path / "killed" / "pendulum" / "dbd" / "seed0"
+    marker = folder / "checkpoint" / "checkpoint.json"
+    process = subprocess.Popen(
+        [*command, "--out", str(tmp_path / "killed")], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+    )
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and process.poll() is None:
+        if marker.is_file() and json.loads(marker.read_text())["steps"] >= 200:
+            break
+        time.sleep(0.05)
+    process.kill()  # mid-run, as a preempted machine stops it
+    process.wait()
+    killed_at = json.loads(marker.read_text())
+    assert 200 <= killed_at["steps"] < 400 and not (folder / "curve.csv").exists()
+    resumed = subprocess.run(
+        [*command, "--out", str(tmp_path / "killed"), "--resume"], env=env, capture_output=True, text=True, timeout=600
+    )
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert f"resumed at {killed_at['steps']} steps" in resumed.stdout
+    curve = pd.read_csv(folder / "curve.csv")
+    assert curve["steps"].tolist() == [100, 200, 300, 400]  # every evaluation once
+    assert curve["seconds"].is_monotonic_increasing and curve["seconds"].iloc[-1] > killed_at["seconds"]
+    assert curve["mean"].tolist()[: len(killed_at["rows"])] == [row["mean"] for row in killed_at["rows"]]
+    model, reference = (
+        DBD.load(folder / "model.zip"),
+        DBD.load(tmp_path / "whole" / "pendulum" / "dbd" / "seed0" / "model.zip"),
+    )
+    assert model.num_timesteps == reference.num_timesteps == 400
+    assert model._n_updates == reference._n_updates > killed_at["n_updates"]
+    assert not (folder / "checkpoint").exists()  # removed once the run finished
