@@ -26,9 +26,14 @@
   8 for 100k frames (12,500 agent steps), evaluated on the held-out ``-video-test-`` videos every 10k frames, with the
   pixel blocks of ``zoo_configs/dbd_cpu.yml`` and ``dreamer_cpu.yml`` on the state blocks' schedule (:data:`AR8_SCHEDULE`:
   Dreamer v1's 100 updates per 1,000 frames); its summary goes to ``docs/results/cartpole-swingup-ar8/summary.json``.
+- ``cartpole-swingup-pixels``: clean pixels, ``sb3_dbd/cartpole-swingup-v0`` at action repeat 8 for 100k frames,
+  evaluated every 10k frames, on the CPU pixel blocks as they are; ``sac`` is SB3's ``SAC("CnnPolicy", ...)``.
+- ``cartpole-swingup-video-300k``: ``-video-train-v0`` at action repeat 8 for 300k frames, scored on
+  ``-video-test-v0`` every 50k frames, on the CPU pixel blocks with a buffer of every transition of the run.
 
 Algos: ``dbd``, ``reward-only`` (DBD with ``bisim_coef=0``, everything else as DBD's), ``dreamer``, ``sac`` (SB3's
-SAC at its defaults), and the policies that do not learn, ``random`` and ``zero`` (evaluated once, at step 0).
+SAC at its defaults, with its replay buffer sized to the run: every transition, not SB3's default million, which would
+not fit in memory for pixels), and the policies that do not learn, ``random`` and ``zero`` (evaluated once, at step 0).
 
 Each run (an algo and a seed) writes ``curve.csv`` under ``--out/<task>/<algo><tag>/seed<N>/`` and prints a summary
 line. Columns: steps, wall-clock seconds (not counting the evaluation of the sampling policy), mean and std of the
@@ -293,6 +298,22 @@ TASKS = {
         task: frames_task(task, f"sb3_dbd/{task}-v0", f"sb3_dbd/{task}-v0", "MlpPolicy")
         for task in ("cartpole-swingup-state", "cartpole-swingup_sparse-state", "cartpole-swingup_sparse-state-noise32")
     },
+    # Clean pixels at action repeat 8, on the CPU pixel blocks as they are (the pixel world-model study's setting).
+    "cartpole-swingup-pixels": frames_task(
+        "cartpole-swingup-pixels", "sb3_dbd/cartpole-swingup-v0", "sb3_dbd/cartpole-swingup-v0", "CnnPolicy"
+    ),
+    # The paper's task for 300k frames behind held-out videos, evaluated every 50k frames.
+    "cartpole-swingup-video-300k": dict(
+        frames_task(
+            "cartpole-swingup-video-300k",
+            "sb3_dbd/cartpole-swingup-video-train-v0",
+            "sb3_dbd/cartpole-swingup-video-test-v0",
+            "CnnPolicy",
+            schedule={"buffer_size": 37_500},
+        ),
+        frames=300_000,
+        eval_frames=50_000,
+    ),
     # The paper's task at action repeat 8: each algo's pixel block on the schedule above.
     "cartpole-swingup-ar8": frames_task(
         "cartpole-swingup-ar8",
@@ -647,7 +668,8 @@ def run(
         eval_env = VecFrameStack(eval_env, frame_stack)
         monitored = Monitor(train_env)
         train_env = VecFrameStack(DummyVecEnv([lambda: monitored]), frame_stack)
-    algo_class, kwargs = (SAC, {}) if algo == "sac" else algorithm(algo, task["kwargs"], hyperparams)
+    # SAC at SB3's defaults, but for a buffer of the run's transitions (a million pixel frames would not fit).
+    algo_class, kwargs = (SAC, {"buffer_size": steps}) if algo == "sac" else algorithm(algo, task["kwargs"], hyperparams)
     seconds = 0.0
     if checkpoint is not None and checkpoint.exists():
         model, state = checkpoint.load(algo_class, train_env)

@@ -427,3 +427,43 @@ def test_a_killed_run_goes_on_from_its_checkpoint_with_every_evaluation_once_and
     assert model.num_timesteps == reference.num_timesteps == 400
     assert model._n_updates == reference._n_updates > killed_at["n_updates"]
     assert not (folder / "checkpoint").exists()  # removed once the run finished
+
+
+def test_the_clean_pixel_and_300k_video_tasks_run_the_cpu_pixel_blocks(learning, tmp_path, monkeypatch):
+    calls = []
+
+    def fake_run(task, algo, steps, eval_freq, n_eval_episodes, seed, hyperparams, env_kwargs, **kwargs):
+        calls.append(dict(task=task, algo=algo, steps=steps, eval_freq=eval_freq, env_kwargs=env_kwargs))
+        return [dict(steps=s, seconds=1.0, mean=1.0, std=0.0) for s in range(eval_freq, steps + 1, eval_freq)]
+
+    monkeypatch.setattr(learning, "run", fake_run)
+    learning.main(["cartpole-swingup-pixels", "--algos", "dbd", "sac", "--out", str(tmp_path), "--no-summary"])
+    dbd, sac = calls
+    assert (dbd["steps"], dbd["eval_freq"], dbd["env_kwargs"]) == (12_500, 1250, {"action_repeat": 8})
+    assert dbd["task"]["train_env"] == dbd["task"]["eval_env"] == "sb3_dbd/cartpole-swingup-v0"
+    block = learning.zoo_block(CPU_CONFIG, "sb3_dbd/cartpole-swingup-v0")[0]
+    assert dbd["task"]["kwargs"] == block and block["image_shift"] == 4  # the blocks as they are
+    assert sac["task"]["policy"] == "CnnPolicy"
+    calls.clear()
+    learning.main(["cartpole-swingup-video-300k", "--algos", "dbd", "--out", str(tmp_path), "--no-summary"])
+    (video,) = calls
+    assert (video["steps"], video["eval_freq"]) == (37_500, 6250)  # 300k frames, every 50k
+    assert video["task"]["eval_env"] == "sb3_dbd/cartpole-swingup-video-test-v0"
+    assert video["task"]["kwargs"]["buffer_size"] == 37_500  # every transition of the run
+    for task in ("cartpole-swingup-pixels", "cartpole-swingup-video-300k"):
+        assert learning.TASKS[task]["summary"] == ROOT / "docs" / "results" / task / "summary.json"
+
+
+def test_sac_gets_a_replay_buffer_of_the_runs_transitions(learning, monkeypatch):
+    built = {}
+
+    class FakeSAC:
+        def __init__(self, policy, env, seed, **kwargs):
+            built.update(policy=policy, seed=seed, **kwargs)
+            raise RuntimeError("built")
+
+    monkeypatch.setattr(learning, "SAC", FakeSAC)
+    task = dict(learning.TASKS["cartpole-swingup-state"], kwargs={})
+    with pytest.raises(RuntimeError, match="built"):
+        learning.run(task, "sac", 500, 250, 1, 0, {}, {})
+    assert built == {"policy": "MlpPolicy", "seed": 0, "buffer_size": 500}
