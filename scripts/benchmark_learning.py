@@ -76,7 +76,9 @@ ones, SAC and the policies that do not learn), ``overrides`` (what was set over 
 ``--hyperparams``, the algo's own), ``returns`` (per seed, in the order of ``seeds``: the mean return of the
 deterministic policy at the seed's last evaluation), ``seconds`` (per seed: the training wall-clock at that
 evaluation) and ``curve``: ``frames`` and ``steps`` of the evaluations every seed made, ``returns`` (per seed, the
-mean return at each of them) and ``mean`` (their mean over the seeds at each); then ``command``, ``commit``
+mean return at each of them) and ``mean`` (their mean over the seeds at each), ``return_mean`` and ``return_std``
+(over seeds) and, with rliable installed (the ``report`` extra), ``iqm`` and ``iqm_ci95`` (the interquartile mean of
+the seeds' returns and its stratified-bootstrap 95% interval, :mod:`rliable_scores`); then ``command``, ``commit``
 (``+changes`` when the work tree differed from it), ``machine`` (CPU, runs at a time, torch threads, load average at
 the start), ``started`` and ``finished`` (UTC). A run that fails leaves its log and stops the command before the
 summary (exit status 1).
@@ -136,6 +138,7 @@ from sb3_dbd.losses import symexp
 from sb3_dbd.open_loop import open_loop_error, preserved_random_state
 
 # Modules beside this script (scripts/ is on the path when it runs)
+import rliable_scores
 from benchmark_timing import cpu_description, git_commit, load_average
 from plot_learning import CURVE_FILE, plot_summary, read_curve
 
@@ -932,6 +935,23 @@ def relative_path(path: pathlib.Path | None) -> str | None:
     return str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path)
 
 
+def return_statistics(algos: dict[str, dict]) -> dict[str, dict]:
+    """
+    Per algo of a summary's ``algos``, the final returns' ``return_mean`` and ``return_std`` over seeds, and where
+    rliable is installed their interquartile mean ``iqm`` with its stratified-bootstrap ``iqm_ci95``
+    (:mod:`rliable_scores`); without rliable a line says how to get them.
+    """
+    statistics = {
+        name: {"return_mean": float(np.mean(entry["returns"])), "return_std": float(np.std(entry["returns"]))}
+        for name, entry in algos.items()
+    }
+    if not rliable_scores.available():
+        print(f"benchmark_learning.py: {rliable_scores.INSTALL_HINT}", flush=True)
+        return statistics
+    intervals = rliable_scores.iqm_intervals({name: [entry["returns"]] for name, entry in algos.items()})
+    return {name: {**statistics[name], **intervals[name]} for name in algos}
+
+
 def build_summary(args: argparse.Namespace, plan: Plan, provenance: dict) -> dict:
     """:return: The summary of the module's docstring, from the curves of the runs of ``args`` on disk."""
     algos = {}
@@ -944,6 +964,8 @@ def build_summary(args: argparse.Namespace, plan: Plan, provenance: dict) -> dic
             {"class": algo_class, "zoo_config": relative_path(plan.zoo_configs.get(algo)), "overrides": overrides},
             **algo_summary(curves, plan.action_repeat),
         )
+    for name, statistics in return_statistics(algos).items():
+        algos[name].update(statistics)
     return dict(
         task=args.task,
         env_id=plan.task["train_env"],

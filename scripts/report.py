@@ -13,7 +13,10 @@ A run is any directory below ``RUNS_ROOT`` (at any depth) that contains a ``run.
       heldout_evaluations.npz  optional, same format, held-out distractors
       latents.npz              optional, arrays "latents" (N, D) and "states" (N, S)
 
-Nothing is re-run: every number comes from what training logged. Runs are grouped by ``(algo, env_id)``;
+Nothing is re-run: every number comes from what training logged. With rliable installed (the ``report`` extra), the
+report also gives each algo's interquartile mean of the final held-out return over every env and seed, with its
+stratified-bootstrap 95% interval, and draws rliable's interval plot and performance profile
+(``iqm_intervals.png``, ``performance_profile.png``). Runs are grouped by ``(algo, env_id)``;
 curves show the mean over seeds with a min-max band, against agent steps (``time/total_timesteps``).
 Missing files or columns only drop the matching figure or table cell, with a note in the report.
 """
@@ -33,6 +36,9 @@ import matplotlib
 import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # rliable_scores beside this script
+import rliable_scores
 
 try:
     from sb3_dbd.curves import Curve, aggregate_seeds
@@ -527,11 +533,71 @@ def write_figures(groups: dict, out: Path, notes: list[str]) -> list[str]:
     return lines
 
 
+def final_heldout_scores(groups: dict[tuple[str, str], list[Run]]) -> tuple[dict[str, list[list[float]]], list[str]]:
+    """
+    Per algo, the final held-out return of each seed on each env where every algo has the same number of seeds with
+    one, in rliable's layout (``scores[algo][env] = [seed returns]``), and those envs.
+    """
+    algos = sorted({algo for algo, _ in groups})
+    per_env: dict[str, dict[str, list[float]]] = {}
+    for (algo, env_id), runs in groups.items():
+        values = [value for value in (final_value(run, HELDOUT_RETURN) for run in runs) if value is not None]
+        per_env.setdefault(env_id, {})[algo] = values
+    envs = [
+        env for env, by_algo in sorted(per_env.items())
+        if set(by_algo) == set(algos) and len({len(values) for values in by_algo.values()}) == 1 and by_algo[algos[0]]
+    ]  # fmt: skip
+    return {algo: [per_env[env][algo] for env in envs] for algo in algos}, envs
+
+
+def aggregate_lines(groups: dict[tuple[str, str], list[Run]], out: Path, notes: list[str]) -> list[str]:
+    """The rliable section: IQM of the final held-out return with its 95% CI per algo over every env, and figures."""
+    scores, envs = final_heldout_scores(groups)
+    if not envs:
+        notes.append("No env where every algo logged a final held-out return for as many seeds: no IQM.")
+        return []
+    if not rliable_scores.available():
+        notes.append(f"No IQM or performance profile: {rliable_scores.INSTALL_HINT}.")
+        return []
+    intervals = rliable_scores.iqm_intervals(scores)
+    n_runs = len(scores[next(iter(scores))][0])
+    lines = [
+        "## Aggregate over envs (rliable)",
+        "",
+        f"Interquartile mean of the final held-out return over {n_runs} seed(s) × {len(envs)} env(s) "
+        f"({', '.join(f'`{env}`' for env in envs)}), with its 95% stratified-bootstrap confidence interval "
+        f"({rliable_scores.BOOTSTRAP_REPS} replications; Agarwal et al., NeurIPS 2021), beside the mean ± std over all "
+        "those runs:",
+        "",
+        "| Algo | IQM | 95% CI | mean ± std |",
+        "|---|---|---|---|",
+    ]
+    for algo, value in intervals.items():
+        flat = np.concatenate([np.asarray(returns, dtype=float) for returns in scores[algo]])
+        low, high = value["iqm_ci95"]
+        lines.append(
+            f"| {algo} | {_fmt(value['iqm'])} | [{_fmt(low)}, {_fmt(high)}] | {_fmt(flat.mean())} ± {_fmt(flat.std())} |"
+        )
+    rliable_scores.plot_intervals(scores, out / "iqm_intervals.png")
+    rliable_scores.plot_performance_profile(scores, out / "performance_profile.png")
+    lines += [
+        "",
+        "![IQM and its 95% CI](iqm_intervals.png)",
+        "",
+        "![Performance profile](performance_profile.png)",
+        "",
+        "*Performance profile:* the fraction of runs whose final held-out return is above each return τ, with 95% CI bands.",
+        "",
+    ]
+    return lines
+
+
 def build_report(root: Path, out: Path, runs: Sequence[Run], notes: list[str]) -> str:
     groups = group_runs(runs)
     figure_lines = write_figures(groups, out, notes)
     lines = ["# Training report", "", *coverage_lines(root, groups), "", "## Final results", "", *results_table(groups)]
-    lines += ["", *paper_comparison_lines(groups)]
+    lines += ["", *aggregate_lines(groups, out, notes)]
+    lines += [*paper_comparison_lines(groups)]
     lines += ["## Figures", "", *(figure_lines or ["No figure could be drawn (see notes).", ""])]
     lines += ["## Runs", "", *run_lines(root, groups), ""]
     if notes:
