@@ -77,8 +77,9 @@ ones, SAC and the policies that do not learn), ``overrides`` (what was set over 
 deterministic policy at the seed's last evaluation), ``seconds`` (per seed: the training wall-clock at that
 evaluation) and ``curve``: ``frames`` and ``steps`` of the evaluations every seed made, ``returns`` (per seed, the
 mean return at each of them) and ``mean`` (their mean over the seeds at each), ``return_mean`` and ``return_std``
-(over seeds) and, with rliable installed (the ``report`` extra), ``iqm`` and ``iqm_ci95`` (the interquartile mean of
-the seeds' returns and its stratified-bootstrap 95% interval, :mod:`rliable_scores`); then ``command``, ``commit``
+(over seeds, the sample standard deviation) and, with rliable installed (the ``report`` extra), ``iqm`` and
+``iqm_ci95`` (the interquartile mean of the seeds' returns and its stratified-bootstrap 95% interval,
+:mod:`rliable_scores`); then ``command``, ``commit``
 (``+changes`` when the work tree differed from it), ``machine`` (CPU, runs at a time, torch threads, load average at
 the start), ``started`` and ``finished`` (UTC). A run that fails leaves its log and stops the command before the
 summary (exit status 1).
@@ -937,12 +938,16 @@ def relative_path(path: pathlib.Path | None) -> str | None:
 
 def return_statistics(algos: dict[str, dict]) -> dict[str, dict]:
     """
-    Per algo of a summary's ``algos``, the final returns' ``return_mean`` and ``return_std`` over seeds, and where
+    Per algo of a summary's ``algos``, the final returns' ``return_mean`` and ``return_std`` over seeds (the sample
+    standard deviation, as the README's tables give it), and where
     rliable is installed their interquartile mean ``iqm`` with its stratified-bootstrap ``iqm_ci95``
     (:mod:`rliable_scores`); without rliable a line says how to get them.
     """
     statistics = {
-        name: {"return_mean": float(np.mean(entry["returns"])), "return_std": float(np.std(entry["returns"]))}
+        name: {
+            "return_mean": float(np.mean(entry["returns"])),
+            "return_std": float(np.std(entry["returns"], ddof=1)) if len(entry["returns"]) > 1 else 0.0,
+        }
         for name, entry in algos.items()
     }
     if not rliable_scores.available():

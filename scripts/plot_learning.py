@@ -57,7 +57,7 @@ def read_curve(path: Path) -> pd.DataFrame:
     if not file.is_file():
         raise ValueError(f"{file}: no such file (pass a run folder of scripts/benchmark_learning.py or its {CURVE_FILE})")
     try:
-        curve = pd.read_csv(file)
+        curve = pd.read_csv(file, float_precision="round_trip")  # exact, whatever pandas' default parser
     except (pd.errors.EmptyDataError, pd.errors.ParserError) as error:
         raise ValueError(f"{file}: not a readable CSV file ({error})") from error
     missing = [column for column in REQUIRED_COLUMNS if column not in curve.columns]

@@ -27,7 +27,7 @@ SUMMARY_KEYS = {
     "task", "env_id", "eval_env_id", "policy", "frames", "action_repeat", "steps", "eval_freq", "eval_episodes",
     "seeds", "env_kwargs", "hyperparams", "algos", "command", "commit", "machine", "started", "finished",
 }  # fmt: skip
-ALGO_KEYS = {"class", "zoo_config", "overrides", "returns", "seconds", "curve"}
+ALGO_KEYS = {"class", "zoo_config", "overrides", "returns", "seconds", "curve", "return_mean", "return_std", "iqm", "iqm_ci95"}
 # Tiny networks, a first train() call after 75 steps and a second after 100.
 TINY_SCHEDULE = {**TINY_ALGO_KWARGS, "learning_starts": 50, "train_freq": 25}
 
@@ -133,9 +133,16 @@ def test_the_state_task_runs_each_algo_with_its_block_and_summarises_the_seeds(l
     assert dbd["curve"]["mean"] == pytest.approx([5 + k for k in range(1, 11)]) and dbd["returns"] == [10.0, 20.0]
     assert summary["algos"]["reward-only"]["overrides"] == {"bisim_coef": 0.0}
     assert summary["algos"]["dreamer"]["zoo_config"] == "zoo_configs/dreamer_cpu.yml"
-    assert summary["algos"]["sac"] | {"curve": None} == dict(
-        {"class": "SAC", "zoo_config": None, "overrides": {}, "curve": None}, returns=[13.0, 23.0], seconds=[1250.0] * 2
+    sac = {key: value for key, value in summary["algos"]["sac"].items() if key not in ("iqm", "iqm_ci95", "return_std")}
+    assert sac | {"curve": None} == dict(
+        {"class": "SAC", "zoo_config": None, "overrides": {}, "curve": None},
+        returns=[13.0, 23.0],
+        seconds=[1250.0] * 2,
+        return_mean=18.0,
     )
+    # Two seeds: the IQM is their mean, and the bootstrap can only draw the two returns.
+    assert summary["algos"]["sac"]["iqm"] == 18.0 and summary["algos"]["sac"]["iqm_ci95"] == [13.0, 23.0]
+    assert summary["algos"]["sac"]["return_std"] == pytest.approx(np.std([13.0, 23.0], ddof=1))
     assert (summary_path.parent / "curves.png").read_bytes()[:8] == PNG_MAGIC
 
     # scripts/plot_learning.py draws it again from the summary
@@ -467,3 +474,18 @@ def test_sac_gets_a_replay_buffer_of_the_runs_transitions(learning, monkeypatch)
     with pytest.raises(RuntimeError, match="built"):
         learning.run(task, "sac", 500, 250, 1, 0, {}, {})
     assert built == {"policy": "MlpPolicy", "seed": 0, "buffer_size": 500}
+
+
+def test_the_summary_gives_each_algos_iqm_and_its_interval_beside_mean_and_std(learning, monkeypatch, capsys):
+    algos = {"dbd": {"returns": [594.9, 664.2, 556.2]}, "sac": {"returns": [849.8, 855.6, 849.1]}}
+    statistics = learning.return_statistics(algos)
+    dbd = statistics["dbd"]
+    assert dbd["return_mean"] == pytest.approx(np.mean([594.9, 664.2, 556.2]))
+    assert dbd["return_std"] == pytest.approx(np.std([594.9, 664.2, 556.2], ddof=1))  # as the README's ± is
+    assert dbd["iqm"] == pytest.approx(dbd["return_mean"])  # three runs: the interquartile mean keeps all three
+    low, high = dbd["iqm_ci95"]
+    assert 556.2 <= low < dbd["iqm"] < high <= 664.2
+    assert learning.return_statistics(algos) == statistics  # a seeded bootstrap: the same intervals each time
+    monkeypatch.setattr(learning.rliable_scores, "available", lambda: False)
+    assert set(learning.return_statistics(algos)["sac"]) == {"return_mean", "return_std"}
+    assert 'need rliable: pip install -e ".[report]"' in capsys.readouterr().out

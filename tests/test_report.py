@@ -110,8 +110,14 @@ def test_report_end_to_end(report, runs_root, capsys):
     text = (out / "report.md").read_text()
     # Every figure is embedded with a relative link that resolves inside the output folder.
     links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", text)
-    assert sorted(links) == sorted(f"{name}_{SLUG}.png" for name in FIGURES)
-    assert all((out / link).is_file() for link in links)
+    rliable_figures = ["iqm_intervals.png", "performance_profile.png"]
+    assert sorted(links) == sorted([*(f"{name}_{SLUG}.png" for name in FIGURES), *rliable_figures])
+    assert all((out / link).is_file() and (out / link).read_bytes().startswith(PNG_MAGIC) for link in links)
+    # rliable's IQM over the two seeds of the one env: with two runs the IQM is their mean, and the bootstrap draws
+    # only the two returns, so the 95% interval spans them.
+    aggregate = text.split("## Aggregate over envs (rliable)")[1]
+    assert "over 2 seed(s) × 1 env(s)" in aggregate
+    assert "| dbd | 110 | [100, 120] | 110 ± 10 |" in aggregate and "| dreamer | 40 | [20, 60] | 40 ± 20 |" in aggregate
 
     dbd, dreamer = _table_row(text, "dbd"), _table_row(text, "dreamer")
     assert dbd["Held-out return"] == "110 ± 14.14"
@@ -203,3 +209,11 @@ def test_single_point_curves_are_drawn_as_markers(report, tmp_path):
     (bar,) = ax.collections  # the seeds' range, 10 to 30
     np.testing.assert_array_equal(bar.get_segments()[0], [[500, 10.0], [500, 30.0]])
     plt.close(figure)
+
+
+def test_without_rliable_the_report_says_how_to_get_the_iqm(report, runs_root, monkeypatch):
+    monkeypatch.setattr(report.rliable_scores, "available", lambda: False)
+    assert report.main([str(runs_root)]) == 0
+    text = (runs_root / "report" / "report.md").read_text()
+    assert "## Aggregate over envs" not in text and not (runs_root / "report" / "iqm_intervals.png").exists()
+    assert 'No IQM or performance profile: the IQM and its 95% CI need rliable: pip install -e ".[report]".' in text
