@@ -3,7 +3,8 @@
 Usage::
 
     python scripts/run_grid.py --algos dbd dreamer --envs sb3_dbd/cartpole-swingup-video-train-v0 \\
-        --seeds 0 1 2 --runs-root runs/swingup --jobs 2 [--shard 0/2] [--config-suffix _cpu] [-- ZOO ARGS]
+        --seeds 0 1 2 --runs-root runs/swingup --jobs 2 [--config-suffix _cpu] [-- ZOO ARGS]
+    python scripts/run_grid.py ... --runs-root /shared/runs --ray [ADDRESS]     # on a Ray cluster
 
 Each run is one zoo training process with the hyperparameters of ``zoo_configs/<algo><suffix>.yml`` (or
 ``--conf-file algo=path``), its own seed, and ``-f RUNS_ROOT/<run_name>``, so that rl_zoo3 writes its usual layout::
@@ -16,8 +17,11 @@ Each run is one zoo training process with the hyperparameters of ``zoo_configs/<
         run.json progress.csv evaluations.npz heldout_evaluations.npz latents.npz <Env>.zip ...
 
 - ``--jobs N`` runs N trainings in parallel (each with ``--num-threads`` = CPU cores / N unless given).
-- ``--shard i/n`` keeps the runs whose index in the grid is ``i`` modulo ``n``: give every machine the same grid
-  and its own shard (with ``RUNS_ROOT`` on a shared or later merged file system).
+- ``--ray [ADDRESS]`` runs each training as a Ray task instead, on the cluster at ``ADDRESS`` (what ``ray start
+  --head`` prints, or ``auto``) or, without one, on a local Ray started for the grid. Each task declares
+  ``--cpus-per-run`` CPUs (default 1, the training's ``--num-threads`` unless given) and ``--gpus-per-run`` GPUs
+  (default 0). ``RUNS_ROOT`` must be a path every node sees (a shared file system). A run whose worker dies is
+  retried once, from scratch; a second death reports it failed, with its log. Ray comes with the ``cluster`` extra.
 - Runs with ``done.json`` are skipped; an unfinished run left by a stopped process is deleted and restarted. A run
   whose ``grid.json`` names a live process (or another host) is skipped as running.
 - Arguments after ``--`` go to every zoo command (``-n 20000 --eval-freq 5000 --eval-episodes 5``, ...).
@@ -28,10 +32,12 @@ Exit status: 0 if every selected run is (now) complete, 1 if a run failed.
 from __future__ import annotations
 
 import argparse
+import ctypes
 import itertools
 import json
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -61,16 +67,6 @@ class Run:
         return self.directory.name
 
 
-def parse_shard(text: str) -> tuple[int, int]:
-    try:
-        index, count = (int(part) for part in text.split("/"))
-    except ValueError as error:
-        raise argparse.ArgumentTypeError(f"--shard must look like i/n (e.g. 0/4), got {text!r}") from error
-    if count < 1 or not 0 <= index < count:
-        raise argparse.ArgumentTypeError(f"--shard i/n needs 0 <= i < n, got {text!r}")
-    return index, count
-
-
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     argv = list(sys.argv[1:] if argv is None else argv)
     zoo_args: list[str] = []
@@ -85,7 +81,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2], help="seeds (default 0 1 2)")
     parser.add_argument("--runs-root", type=Path, required=True, help="folder of the runs")
     parser.add_argument("--jobs", type=int, default=1, help="parallel training processes (default 1)")
-    parser.add_argument("--shard", type=parse_shard, default=(0, 1), help="i/n: run every n-th run from the i-th")
+    parser.add_argument(
+        "--ray",
+        nargs="?",
+        const=LOCAL_RAY,
+        default=None,
+        metavar="ADDRESS",
+        help="run each training as a Ray task on the cluster at ADDRESS (default: a local Ray started for the grid)",
+    )
+    parser.add_argument("--cpus-per-run", type=float, default=1.0, help="CPUs a Ray task declares (default 1)")
+    parser.add_argument("--gpus-per-run", type=float, default=0.0, help="GPUs a Ray task declares (default 0)")
     parser.add_argument("--config-dir", type=Path, default=REPO_ROOT / "zoo_configs", help="folder of <algo>.yml")
     parser.add_argument("--config-suffix", default="", help="e.g. _cpu for zoo_configs/<algo>_cpu.yml")
     parser.add_argument(
@@ -97,6 +102,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args = parser.parse_args(argv)
     if args.jobs < 1:
         parser.error("--jobs must be >= 1")
+    if args.cpus_per_run <= 0 or args.gpus_per_run < 0:
+        parser.error("--cpus-per-run must be > 0 and --gpus-per-run >= 0")
     args.zoo_args = zoo_args
     try:
         args.conf_files = dict(item.split("=", 1) for item in args.conf_file)
@@ -106,20 +113,20 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def build_grid(args: argparse.Namespace) -> list[Run]:
-    """Every run of the grid, in a fixed order (the same on every machine), then this machine's shard."""
+    """Every run of the grid, in a fixed order."""
     runs = []
+    root = args.runs_root.resolve()  # absolute: Ray workers run elsewhere
     for algo, env_id, seed in itertools.product(args.algos, args.envs, args.seeds):
-        conf = Path(args.conf_files.get(algo, args.config_dir / f"{algo}{args.config_suffix}.yml"))
-        directory = args.runs_root / f"{algo}__{env_id.replace('/', '-')}__seed{seed}"
+        conf = Path(args.conf_files.get(algo, args.config_dir / f"{algo}{args.config_suffix}.yml")).resolve()
+        directory = root / f"{algo}__{env_id.replace('/', '-')}__seed{seed}"
         runs.append(Run(algo, env_id, seed, conf, directory))
-    index, count = args.shard
-    runs = runs[index::count]
     threads = [a for a in args.zoo_args if a == "--num-threads" or a.startswith("--num-threads=")]
+    per_run = max(1, int(args.cpus_per_run)) if args.ray else max(1, (os.cpu_count() or 1) // args.jobs)
     for run in runs:
         run.command = [args.python, "-m", "sb3_dbd.zoo", "train", "--algo", run.algo, "--env", run.env_id]
         run.command += ["--conf-file", str(run.conf_file), "--seed", str(run.seed), "-f", str(run.directory)]
         if not threads:
-            run.command += ["--num-threads", str(max(1, (os.cpu_count() or 1) // args.jobs))]
+            run.command += ["--num-threads", str(per_run)]
         run.command += args.zoo_args
     return runs
 
@@ -152,7 +159,22 @@ def run_state(run: Run) -> str:
     return "new"
 
 
-def start(run: Run, scale: str | None) -> tuple[subprocess.Popen, float]:
+def _attempts(run: Run) -> int:
+    """How many times the run was started before (from the ``grid.json`` an unfinished run left)."""
+    try:
+        return int(json.loads((run.directory / LOCK).read_text()).get("attempt", 1))
+    except (OSError, ValueError, AttributeError):
+        return 0
+
+
+def _die_with_parent() -> None:
+    """In the training process: be killed when the process that started it dies (a Ray worker that crashed)."""
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+
+
+def start(run: Run, scale: str | None, die_with_parent: bool = False) -> tuple[subprocess.Popen, float]:
+    attempt = _attempts(run) + 1
     if run.directory.exists():
         shutil.rmtree(run.directory)  # an unfinished run: start again from scratch
     run.directory.mkdir(parents=True)
@@ -162,9 +184,11 @@ def start(run: Run, scale: str | None) -> tuple[subprocess.Popen, float]:
     python_path = os.pathsep.join(filter(None, [str(REPO_ROOT), os.environ.get("PYTHONPATH")]))
     env = {**os.environ, "SB3_DBD_RUN_INFO": json.dumps(info), "PYTHONPATH": python_path}
     log = open(run.directory / LOG, "w")
-    process = subprocess.Popen(run.command, stdout=log, stderr=subprocess.STDOUT, env=env)
+    preexec = _die_with_parent if die_with_parent and sys.platform == "linux" else None
+    process = subprocess.Popen(run.command, stdout=log, stderr=subprocess.STDOUT, env=env, preexec_fn=preexec)
     log.close()
     lock = {"host": socket.gethostname(), "pid": process.pid, "started": time.time(), "command": run.command}
+    lock["attempt"] = attempt
     (run.directory / LOCK).write_text(json.dumps(lock, indent=2) + "\n")
     return process, time.time()
 
@@ -205,6 +229,45 @@ def execute(runs: list[Run], jobs: int, scale: str | None) -> bool:
     return ok
 
 
+LOCAL_RAY = "local"
+
+
+def train_on_worker(run: Run, scale: str | None) -> tuple[int, float]:
+    """A Ray task: one training, as :func:`start` makes it, the training process dying with the worker."""
+    if (run.directory / DONE).is_file():
+        return 0, 0.0  # done while the task waited: never rerun
+    process, started = start(run, scale, die_with_parent=True)
+    return process.wait(), started
+
+
+def execute_on_ray(runs: list[Run], address: str, scale: str | None, cpus: float, gpus: float) -> bool:
+    """Run ``runs`` as Ray tasks (each retried once if its worker dies); return whether all succeeded."""
+    import ray
+
+    ray.init(address=None if address == LOCAL_RAY else address, include_dashboard=False, log_to_driver=False)
+    try:
+        task = ray.remote(num_cpus=cpus, num_gpus=gpus, max_retries=1)(train_on_worker)
+        pending = {task.remote(run, scale): run for run in runs}
+        for run in runs:
+            print(f"[start]  {run.name} on Ray: {' '.join(run.command)}", flush=True)
+        ok = True
+        while pending:
+            ready, _ = ray.wait(list(pending), num_returns=1)
+            run = pending.pop(ready[0])
+            try:
+                returncode, started = ray.get(ready[0])
+            except ray.exceptions.RayError as error:
+                died = isinstance(error, ray.exceptions.WorkerCrashedError | ray.exceptions.NodeDiedError)
+                why = "its Ray worker died twice" if died else f"its Ray task failed ({type(error).__name__})"
+                print(f"[failed] {run.name}: {why}, see {run.directory / LOG}", flush=True)
+                ok = False
+                continue
+            ok = finish(run, returncode, started) and ok
+        return ok
+    finally:
+        ray.shutdown()
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     runs = build_grid(args)
@@ -218,14 +281,20 @@ def main(argv: list[str] | None = None) -> int:
         if states[run.name] in ("done", "running", "foreign"):
             reason = {"foreign": "folder exists but was not created by run_grid.py"}.get(states[run.name], states[run.name])
             print(f"[skip]   {run.name}: {reason}", flush=True)
-    print(
-        f"{len(runs)} run(s) in shard {args.shard[0]}/{args.shard[1]}, {len(todo)} to run, {args.jobs} at a time", flush=True
-    )
+    where = f"on Ray ({args.ray})" if args.ray else f"{args.jobs} at a time"
+    print(f"{len(runs)} run(s), {len(todo)} to run, {where}", flush=True)
     if args.dry_run:
         for run in todo:
             print(" ".join(run.command))
         return 0
     args.runs_root.mkdir(parents=True, exist_ok=True)
+    if args.ray:
+        try:
+            import ray  # noqa: F401
+        except ImportError:
+            print('run_grid.py: error: --ray needs Ray: pip install -e ".[cluster]" (or pip install ray)', file=sys.stderr)
+            return 2
+        return 0 if execute_on_ray(todo, args.ray, args.scale, args.cpus_per_run, args.gpus_per_run) else 1
     return 0 if execute(todo, args.jobs, args.scale) else 1
 
 

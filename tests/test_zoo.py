@@ -406,15 +406,15 @@ def test_run_grid_runs_in_parallel_and_resumes(tmp_path):
     assert again.stdout.count("[skip]") == 2 and "[start]" not in again.stdout
 
 
-def test_run_grid_shards_and_states(tmp_path):
+def test_run_grid_grid_and_states(tmp_path):
     run_grid = load_script("run_grid")
     base = ["--algos", "dbd", "dreamer", "--envs", "a-v0", "b-v0", "--seeds", "0", "1", "--runs-root", str(tmp_path)]
-    names = [run.name for run in run_grid.build_grid(run_grid.parse_args(base))]
-    assert len(names) == 8
-    shards = [[r.name for r in run_grid.build_grid(run_grid.parse_args([*base, "--shard", f"{i}/3"]))] for i in range(3)]
-    assert sorted(name for shard in shards for name in shard) == sorted(names) and all(shards)
-    with pytest.raises(SystemExit):
-        run_grid.parse_args([*base, "--shard", "3/3"])
+    runs = run_grid.build_grid(run_grid.parse_args(base))
+    assert len(runs) == 8 and all(run.directory.is_absolute() and run.conf_file.is_absolute() for run in runs)
+    with pytest.raises(SystemExit):  # one way to spread a grid over machines: --ray
+        run_grid.parse_args([*base, "--shard", "0/3"])
+    on_ray = run_grid.build_grid(run_grid.parse_args([*base, "--ray", "--cpus-per-run", "2"]))[0]
+    assert on_ray.command[on_ray.command.index("--num-threads") + 1] == "2"  # the CPUs its Ray task declares
 
     first = run_grid.build_grid(run_grid.parse_args([*base, "--", "-n", "100"]))[0]
     assert first.command[-2:] == ["-n", "100"] and "--num-threads" in first.command
