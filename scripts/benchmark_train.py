@@ -67,6 +67,15 @@ SIZES = {
         ),
     ),
 }
+# The CPU pixel blocks' setting since the pixel world-model study (zoo_configs/dbd_cpu.yml, 2026-12-24).
+SIZES["pixel"] = dict(
+    batch_size=16,
+    sequence_length=16,
+    imagination_horizon=15,
+    image_shift=4,
+    auxiliary_losses={"self_prediction": {"horizon": 5, "coef": 10.0}, "return_prediction": {"horizon": 8}},
+    policy_kwargs=dict(deter_size=64, stoch_size=16, rssm_hidden_size=64, hidden_size=64, cnn_depth=8, use_continuation=False),
+)
 # The pixel checks with the wider RSSM and heads of the 2026-12-16 (night) runs.
 SIZES["pixel-check-wide"] = dict(
     SIZES["pixel-check"],
