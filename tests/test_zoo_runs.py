@@ -1,6 +1,7 @@
 """Zoo training runs as a user starts them: the progress bars, resuming with -i, a silent Optuna server, and the
 temporary files of killed saves."""
 
+import contextlib
 import io
 import json
 import re
@@ -10,6 +11,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -175,30 +177,44 @@ def test_checkpoint_callback_removes_dead_saves_temporaries_when_it_starts(tmp_p
 SILENT_FOR = 30
 
 
-@pytest.fixture
-def silent_server():
-    """A server on 127.0.0.1 that accepts connections and never answers (for ``SILENT_FOR`` s); yields its port."""
+@contextlib.contextmanager
+def loopback_server(greet: Callable[[socket.socket], None]):
+    """
+    A server on 127.0.0.1 that accepts connections, passes each to ``greet`` and then never answers (for
+    ``SILENT_FOR`` s, then it closes them); yields its port.
+    """
     server = socket.socket()
     server.bind(("127.0.0.1", 0))
     server.listen()
     server.settimeout(0.1)
-    accepted, stop, deadline = [], threading.Event(), time.monotonic() + SILENT_FOR
+    stop, deadline, connections = threading.Event(), time.monotonic() + SILENT_FOR, []
 
     def accept() -> None:
         while not stop.is_set() and time.monotonic() < deadline:
             try:
-                accepted.append(server.accept()[0])
+                connection = server.accept()[0]
             except TimeoutError:
-                pass
-        for connection in accepted:
+                continue
+            connections.append(connection)
+            greet(connection)
+        for connection in connections:
             connection.close()
         server.close()
 
     thread = threading.Thread(target=accept, daemon=True)
     thread.start()
-    yield server.getsockname()[1]
-    stop.set()
-    thread.join()
+    try:
+        yield server.getsockname()[1]
+    finally:
+        stop.set()
+        thread.join()
+
+
+@pytest.fixture
+def silent_server():
+    """A server on 127.0.0.1 that accepts connections and never answers; yields its port."""
+    with loopback_server(lambda connection: None) as port:
+        yield port
 
 
 @pytest.mark.parametrize("mode", [["-optimize", "--n-trials", "1"], ["--trial-id", "1"]])
@@ -222,51 +238,30 @@ def _pg_message(kind: bytes, body: bytes) -> bytes:
     return kind + struct.pack("!i", len(body) + 4) + body
 
 
+def _log_in(connection: socket.socket) -> None:
+    """Answer a libpq login as PostgreSQL does (no TLS, any password): AuthenticationOk, the parameters libpq
+    expects, ReadyForQuery."""
+    while True:
+        length, code = struct.unpack("!ii", connection.recv(8))
+        if code in (80877103, 80877104):  # SSLRequest, GSSENCRequest: refused, go on in plain text
+            connection.sendall(b"N")
+            continue
+        connection.recv(length - 8)  # the rest of the StartupMessage
+        break
+    answer = _pg_message(b"R", struct.pack("!i", 0))
+    for key, value in [("server_version", "15.0"), ("client_encoding", "UTF8"), ("DateStyle", "ISO, MDY"),
+                       ("integer_datetimes", "on"), ("standard_conforming_strings", "on")]:  # fmt: skip
+        answer += _pg_message(b"S", f"{key}\0{value}\0".encode())
+    connection.sendall(answer + _pg_message(b"K", struct.pack("!ii", 1, 2)) + _pg_message(b"Z", b"I"))
+
+
 @pytest.fixture
 def stalling_server():
-    """
-    A PostgreSQL stand-in on 127.0.0.1 that completes every login (no TLS, any password: AuthenticationOk, the
-    parameters libpq expects, ReadyForQuery) and then never answers a query (for ``SILENT_FOR`` s); yields its port.
-    """
-    server = socket.socket()
-    server.bind(("127.0.0.1", 0))
-    server.listen()
-    server.settimeout(0.1)
-    stop, deadline, connections = threading.Event(), time.monotonic() + SILENT_FOR, []
-
-    def log_in(connection: socket.socket) -> None:
-        while True:
-            length, code = struct.unpack("!ii", connection.recv(8))
-            if code in (80877103, 80877104):  # SSLRequest, GSSENCRequest: refused, go on in plain text
-                connection.sendall(b"N")
-                continue
-            connection.recv(length - 8)  # the rest of the StartupMessage
-            break
-        answer = _pg_message(b"R", struct.pack("!i", 0))
-        for key, value in [("server_version", "15.0"), ("client_encoding", "UTF8"), ("DateStyle", "ISO, MDY"),
-                           ("integer_datetimes", "on"), ("standard_conforming_strings", "on")]:  # fmt: skip
-            answer += _pg_message(b"S", f"{key}\0{value}\0".encode())
-        connection.sendall(answer + _pg_message(b"K", struct.pack("!ii", 1, 2)) + _pg_message(b"Z", b"I"))
-
-    def accept() -> None:
-        while not stop.is_set() and time.monotonic() < deadline:
-            try:
-                connection = server.accept()[0]
-            except TimeoutError:
-                continue
-            connections.append(connection)
-            log_in(connection)
-        for connection in connections:
-            connection.close()
-        server.close()
-
-    thread = threading.Thread(target=accept, daemon=True)
-    thread.start()
-    yield server.getsockname()[1]
-    stop.set()
-    thread.join()
+    """A PostgreSQL stand-in on 127.0.0.1 that completes every login and then never answers a query; yields its port."""
     import psycopg2.extensions
 
+    with loopback_server(_log_in) as port:
+        yield port
     psycopg2.extensions.set_wait_callback(None)  # the runs installed theirs in this process
 
 
