@@ -17,7 +17,7 @@ from PIL import Image
 REPO = Path(__file__).resolve().parents[1]
 SCRIPTS = REPO / "scripts"
 #: Imported by the benchmarks; not a command.
-MODULES = {"benchmark_timing.py"}
+MODULES = {"benchmark_timing.py", "rliable_scores.py"}
 COMMANDS = sorted(p.name for p in SCRIPTS.iterdir() if p.suffix in {".py", ".sh"} and p.name not in MODULES)
 KINDS = {"user-facing", "diagnostic", "benchmark", "shared module"}
 
@@ -194,7 +194,7 @@ def test_gpu_checks_stops_before_any_benchmark_without_cuda(tmp_path):
 
 TINY_STUDY_MODEL = {
     "batch_size": 4,
-    "sequence_length": 8,
+    "sequence_length": 10,  # longer than the pixel blocks' 8-step return head
     "policy_kwargs": dict(deter_size=8, stoch_size=4, rssm_hidden_size=8, hidden_size=8, cnn_depth=4),
 }
 
