@@ -493,8 +493,9 @@ RULE = {"open_loop_reward_error_15": 0.45, "probe_r2_posterior": 0.8}
 
 def summarise(runs: list[dict], chosen: str | None) -> dict:
     """
-    One summary of several study outputs of the same data (``runs``): per model, its render, settings, the last
-    checkpoint's figures per seed and the mean seconds per update; ``chosen`` names the pixel default.
+    One summary of several study outputs of the same data (``runs``, e.g. one per model and seed): per model, its
+    render, settings, the last checkpoint's figures per seed (merged over the runs) and the mean seconds per update;
+    ``chosen`` names the pixel default.
 
     :raises ValueError: if the runs disagree on their updates or data, or ``chosen`` is none of their models
     """
@@ -502,17 +503,29 @@ def summarise(runs: list[dict], chosen: str | None) -> dict:
     updates = {row["updates"] for run in runs for model in run["models"].values() for row in model["rows"][-1:]}
     if len(facts) != 1 or len(updates) != 1:
         raise ValueError(f"the runs must share their data and last checkpoint; got data {facts}, updates {updates}")
-    models: dict[str, dict] = {}
+    lasts: dict[str, dict[int, dict]] = {}  # per model, the last row of each seed, from every run that fitted it
+    described: dict[str, dict] = {}
     for run in runs:
         for name, model in run["models"].items():
-            lasts = {seed: rows[-1] for seed, rows in model["seeds"].items()}
-            models[name] = {
+            settings = {"base": model["base"], **model["overrides"]}
+            if name in described and described[name]["settings"] != settings:
+                raise ValueError(
+                    f"{name!r} has other settings in another run: {settings} against {described[name]['settings']}"
+                )
+            described[name] = {
                 "render": "video-heldout" if model["render"] == "video" else model["render"],
-                "settings": {"base": model["base"], **model["overrides"]},
-                **{metric: [lasts[seed][metric] for seed in sorted(lasts, key=int)] for metric in SUMMARY_METRICS},
-                "seconds_per_update": float(np.mean([row["seconds_per_update"] for row in lasts.values()])),
+                "settings": settings,
             }
-            models[name]["seeds"] = sorted(map(int, lasts))
+            lasts.setdefault(name, {}).update({int(seed): rows[-1] for seed, rows in model["seeds"].items()})
+    models: dict[str, dict] = {}
+    for name, by_seed in lasts.items():
+        seeds = sorted(by_seed)
+        models[name] = {
+            **described[name],
+            **{metric: [by_seed[seed][metric] for seed in seeds] for metric in SUMMARY_METRICS},
+            "seconds_per_update": float(np.mean([row["seconds_per_update"] for row in by_seed.values()])),
+            "seeds": seeds,
+        }
     if chosen is not None and chosen not in models:
         raise ValueError(f"--chosen {chosen!r} is none of the models: {sorted(models)}")
     seeds = sorted({seed for model in models.values() for seed in model["seeds"]})
