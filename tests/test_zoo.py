@@ -439,3 +439,13 @@ def test_runs_started_together_get_their_own_folders(tmp_path):
     assert [Path(manager.save_path).name for manager in managers] == ["Pendulum-v1_1", "Pendulum-v1_2"]
     assert all(Path(manager.save_path).is_dir() for manager in managers)
     assert managers[1].params_path == f"{managers[1].save_path}/Pendulum-v1"
+
+
+def test_run_grid_on_ray_without_ray_says_how_to_install_it(tmp_path, monkeypatch, capsys):
+    run_grid = load_script("run_grid")
+    config = write_config(tmp_path / "pendulum.yml", "Pendulum-v1", policy="MlpPolicy", n_timesteps=150)
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray fails as where it is not installed
+    argv = ["--algos", "dbd", "--envs", "Pendulum-v1", "--seeds", "0", "--runs-root", str(tmp_path / "runs")]
+    assert run_grid.main([*argv, "--conf-file", f"dbd={config}", "--ray"]) == 2
+    assert 'run_grid.py: error: --ray needs Ray: pip install -e ".[cluster]"' in capsys.readouterr().err
+    assert not any((tmp_path / "runs").iterdir())  # nothing started
