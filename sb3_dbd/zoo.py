@@ -441,7 +441,8 @@ class ExperimentManager(zoo_exp_manager.ExperimentManager):
 
     def read_hyperparameters(self) -> tuple[dict[str, Any], dict[str, Any]]:
         if self.trial_id == 0:
-            # rl_zoo3 loads a trial only when its id is truthy: trial 0, Optuna's first, would train the YAML's values.
+            # rl_zoo3 loads a trial only when its id is truthy (the check of rl-baselines3-zoo issue #498): trial 0,
+            # Optuna's first, would train the YAML's values.
             self.trial_id = _FirstTrial()
         return super().read_hyperparameters()
 
