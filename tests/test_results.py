@@ -11,7 +11,9 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-SUMMARIES = sorted((ROOT / "docs" / "results").glob("*/summary.json"))
+#: The world-model study's summary (scripts/study_world_model.py summary); every other one is a learning check's.
+WORLD_MODEL_SUMMARY = ROOT / "docs" / "results" / "pixel-world-model" / "summary.json"
+SUMMARIES = sorted(path for path in (ROOT / "docs" / "results").glob("*/summary.json") if path != WORLD_MODEL_SUMMARY)
 
 
 def test_there_are_committed_summaries():
@@ -38,3 +40,18 @@ def test_summary_json_is_what_benchmark_learning_writes():
         summary = json.loads(path.read_text())
         assert summary["command"].startswith(f"python scripts/benchmark_learning.py {summary['task']} "), path
         assert summary["commit"] and summary["machine"], path
+
+
+def test_the_world_model_summary_is_what_its_runs_give():
+    """The committed pixel world-model summary agrees with the per-seed runs beside the lab note."""
+    summary = json.loads(WORLD_MODEL_SUMMARY.read_text())
+    assert summary["chosen"] in summary["models"] and summary["updates"] == 9500 and summary["seeds"] == [0, 1, 2]
+    data = ROOT / "docs" / "lab" / "data" / "pixel-world-model"
+    for name, model in summary["models"].items():
+        assert model["render"] == "video-heldout" and model["settings"]["base"] in ("dbd", "reward-only", "dreamer")
+        for index, seed in enumerate(model["seeds"]):
+            run = json.loads((data / f"final-{name}-s{seed}.json").read_text())
+            last = run["models"][name]["seeds"][str(seed)][-1]
+            assert last["updates"] == summary["updates"]
+            for metric in ("open_loop_reward_error_15", "probe_r2_posterior"):
+                assert model[metric][index] == last[metric], (name, seed, metric)
