@@ -408,12 +408,11 @@ class _RunFolders:
     claimed: list[str] = field(default_factory=list)
     learning: bool = False
 
-    def remove_unused(self) -> list[str]:
+    def remove_unused(self) -> None:
         """Remove the claimed folders of a command that failed before training: they hold only its settings."""
-        removed = [path for path in self.claimed if not self.learning and os.path.isdir(path)]
-        for path in removed:
-            shutil.rmtree(path, ignore_errors=True)
-        return removed
+        if not self.learning:
+            for path in self.claimed:
+                shutil.rmtree(path, ignore_errors=True)
 
 
 _RUNS = _RunFolders()
@@ -777,9 +776,9 @@ def _check_train_args(args: list[str], prog: str) -> list[str]:
             f"--conf-file is required (e.g. --conf-file {example}, a packaged config, or a path); without it rl_zoo3 "
             f"looks for hyperparams/{known.algo}.yml inside its own package",
         )
-    if known.conf_file.endswith(".py") and not os.path.isfile(known.conf_file):
-        _fail(prog, f"--conf-file {known.conf_file!r} does not exist (working directory: {os.getcwd()})")
     if known.conf_file.endswith(".py"):
+        if not os.path.isfile(known.conf_file):
+            _fail(prog, f"--conf-file {known.conf_file!r} does not exist (working directory: {os.getcwd()})")
         return args
     try:
         path = resolve_conf_file(known.conf_file)
@@ -821,16 +820,12 @@ def _run(module: str, args: Sequence[str] | None, prog: str) -> None:
         try:
             # sys.argv[0] stays ``prog``, so that rl_zoo3's usage and errors name the command that was typed.
             runpy.run_module(module, {"print": _print_once("Loading ")}, run_name="__main__", alter_sys=False)
-        except (ZooConfigError, ActionRepeatMismatch) as error:
-            _RUNS.remove_unused()
-            _fail(prog, str(error))
-        except ValueError as error:
-            _RUNS.remove_unused()
-            if "not found in gym registry" not in str(error):
-                raise
-            _fail(prog, f"--env {error}")  # rl_zoo3's hint on an env id typo
         except BaseException as error:
             _RUNS.remove_unused()  # a run that failed before training leaves no empty numbered folder
+            if isinstance(error, ZooConfigError | ActionRepeatMismatch):
+                _fail(prog, str(error))
+            if isinstance(error, ValueError) and "not found in gym registry" in str(error):
+                _fail(prog, f"--env {error}")  # rl_zoo3's hint on an env id typo
             no_answer = no_storage_answer_in(error)
             if no_answer is not None:  # a storage that stalled mid-run, through Optuna's and SQLAlchemy's errors
                 _fail(prog, f"--storage: {no_answer}")

@@ -578,7 +578,7 @@ def aggregate_lines(groups: dict[tuple[str, str], list[Run]], out: Path, notes: 
         lines.append(
             f"| {algo} | {_fmt(value['iqm'])} | [{_fmt(low)}, {_fmt(high)}] | {_fmt(flat.mean())} ± {_fmt(flat.std())} |"
         )
-    rliable_scores.plot_intervals(scores, out / "iqm_intervals.png")
+    rliable_scores.plot_intervals(intervals, out / "iqm_intervals.png")
     rliable_scores.plot_performance_profile(scores, out / "performance_profile.png")
     lines += [
         "",

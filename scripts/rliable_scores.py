@@ -59,21 +59,20 @@ def iqm_intervals(scores: dict[str, list[list[float]]]) -> dict[str, dict[str, f
     return {algo: {"iqm": float(point[algo][0]), "iqm_ci95": [float(v) for v in interval[algo][:, 0]]} for algo in matrices}
 
 
-def plot_intervals(scores: dict[str, list[list[float]]], path: pathlib.Path) -> pathlib.Path:
-    """rliable's interval plot of each algo's IQM and its 95% CI, written to ``path`` (PNG)."""
+def plot_intervals(intervals: dict[str, dict[str, float | list[float]]], path: pathlib.Path) -> pathlib.Path:
+    """rliable's interval plot of each algo's IQM and its 95% CI (:func:`iqm_intervals`), written to ``path`` (PNG)."""
     from rliable import plot_utils
 
-    intervals = iqm_intervals(scores)
     points = {algo: np.array([value["iqm"]]) for algo, value in intervals.items()}
     cis = {algo: np.array(value["iqm_ci95"])[:, None] for algo, value in intervals.items()}
     figure, _ = plot_utils.plot_interval_estimates(
         points,
         cis,
         metric_names=["IQM of the final return"],
-        algorithms=list(scores),
+        algorithms=list(intervals),
         xlabel="return",
         row_height=0.5,
-        xlabel_y_coordinate=-0.35 / len(scores) - 0.25,
+        xlabel_y_coordinate=-0.35 / len(intervals) - 0.25,
     )
     figure.savefig(path, dpi=100, bbox_inches="tight")
     return path

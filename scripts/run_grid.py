@@ -232,10 +232,14 @@ def execute(runs: list[Run], jobs: int, scale: str | None) -> bool:
 LOCAL_RAY = "local"
 
 
-def train_on_worker(run: Run, scale: str | None) -> tuple[int, float]:
-    """A Ray task: one training, as :func:`start` makes it, the training process dying with the worker."""
+def train_on_worker(run: Run, scale: str | None) -> tuple[int, float] | None:
+    """
+    A Ray task: one training, as :func:`start` makes it, the training process dying with the worker.
+
+    :return: Its exit status and start time, or None where the run was done before the task began (never rerun).
+    """
     if (run.directory / DONE).is_file():
-        return 0, 0.0  # done while the task waited: never rerun
+        return None
     process, started = start(run, scale, die_with_parent=True)
     return process.wait(), started
 
@@ -255,14 +259,17 @@ def execute_on_ray(runs: list[Run], address: str, scale: str | None, cpus: float
             ready, _ = ray.wait(list(pending), num_returns=1)
             run = pending.pop(ready[0])
             try:
-                returncode, started = ray.get(ready[0])
+                outcome = ray.get(ready[0])
             except ray.exceptions.RayError as error:
                 died = isinstance(error, ray.exceptions.WorkerCrashedError | ray.exceptions.NodeDiedError)
                 why = "its Ray worker died twice" if died else f"its Ray task failed ({type(error).__name__})"
                 print(f"[failed] {run.name}: {why}, see {run.directory / LOG}", flush=True)
                 ok = False
                 continue
-            ok = finish(run, returncode, started) and ok
+            if outcome is None:
+                print(f"[skip]   {run.name}: done", flush=True)  # its done.json stays as it was written
+                continue
+            ok = finish(run, *outcome) and ok
         return ok
     finally:
         ray.shutdown()

@@ -415,9 +415,10 @@ def fit_and_score(model: DBD, train: Episodes, scored: dict[str, Episodes], chec
         row: dict = {"updates": checkpoint, "seconds": fitting, "seconds_per_update": fitting / checkpoint}
         # Whether the prior trained since the last checkpoint: its gradient norm, and how often the KL sat at its floor.
         row["prior_grad_norm"], row["kl_below_floor"] = (float(value) for value in th.stack(trained).mean(0))
-        for index, (render, data) in enumerate(scored.items()):
-            result = metrics(model, train, data, test_buffers[render])
-            row.update(result) if index == 0 else row.update({f"control_{render}": result})
+        primary, *controls = scored
+        row.update(metrics(model, train, scored[primary], test_buffers[primary]))
+        for render in controls:
+            row[f"control_{render}"] = metrics(model, train, scored[render], test_buffers[render])
         row.update(gradient_shares(model, train_buffer))
         rows.append(row)
         flat = {key: round(value, 4) for key, value in row.items() if isinstance(value, float | int)}

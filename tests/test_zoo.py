@@ -449,3 +449,13 @@ def test_run_grid_on_ray_without_ray_says_how_to_install_it(tmp_path, monkeypatc
     assert run_grid.main([*argv, "--conf-file", f"dbd={config}", "--ray"]) == 2
     assert 'run_grid.py: error: --ray needs Ray: pip install -e ".[cluster]"' in capsys.readouterr().err
     assert not any((tmp_path / "runs").iterdir())  # nothing started
+
+
+def test_a_ray_task_whose_run_is_already_done_starts_nothing(tmp_path):
+    run_grid = load_script("run_grid")
+    argv = ["--algos", "dbd", "--envs", "Pendulum-v1", "--seeds", "0", "--runs-root", str(tmp_path), "--ray"]
+    (run,) = run_grid.build_grid(run_grid.parse_args(argv))
+    run.directory.mkdir()
+    (run.directory / run_grid.DONE).write_text('{"returncode": 0, "seconds": 12.5}')
+    assert run_grid.train_on_worker(run, None) is None  # the driver then leaves its done.json as it is
+    assert sorted(path.name for path in run.directory.iterdir()) == [run_grid.DONE]
