@@ -30,6 +30,9 @@
   evaluated every 10k frames, on the CPU pixel blocks as they are; ``sac`` is SB3's ``SAC("CnnPolicy", ...)``.
 - ``cartpole-swingup-video-300k``: ``-video-train-v0`` at action repeat 8 for 300k frames, scored on
   ``-video-test-v0`` every 50k frames, on the CPU pixel blocks with a buffer of every transition of the run.
+- ``cartpole-balance-pixels``: the README's main job, ``sb3_dbd/cartpole-balance-video-train-v0`` on its CPU pixel
+  blocks (100k frames at action repeat 8), scored on ``-video-test-v0`` every 10k frames (``--algos zero`` is the cart
+  that never moves, ``random`` the uniform policy).
 
 Algos: ``dbd``, ``reward-only`` (DBD with ``bisim_coef=0``, everything else as DBD's), ``dreamer``, ``sac`` (SB3's
 SAC at its defaults, with its replay buffer sized to the run: every transition, not SB3's default million, which would
@@ -317,6 +320,13 @@ TASKS = {
         ),
         frames=300_000,
         eval_frames=50_000,
+    ),
+    # The README's main job: distracted cartpole-balance on its CPU pixel blocks (100k frames), scored on held-out videos.
+    "cartpole-balance-pixels": frames_task(
+        "cartpole-balance-pixels",
+        "sb3_dbd/cartpole-balance-video-train-v0",
+        "sb3_dbd/cartpole-balance-video-test-v0",
+        "CnnPolicy",
     ),
     # The paper's task at action repeat 8: each algo's pixel block on the schedule above.
     "cartpole-swingup-ar8": frames_task(

@@ -436,7 +436,7 @@ def test_a_killed_run_goes_on_from_its_checkpoint_with_every_evaluation_once_and
     assert not (folder / "checkpoint").exists()  # removed once the run finished
 
 
-def test_the_clean_pixel_and_300k_video_tasks_run_the_cpu_pixel_blocks(learning, tmp_path, monkeypatch):
+def test_the_clean_pixel_300k_video_and_main_job_tasks_run_the_cpu_pixel_blocks(learning, tmp_path, monkeypatch):
     calls = []
 
     def fake_run(task, algo, steps, eval_freq, n_eval_episodes, seed, hyperparams, env_kwargs, **kwargs):
@@ -457,7 +457,15 @@ def test_the_clean_pixel_and_300k_video_tasks_run_the_cpu_pixel_blocks(learning,
     assert (video["steps"], video["eval_freq"]) == (37_500, 6250)  # 300k frames, every 50k
     assert video["task"]["eval_env"] == "sb3_dbd/cartpole-swingup-video-test-v0"
     assert video["task"]["kwargs"]["buffer_size"] == 37_500  # every transition of the run
-    for task in ("cartpole-swingup-pixels", "cartpole-swingup-video-300k"):
+    calls.clear()
+    learning.main(["cartpole-balance-pixels", "--algos", "dbd", "zero", "--out", str(tmp_path), "--no-summary"])
+    main_job, zero = calls
+    assert (main_job["steps"], main_job["eval_freq"], main_job["env_kwargs"]) == (12_500, 1250, {"action_repeat": 8})
+    assert main_job["task"]["train_env"] == "sb3_dbd/cartpole-balance-video-train-v0"  # the README's command
+    assert main_job["task"]["eval_env"] == "sb3_dbd/cartpole-balance-video-test-v0"
+    assert main_job["task"]["kwargs"] == learning.zoo_block(CPU_CONFIG, "sb3_dbd/cartpole-balance-video-train-v0")[0]
+    assert zero["algo"] == "zero"
+    for task in ("cartpole-swingup-pixels", "cartpole-swingup-video-300k", "cartpole-balance-pixels"):
         assert learning.TASKS[task]["summary"] == ROOT / "docs" / "results" / task / "summary.json"
 
 
