@@ -2,6 +2,8 @@ import importlib.util
 import os
 import pathlib
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 # One torch thread in the test process and in the processes it starts (set before torch is imported, which reads it):
@@ -29,17 +31,31 @@ TINY_ALGO_KWARGS = dict(
 )
 
 
-@pytest.fixture(scope="module")
-def learning():
-    """``scripts/benchmark_learning.py`` as a module (its neighbours ``plot_learning`` etc. then in ``sys.modules``)."""
-    root = pathlib.Path(__file__).resolve().parents[1]
-    spec = importlib.util.spec_from_file_location("benchmark_learning_script", root / "scripts" / "benchmark_learning.py")
+SCRIPTS = pathlib.Path(__file__).resolve().parents[1] / "scripts"
+
+
+@contextmanager
+def script_module(name: str) -> Iterator:
+    """
+    ``scripts/<name>.py`` as a module, ``<name>_script`` in ``sys.modules`` while the block runs (dataclasses look
+    their module up), executed with ``scripts/`` on the path so that its neighbours (``benchmark_timing`` etc.) import.
+    """
+    spec = importlib.util.spec_from_file_location(f"{name}_script", SCRIPTS / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module
-    sys.path.insert(0, str(root / "scripts"))  # its modules beside it: benchmark_timing, plot_learning
+    sys.path.insert(0, str(SCRIPTS))
     try:
         spec.loader.exec_module(module)
     finally:
-        sys.path.remove(str(root / "scripts"))
-    yield module
-    sys.modules.pop(spec.name, None)
+        sys.path.remove(str(SCRIPTS))
+    try:
+        yield module
+    finally:
+        sys.modules.pop(spec.name, None)
+
+
+@pytest.fixture(scope="module")
+def learning():
+    """``scripts/benchmark_learning.py`` as a module (its neighbours ``plot_learning`` etc. then in ``sys.modules``)."""
+    with script_module("benchmark_learning") as module:
+        yield module

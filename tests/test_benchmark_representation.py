@@ -1,6 +1,5 @@
 """scripts/benchmark_representation.py: the model table, the CLI and a --quick run end to end."""
 
-import importlib.util
 import inspect
 import json
 import pathlib
@@ -8,6 +7,8 @@ import sys
 
 import numpy as np
 import pytest
+
+from conftest import script_module
 
 from sb3_dbd import DBD
 
@@ -18,18 +19,8 @@ ENV = "cartpole-swingup"
 
 @pytest.fixture(scope="module")
 def bench():
-    spec = importlib.util.spec_from_file_location(
-        "benchmark_representation_script", ROOT / "scripts" / "benchmark_representation.py"
-    )
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    sys.path.insert(0, str(ROOT / "scripts"))  # its shared module, benchmark_timing
-    try:
-        spec.loader.exec_module(module)
-    finally:
-        sys.path.remove(str(ROOT / "scripts"))
-    yield module
-    sys.modules.pop(spec.name, None)
+    with script_module("benchmark_representation") as module:
+        yield module
 
 
 def test_quick_run_writes_results_table_and_figures(bench, tmp_path, monkeypatch):
@@ -175,7 +166,6 @@ def test_a_row_from_a_run_before_a_metric_existed_shows_a_dash(bench, tmp_path):
 
 def test_merging_runs_hold_an_exclusive_lock(bench, tmp_path):
     import subprocess
-    import sys
 
     lock = tmp_path / ".results.lock"
     probe = (

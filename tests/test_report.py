@@ -1,12 +1,12 @@
-import importlib.util
 import json
 import re
-import sys
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
+
+from conftest import script_module
 
 REPORT_PATH = Path(__file__).resolve().parents[1] / "scripts" / "report.py"
 ENV_ID = "sb3_dbd/cartpole-swingup-video-train-v0"
@@ -22,12 +22,8 @@ HELDOUT_FINAL = {("dbd", 0): 100.0, ("dbd", 1): 120.0, ("dreamer", 0): 20.0, ("d
 
 @pytest.fixture(scope="module")
 def report():
-    spec = importlib.util.spec_from_file_location("report_script", REPORT_PATH)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up while the script is executed
-    spec.loader.exec_module(module)
-    yield module
-    sys.modules.pop(spec.name, None)
+    with script_module("report") as module:
+        yield module
 
 
 def _progress(algo: str, seed: int) -> pd.DataFrame:

@@ -2,7 +2,6 @@
 at tiny sizes. The others (evaluate, open_loop, plot_learning, probe_*, report, run_grid, benchmark_learning) are
 tested in their own files."""
 
-import importlib.util
 import json
 import os
 import re
@@ -14,6 +13,8 @@ import numpy as np
 import pytest
 import torch as th
 from PIL import Image
+
+from conftest import script_module
 
 REPO = Path(__file__).resolve().parents[1]
 SCRIPTS = REPO / "scripts"
@@ -275,26 +276,19 @@ def test_study_world_model_fits_the_three_renders_of_one_trajectory(tmp_path):
 
 
 def test_the_world_model_summary_merges_the_seeds_of_one_model_from_several_runs():
-    spec = importlib.util.spec_from_file_location("study_world_model_script", SCRIPTS / "study_world_model.py")
-    study = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = study  # its dataclasses look their module up while it is executed
-    try:
-        spec.loader.exec_module(study)
-    finally:
-        sys.modules.pop(spec.name, None)
-
     def run_of(seed: int, error: float, overrides: dict) -> dict:
         row = {"updates": 5, "seconds_per_update": 0.1 * (seed + 1), "probe_r2_posterior": 0.5 + seed / 10}
         row.update(open_loop_reward_error_15=error, open_loop_reward_error_5=error / 2, probe_r2_prior_15=0.1)
         model = {"base": "dbd", "overrides": overrides, "render": "video", "seeds": {str(seed): [row]}, "rows": [row]}
         return {"data": {"entries": {"train": 10, "test": 5}}, "data_seed": 0, "models": {"m": model}}
 
-    summary = study.summarise([run_of(1, 0.4, {}), run_of(0, 0.6, {})], chosen="m")
-    model = summary["models"]["m"]
-    assert model["seeds"] == [0, 1] and model["open_loop_reward_error_15"] == [0.6, 0.4]
-    assert model["probe_r2_posterior"] == [0.5, 0.6] and model["seconds_per_update"] == pytest.approx(0.15)
-    assert model["render"] == "video-heldout" and summary["updates"] == 5
-    assert "| m (chosen) | video-heldout | 0.60 / 0.40 |" in study.summary_table(summary)
-    assert "0 of 2 seeds" in study.summary_table(summary)  # 0.4 ≤ 0.45 but P 0.6 < 0.8
-    with pytest.raises(ValueError, match="'m' has other settings in another run"):
-        study.summarise([run_of(0, 0.6, {}), run_of(1, 0.4, {"image_shift": 4})], chosen=None)
+    with script_module("study_world_model") as study:
+        summary = study.summarise([run_of(1, 0.4, {}), run_of(0, 0.6, {})], chosen="m")
+        model = summary["models"]["m"]
+        assert model["seeds"] == [0, 1] and model["open_loop_reward_error_15"] == [0.6, 0.4]
+        assert model["probe_r2_posterior"] == [0.5, 0.6] and model["seconds_per_update"] == pytest.approx(0.15)
+        assert model["render"] == "video-heldout" and summary["updates"] == 5
+        assert "| m (chosen) | video-heldout | 0.60 / 0.40 |" in study.summary_table(summary)
+        assert "0 of 2 seeds" in study.summary_table(summary)  # 0.4 ≤ 0.45 but P 0.6 < 0.8
+        with pytest.raises(ValueError, match="'m' has other settings in another run"):
+            study.summarise([run_of(0, 0.6, {}), run_of(1, 0.4, {"image_shift": 4})], chosen=None)
