@@ -8,7 +8,6 @@ import pytest
 
 from conftest import script_module
 
-REPORT_PATH = Path(__file__).resolve().parents[1] / "scripts" / "report.py"
 ENV_ID = "sb3_dbd/cartpole-swingup-video-train-v0"
 SLUG = "sb3-dbd-cartpole-swingup-video-train-v0"
 FIGURES = ["returns", "model_losses", "other_losses", "representation", "latent_distances"]
